@@ -1,0 +1,230 @@
+r"""Certify a whole network: per-subsystem certificates, sound bounds χ, ψ, and the small-gain test.
+
+Bounds (DESIGN.md, ∞-norm):
+
+* ``chi_i = sup ‖f_i‖∞`` on X'_i×U'_i×W'_i (Assumption 5), and the per-component rates
+  ``rate_i[k] = sup |f_i,k|``;
+* ``psi_i`` (Assumption 4) bounds the growth rate of the inter-sample term ``‖P^{1/2}J̄_w(w(t)−ŵ)‖``.
+  Between samples each coupled component moves at most at its neighbour's rate,
+  ``|w_k(t) − w_k(0)| ≤ r_k t`` with ``r_k = rate_j[c]`` for ``w_k = x_j[c]``, so
+
+  - ``psi_i = sigma_d,i · max_k r_k`` — the DESIGN.md/paper form, and
+  - ``psi_cw_i = max_{J∈𝒥_w, ‖v‖∞≤1} ‖P^{1/2} J diag(r) v‖₂`` — *componentwise*, never larger (each
+    channel weighted by its own rate; proof: ``w(t) − ŵ = δ₀ + δ₁(t)`` with ``|δ₀,k| ≤ ε̃_k`` and
+    ``|δ₁,k(t)| ≤ r_k t``, then the triangle inequality and the definition of the ∞→2 norm).
+
+  Both are proven upper bounds; ``psi_cw`` is the default in :mod:`designer.conditions`.
+
+Each bound is reported beside a sampled lower bound of the same supremum.  Identical subsystems
+(same f up to renaming, same X', U', W') are certified once (content-hash cache).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from .bounds import Bound, BoundOptions, enclose, sup_abs
+from .lyapunov import (Certificate, JacobianEnclosure, LyapunovOptions, certificate_from_P,
+                       certify_quadratic, inf_to_2_norm)
+from .model import ControlSystem, Network
+from .smallgain import SmallGain, small_gain
+
+__all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "jacobian_enclosure"]
+
+
+@dataclass(frozen=True)
+class CertifyOptions:
+    """Options of :func:`certify`.
+
+    ``norm``: ``'inf'`` (sound default) or ``'paper'`` (Euclidean, reproduces Table I's K∞ values);
+    ``P``: a fixed matrix per system name (skips the SDP for those); ``c_alpha``: ``'alpha'`` (c_α,i =
+    α_i, the paper's remark (b)) or a positive number (the paper's N = 3 figure uses 1).
+    """
+
+    norm: Literal["inf", "paper"] = "inf"
+    lyapunov: LyapunovOptions = field(default_factory=LyapunovOptions)
+    bounds: BoundOptions = field(default_factory=BoundOptions)
+    P: dict = field(default_factory=dict)
+    c_alpha: str | float = "alpha"
+    validate: bool = True
+
+    def __post_init__(self) -> None:
+        if self.norm not in ("inf", "paper"):
+            raise ValueError(f"CertifyOptions.norm must be 'inf' or 'paper', got {self.norm!r}")
+        if not (self.c_alpha == "alpha" or (isinstance(self.c_alpha, (int, float)) and self.c_alpha > 0)):
+            raise ValueError(f"CertifyOptions.c_alpha must be 'alpha' or a positive number, got {self.c_alpha!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class SubsystemCertificate:
+    """Certificate plus the sound bounds of one subsystem (each Bound: proven upper and sampled)."""
+
+    name: str
+    certificate: Certificate
+    enclosure: JacobianEnclosure
+    chi: Bound
+    rates: tuple[Bound, ...]          # sup |f_k| per state component
+    psi: Bound                        # sigma_d · max_k r_k (paper/DESIGN form)
+    psi_cw: Bound                     # componentwise form, ≤ psi
+    key: str
+
+    def to_dict(self) -> dict:
+        c = self.certificate.to_dict()
+        c.update({"chi": self.chi.upper, "chi_sampled": self.chi.sampled, "psi": self.psi.upper,
+                  "psi_sampled": self.psi.sampled, "psi_cw": self.psi_cw.upper,
+                  "psi_cw_sampled": self.psi_cw.sampled})
+        return c
+
+
+@dataclass(frozen=True, eq=False)
+class Certification:
+    """All certificates of a network, its small-gain test and timings."""
+
+    network: Network
+    subsystems: tuple[SubsystemCertificate, ...]
+    smallgain: SmallGain
+    stats: dict
+
+    @property
+    def status(self) -> str:
+        return self.smallgain.status
+
+    def __getitem__(self, name: str) -> SubsystemCertificate:
+        return self.subsystems[self.network.index(name)]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Vectorized constants over the network, each shape ``(N,)``."""
+        c = [s.certificate for s in self.subsystems]
+        return {
+            "lam": np.array([x.lam for x in c]), "alpha_lo": np.array([x.alpha_lo for x in c]),
+            "alpha_hi": np.array([x.alpha_hi for x in c]), "gamma": np.array([x.gamma for x in c]),
+            "sigma_u": np.array([x.sigma_u for x in c]), "sigma_d": np.array([x.sigma_d for x in c]),
+            "psi": np.array([s.psi.upper for s in self.subsystems]),
+            "psi_cw": np.array([s.psi_cw.upper for s in self.subsystems]),
+            "chi": np.array([s.chi.upper for s in self.subsystems]),
+        }
+
+    def to_dict(self) -> dict:
+        return {"subsystems": [s.to_dict() for s in self.subsystems], "smallgain": self.smallgain.to_dict(),
+                "stats": self.stats}
+
+    def table(self, names: list[str] | None = None) -> str:
+        """A fixed-width table of certificates and bounds (one row per distinct subsystem by default)."""
+        if names is None:
+            seen: dict[str, str] = {}
+            for s in self.subsystems:
+                seen.setdefault(s.key, s.name)
+            names = list(seen.values())
+        hdr = (f"{'system':>10} {'λ':>7} {'α':>7} {'ᾱ=γ':>7} {'σ_u':>7} {'σ_d':>7} "
+               f"{'χ (sampled)':>17} {'ψ (sampled)':>17} {'ψ_cw (sampled)':>17}")
+        rows = [hdr, "-" * len(hdr)]
+        for n in names:
+            s = self[n]
+            c = s.certificate
+            rows.append(f"{n:>10} {c.lam:7.4f} {c.alpha_lo:7.4f} {c.alpha_hi:7.4f} {c.sigma_u:7.4f} "
+                        f"{c.sigma_d:7.4f} {s.chi.upper:8.4f} ({s.chi.sampled:6.3f}) "
+                        f"{s.psi.upper:8.4f} ({s.psi.sampled:6.3f}) {s.psi_cw.upper:8.4f} ({s.psi_cw.sampled:6.3f})")
+        return "\n".join(rows)
+
+    def __repr__(self) -> str:
+        return (f"Certification({len(self.subsystems)} subsystems, "
+                f"{self.stats.get('distinct', '?')} distinct, norm={self.subsystems[0].certificate.norm})\n"
+                f"{self.table()}\n{self.smallgain!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+def jacobian_enclosure(system: ControlSystem, W, *, options: BoundOptions = BoundOptions()) -> JacobianEnclosure:
+    """Sound interval enclosure of ∂f/∂(x,u,w) on X'×U'×W' (exact for affine f)."""
+    if system.is_affine:
+        A, B, E, _ = system.affine_matrices
+        return JacobianEnclosure.constant(A, B, E)
+    n, m, p = system.n, system.m, system.p
+    z = ca.vertcat(system.x, system.u, system.w)
+    J = ca.Function(f"J_{system.name}", [z], [ca.vec(ca.densify(ca.jacobian(system.f, z)))])
+    lo = np.concatenate([system.X.lower, system.U.lower, W.lower])
+    hi = np.concatenate([system.X.upper, system.U.upper, W.upper])
+    jlo, jhi = enclose(J, lo, hi, options=options)
+    jlo = jlo.reshape(n + m + p, n).T  # ca.vec is column-major
+    jhi = jhi.reshape(n + m + p, n).T
+    if not (np.all(np.isfinite(jlo)) and np.all(np.isfinite(jhi))):
+        raise ValueError(f"subsystem {system.name!r}: the Jacobian is unbounded on X'×U'×W' "
+                         "(a pole or an unbounded function) — shrink the boxes")
+    return JacobianEnclosure(jlo[:, :n], jhi[:, :n], jlo[:, n:n + m], jhi[:, n:n + m],
+                             jlo[:, n + m:], jhi[:, n + m:], exact=False)
+
+
+def _rates(system: ControlSystem, W, options: BoundOptions) -> tuple[Bound, ...]:
+    z = ca.vertcat(system.x, system.u, system.w)
+    F = ca.Function(f"F_{system.name}", [z], [system.f])
+    lo = np.concatenate([system.X.lower, system.U.lower, W.lower])
+    hi = np.concatenate([system.X.upper, system.U.upper, W.upper])
+    return tuple(sup_abs(F, lo, hi, options=options))
+
+
+def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> Certification:
+    """Certificates for every subsystem, χ/ψ bounds and the small-gain test (paper Sec. IV–V)."""
+    t0 = time.perf_counter()
+    if options.validate:
+        network.validate()
+    cache: dict[str, tuple] = {}
+    keys = []
+    for s in network.systems:
+        W = network.W(s.name)
+        key = s.structural_key(W) + (f"|P:{hash(np.asarray(options.P[s.name]).tobytes())}"
+                                     if s.name in options.P else "")
+        keys.append(key)
+        if key in cache:
+            continue
+        enc = jacobian_enclosure(s, W, options=options.bounds)
+        if s.name in options.P:
+            cert = certificate_from_P(s.name, np.asarray(options.P[s.name], float), enc, norm=options.norm,
+                                      max_vertices=options.lyapunov.max_vertices, stats={"method": "given P"})
+        else:
+            cert = certify_quadratic(s.name, enc, options=options.lyapunov, norm=options.norm)
+        cache[key] = (enc, cert, _rates(s, W, options.bounds))
+    t_cert = time.perf_counter() - t0
+    # ψ needs the neighbours' rates on the coupled components
+    rates = {s.name: cache[k][2] for s, k in zip(network.systems, keys)}
+    subs = []
+    for s, key in zip(network.systems, keys):
+        enc, cert, rt = cache[key]
+        cpl = network.couplings[s.name]
+        r_up = np.array([rates[j][c].upper for j, c in cpl])
+        r_sm = np.array([rates[j][c].sampled for j, c in cpl])
+        if cpl:
+            # sup ‖ẇ‖ in the certificate's norm: max_k r_k (∞) or ‖r‖₂ (paper's Euclidean convention)
+            nrm = (lambda r: float(r.max())) if cert.norm == "inf" else (lambda r: float(np.linalg.norm(r)))
+            psi = Bound(cert.sigma_d * nrm(r_up), cert.sigma_d * nrm(r_sm))
+            Ph = cert.P_half
+            if cert.norm == "inf":
+                up = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_up) * (1 + 1e-12)
+                sm = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_sm)
+                psi_cw = Bound(min(up, psi.upper), min(sm, psi.sampled))
+            else:
+                psi_cw = psi
+        else:
+            psi = psi_cw = Bound(0.0, 0.0)
+        chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
+        subs.append(SubsystemCertificate(s.name, cert if cert.name == s.name else _renamed(cert, s.name),
+                                         enc, chi, rt, psi, psi_cw, key))
+    c = [x.certificate for x in subs]
+    lam = np.array([x.lam for x in c])
+    if options.c_alpha == "alpha":
+        ca_ = np.array([x.alpha_lo for x in c])
+    else:
+        ca_ = np.full(len(c), float(options.c_alpha))
+    sg = small_gain(network.names, lam, ca_, np.array([x.sigma_d for x in c]), network.edges())
+    stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "distinct": len(cache),
+             "subsystems": len(subs)}
+    return Certification(network, tuple(subs), sg, stats)
+
+
+def _renamed(cert: Certificate, name: str) -> Certificate:
+    from dataclasses import replace
+
+    return replace(cert, name=name)

@@ -1,0 +1,126 @@
+r"""The η condition of Cor. 1 (eq. (13)) for linear K∞ bounds, vectorized over the network.
+
+The relation is ``R_i = {(q, q̂) : V_i(q, q̂) ≤ α_i ε_i}``.  Along one sampling period, with the
+input mismatch ≤ ω_i and the coupling mismatch ``‖w(t) − ŵ‖ ≤ ‖ε̃_i‖ + (rate) t``, the comparison
+lemma on ``V̇ ≤ −λV + σ_u ω + σ_d‖ε̃‖ + ψ t`` gives
+
+    V(τ) ≤ e^{−λτ} αε + ∫₀^τ e^{−λ(τ−t)} (σ_u ω + σ_d‖ε̃‖ + ψ t) dt,
+
+and the successor is kept in the relation after snapping to the η-grid iff that plus γη ≤ αε.
+
+*Inter-sample term.*  The paper (proof of Thm. 2) bounds ``ψ t ≤ ψ τ`` under the integral
+(``intersample='paper'``): ``(1−e^{−λτ})/λ · ψτ``.  Integrating the growth instead
+(``intersample='integrated'``, the default) gives exactly
+
+    ψ ∫₀^τ t e^{−λ(τ−t)} dt = ψ (τ/λ − (1 − e^{−λτ})/λ²),
+
+about half as large for λτ ≪ 1 (both sound; the second is the exact integral of the same bound).
+Hence
+
+    γ_i η_i ≤ (1−e^{−λ_iτ})/λ_i · [λ_i α_i ε_i − σ_u,i ω_i − σ_d,i ‖ε̃_i‖] − ψ_i · I(λ_i, τ),
+    η_i ≤ α_i ε_i / ᾱ_i,
+
+with ``I = τ(1−e^{−λτ})/λ`` (paper) or ``τ/λ − (1−e^{−λτ})/λ²`` (integrated).  ``‖ε̃_i‖`` is the
+∞-norm ``max_{j∈N(i)} ε_j`` in the ∞ convention and the Euclidean norm of (ε_j) in the paper's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = ["EtaBound", "eta_bound", "intersample_factor", "neighbour_norm"]
+
+Intersample = Literal["integrated", "paper"]
+
+
+def intersample_factor(lam, tau, intersample: Intersample = "integrated"):
+    """The factor I(λ, τ) multiplying ψ (see module docstring), vectorized."""
+    lam = np.asarray(lam, float)
+    g = -np.expm1(-lam * tau) / lam  # (1 − e^{−λτ})/λ, accurate for small λτ
+    if intersample == "paper":
+        return g * tau
+    if intersample == "integrated":
+        # τ/λ − (1−e^{−λτ})/λ² = (τ − g)/λ; use a series when λτ is tiny to avoid cancellation
+        x = lam * tau
+        series = tau**2 * (0.5 - x / 6 + x**2 / 24 - x**3 / 120)
+        return np.where(x < 1e-3, series, (tau - g) / lam)
+    raise ValueError(f"intersample must be 'integrated' or 'paper', got {intersample!r}")
+
+
+def neighbour_norm(eps: np.ndarray, edges: np.ndarray, N: int, norm: str = "inf") -> np.ndarray:
+    """‖ε̃_i‖ for every i: ``max_{j∈N(i)} ε_j`` (inf) or ``sqrt(Σ_j ε_j²)`` (paper); 0 without neighbours."""
+    eps = np.broadcast_to(np.asarray(eps, float), (N,))
+    out = np.zeros(N)
+    if edges.size:
+        i, j = edges[:, 0], edges[:, 1]
+        if norm == "inf":
+            np.maximum.at(out, i, eps[j])
+        else:
+            np.add.at(out, i, eps[j] ** 2)
+            out = np.sqrt(out)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class EtaBound:
+    """Upper bounds on η_i, with the terms of eq. (13) so the binding one is visible."""
+
+    names: tuple[str, ...]
+    eta: np.ndarray            # the bound: min(relation, surjectivity), ≤ 0 means infeasible
+    eta_relation: np.ndarray
+    eta_surjective: np.ndarray
+    terms: dict                # name -> array: 'lam_alpha_eps', 'sigma_u_omega', 'sigma_d_eps', 'psi_tau'
+
+    @property
+    def feasible(self) -> np.ndarray:
+        return self.eta > 0
+
+    def binding_term(self, i: int) -> str:
+        """The largest subtracted term of row i (what kills η when it is ≤ 0)."""
+        sub = {k: self.terms[k][i] for k in ("sigma_u_omega", "sigma_d_eps", "psi_tau")}
+        return max(sub, key=sub.get)
+
+    def __repr__(self) -> str:
+        rows = [f"{'system':>10} {'η bound':>10} {'λαε':>8} {'σ_uω':>8} {'σ_d‖ε̃‖':>8} {'ψ-term':>8}"]
+        t = self.terms
+        for k, n in enumerate(self.names):
+            rows.append(f"{n:>10} {self.eta[k]:10.5f} {t['lam_alpha_eps'][k]:8.4f} {t['sigma_u_omega'][k]:8.4f} "
+                        f"{t['sigma_d_eps'][k]:8.4f} {t['psi_tau'][k]:8.4f}")
+        return "\n".join(rows)
+
+
+def eta_bound(constants: dict, names, edges, *, tau: float, epsilon, omega,
+              intersample: Intersample = "integrated", psi_key: str = "psi_cw", norm: str = "inf") -> EtaBound:
+    """Cor. 1 upper bound on η_i for all subsystems at once.
+
+    ``constants``: arrays of shape ``(N,)`` keyed 'lam', 'alpha_lo', 'alpha_hi', 'gamma', 'sigma_u',
+    'sigma_d' and ``psi_key`` (e.g. :meth:`designer.certify.Certification.arrays`, or hand-given);
+    ``epsilon``, ``omega``: scalars or ``(N,)``; ``edges``: ``(E, 2)`` array of (i, j ∈ N(i)).
+    The bracket terms are expressed per unit of ``(1−e^{−λτ})/λ`` so they compare directly.
+    """
+    names = tuple(names)
+    N = len(names)
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    eps = np.broadcast_to(np.asarray(epsilon, float), (N,))
+    om = np.broadcast_to(np.asarray(omega, float), (N,))
+    if np.any(eps <= 0) or np.any(om < 0):
+        raise ValueError("epsilon must be > 0 and omega >= 0 for every subsystem")
+    c = {k: np.broadcast_to(np.asarray(constants[k], float), (N,)) for k in
+         ("lam", "alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", psi_key)}
+    lam = c["lam"]
+    g = -np.expm1(-lam * tau) / lam
+    et = neighbour_norm(eps, np.asarray(edges).reshape(-1, 2), N, norm)
+    terms = {
+        "lam_alpha_eps": lam * c["alpha_lo"] * eps,
+        "sigma_u_omega": c["sigma_u"] * om,
+        "sigma_d_eps": c["sigma_d"] * et,
+        "psi_tau": c[psi_key] * intersample_factor(lam, tau, intersample) / g,
+    }
+    bracket = terms["lam_alpha_eps"] - terms["sigma_u_omega"] - terms["sigma_d_eps"] - terms["psi_tau"]
+    eta_rel = g * bracket / c["gamma"]
+    eta_sur = c["alpha_lo"] * eps / c["alpha_hi"]
+    return EtaBound(names, np.minimum(eta_rel, eta_sur), eta_rel, eta_sur, terms)

@@ -1,0 +1,323 @@
+r"""Quadratic δ-ISS Lyapunov certificates by SDP (cvxpy + Clarabel), DESIGN.md "Quadratic certificate".
+
+Candidate: ``V(x, x') = ‖P^{1/2}(x − x')‖₂`` with ``P ≻ 0``.  Write e = x − x'.  By the mean-value
+theorem along the segment between (x, u, w) and (x', u', w') (which lies in the convex box
+X'×U'×W'),
+
+    f(x,u,w) − f(x',u',w') = J̄_x e + J̄_u (u−u') + J̄_w (w−w'),
+
+where each averaged Jacobian J̄ lies in the convex hull of the Jacobian's values on the box, hence in
+its interval enclosure 𝒥 (exact, a single matrix, for affine f).  Then, with ∇_e V = P e / V,
+
+    V̇ = eᵀP J̄_x e / V + eᵀP J̄_u Δu / V + eᵀP J̄_w Δw / V
+       ≤ −λ V + ‖P^{1/2} J̄_u‖_{∞→2} ‖Δu‖∞ + ‖P^{1/2} J̄_w‖_{∞→2} ‖Δw‖∞          (Cauchy–Schwarz)
+
+provided ``J_xᵀ P + P J_x ≼ −2λ P`` for every J_x in 𝒥_x; this LMI is affine in J_x, so it suffices on
+the vertices of the interval matrix.  Hence (∞-norm convention of DESIGN.md)
+
+* ``sigma_u = max_{J∈𝒥_u} ‖P^{1/2} J‖_{∞→2}``, ``sigma_d = max_{J∈𝒥_w} ‖P^{1/2} J‖_{∞→2}``
+  (a convex function of J and of the ∞-ball direction, maximised over vertices),
+* ``alpha_lo = min_k (P⁻¹)_kk^{-1/2}`` (``min_{‖e‖∞=1} ‖P^{1/2}e‖``), ``alpha_hi = gamma =
+  max_{v∈{±1}ⁿ} ‖P^{1/2} v‖`` (V is a norm, so the triangle inequality gives γ = ᾱ).
+
+Maximising λ is quasi-convex (a generalized eigenvalue problem): bisection on λ with an SDP
+feasibility problem in P (λ is a cvxpy Parameter, so the problem is compiled once).  The reported λ
+is *recomputed from the returned P* by an eigenvalue computation, never read off the solver.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cvxpy as cp
+import numpy as np
+
+__all__ = [
+    "Certificate",
+    "CertificateNotFound",
+    "LyapunovOptions",
+    "JacobianEnclosure",
+    "certify_quadratic",
+    "certificate_from_P",
+    "interval_vertices",
+    "inf_to_2_norm",
+]
+
+Norm = Literal["inf", "paper"]
+
+
+class CertificateNotFound(RuntimeError):
+    """No quadratic δ-ISS certificate exists for this subsystem (best λ ≤ 0)."""
+
+    def __init__(self, name: str, best_lambda: float, detail: str = "") -> None:
+        self.name = name
+        self.best_lambda = best_lambda
+        msg = (f"subsystem {name!r}: no quadratic δ-ISS certificate, best λ = {best_lambda:.4g} ≤ 0 — "
+               "the open loop is not incrementally stable on X' (stabilize it, or shrink X'/U' if the "
+               "Jacobian enclosure is too loose)")
+        super().__init__(msg + (f"; {detail}" if detail else ""))
+
+
+@dataclass(frozen=True)
+class LyapunovOptions:
+    """Options of the certificate search.
+
+    ``max_condition``: upper bound κ on cond(P) in the SDP (``I ≼ P ≼ κI``); ``bisection_tol``:
+    relative gap at which the λ-bisection stops; ``lambda_fraction``: after the best λ* is found, P is
+    re-optimised for the smallest condition number subject to ``λ ≥ lambda_fraction·λ*`` (a
+    well-conditioned P gives a larger η bound: γ/α and σ/α shrink); ``max_vertices``: cap on the
+    vertex set of the Jacobian enclosure.
+    """
+
+    max_condition: float = 1e4
+    bisection_tol: float = 1e-4
+    max_bisection: int = 40
+    lambda_fraction: float = 0.999
+    max_vertices: int = 1024
+    solver: str = "CLARABEL"
+
+    def __post_init__(self) -> None:
+        if not self.max_condition > 1:
+            raise ValueError(f"LyapunovOptions.max_condition must be > 1, got {self.max_condition}")
+        if not 0 < self.bisection_tol < 1:
+            raise ValueError(f"LyapunovOptions.bisection_tol must be in (0, 1), got {self.bisection_tol}")
+        if not 0 < self.lambda_fraction <= 1:
+            raise ValueError(f"LyapunovOptions.lambda_fraction must be in (0, 1], got {self.lambda_fraction}")
+        if self.max_vertices < 1:
+            raise ValueError(f"LyapunovOptions.max_vertices must be >= 1, got {self.max_vertices}")
+
+
+@dataclass(frozen=True, eq=False)
+class JacobianEnclosure:
+    """Interval enclosures ``[lo, hi]`` of ∂f/∂x (n×n), ∂f/∂u (n×m), ∂f/∂w (n×p) on X'×U'×W'."""
+
+    Jx_lo: np.ndarray
+    Jx_hi: np.ndarray
+    Ju_lo: np.ndarray
+    Ju_hi: np.ndarray
+    Jw_lo: np.ndarray
+    Jw_hi: np.ndarray
+    exact: bool = False  # True for affine f: lo == hi, the Jacobian itself
+
+    @classmethod
+    def constant(cls, A: np.ndarray, B: np.ndarray, E: np.ndarray) -> "JacobianEnclosure":
+        A, B, E = (np.asarray(M, float) for M in (A, B, E))
+        return cls(A, A, B, B, E, E, exact=True)
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """A δ-ISS Lyapunov function ``V = ‖P^{1/2}(x−x')‖₂`` with linear K∞ bounds (Def. 5, eq. (7)).
+
+    ``V̇ ≤ −lam·V + sigma_u‖Δu‖ + sigma_d‖Δw‖``; ``alpha_lo‖e‖ ≤ V ≤ alpha_hi‖e‖``;
+    ``V(x',x) − V(x'',x) ≤ gamma‖x'−x''‖``; norms are ∞-norms (``norm='inf'``) or Euclidean
+    (``norm='paper'``, the convention of the paper's Table I).
+    """
+
+    name: str
+    P: np.ndarray
+    lam: float
+    alpha_lo: float
+    alpha_hi: float
+    gamma: float
+    sigma_u: float
+    sigma_d: float
+    norm: Norm = "inf"
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def P_half(self) -> np.ndarray:
+        w, U = np.linalg.eigh(self.P)
+        return (U * np.sqrt(w)) @ U.T
+
+    def V(self, x: np.ndarray, xp: np.ndarray) -> np.ndarray:
+        """V(x, x') row-wise for arrays of shape ``(k, n)``."""
+        e = np.atleast_2d(x) - np.atleast_2d(xp)
+        return np.sqrt(np.einsum("ki,ij,kj->k", e, self.P, e))
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "P": self.P.tolist(), "lambda": self.lam, "alpha_lo": self.alpha_lo,
+                "alpha_hi": self.alpha_hi, "gamma": self.gamma, "sigma_u": self.sigma_u,
+                "sigma_d": self.sigma_d, "norm": self.norm,
+                "stats": {k: v for k, v in self.stats.items() if isinstance(v, (int, float, str))}}
+
+    def __repr__(self) -> str:
+        return (f"Certificate({self.name!r}, norm={self.norm}: λ={self.lam:.4f}, α={self.alpha_lo:.4f}, "
+                f"ᾱ=γ={self.alpha_hi:.4f}, σ_u={self.sigma_u:.4f}, σ_d={self.sigma_d:.4f})")
+
+
+# ---------------------------------------------------------------------------------------------------
+def interval_vertices(lo: np.ndarray, hi: np.ndarray, cap: int) -> np.ndarray:
+    """Vertices of the interval matrix ``[lo, hi]``: shape ``(2^k, *lo.shape)``, k uncertain entries."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    unc = np.flatnonzero((hi > lo).ravel())
+    if 2 ** unc.size > cap:
+        raise ValueError(
+            f"the Jacobian enclosure has {unc.size} uncertain entries, i.e. {2 ** unc.size} vertices > "
+            f"max_vertices={cap}; raise LyapunovOptions.max_vertices or split X' into smaller boxes"
+        )
+    V = np.repeat(lo.ravel()[None], 2 ** unc.size, axis=0)
+    if unc.size:
+        bits = (np.arange(2 ** unc.size)[:, None] >> np.arange(unc.size)) & 1
+        V[:, unc] = np.where(bits == 1, hi.ravel()[unc], lo.ravel()[unc])
+    return V.reshape((-1,) + lo.shape)
+
+
+def inf_to_2_norm(P_half: np.ndarray, J_lo: np.ndarray, J_hi: np.ndarray, *, scale: np.ndarray | None = None) -> float:
+    """``max_{J∈[J_lo,J_hi], ‖v‖∞≤1} ‖P^{1/2} J diag(scale) v‖₂`` — exact (vertex enumeration).
+
+    For fixed v, y = J diag(scale) v ranges over a box (entries of J independent), and a convex
+    function of y is maximised on that box's vertices; v ranges over {±1}^m (up to sign).
+    """
+    J_lo = np.atleast_2d(J_lo)
+    J_hi = np.atleast_2d(J_hi)
+    n, m = J_lo.shape
+    if m == 0:
+        return 0.0
+    s = np.ones(m) if scale is None else np.asarray(scale, float)
+    Jl, Jh = np.minimum(J_lo * s, J_hi * s), np.maximum(J_lo * s, J_hi * s)
+    if m > 20:
+        raise ValueError(f"inf_to_2_norm: {m} columns is too many for exact enumeration")
+    bits = (np.arange(2 ** (m - 1))[:, None] >> np.arange(m)) & 1
+    V = np.where(bits == 1, -1.0, 1.0)  # (K, m), first entry fixed to +1 by symmetry
+    # y-box per direction: center Jc v ± |Jr| |v|
+    Jc, Jr = 0.5 * (Jl + Jh), 0.5 * (Jh - Jl)
+    yc = V @ Jc.T
+    yr = np.abs(V) @ Jr.T
+    unc = np.flatnonzero(np.any(yr > 0, axis=0))
+    if unc.size > 16:
+        raise ValueError("inf_to_2_norm: too many uncertain rows for exact enumeration")
+    best = 0.0
+    signs = (np.arange(2 ** unc.size)[:, None] >> np.arange(unc.size)) & 1
+    signs = np.where(signs == 1, 1.0, -1.0)
+    for sg in signs:
+        y = yc.copy()
+        y[:, unc] += sg * yr[:, unc]
+        best = max(best, float(np.max(np.linalg.norm(y @ P_half.T, axis=1))))
+    return best
+
+
+def _spectral_max(P_half, J_lo, J_hi, cap) -> float:
+    if np.atleast_2d(J_lo).shape[1] == 0:
+        return 0.0
+    return max(float(np.linalg.norm(P_half @ J, 2)) for J in interval_vertices(J_lo, J_hi, cap))
+
+
+def _sqrtm_psd(P: np.ndarray) -> np.ndarray:
+    w, U = np.linalg.eigh(P)
+    return (U * np.sqrt(np.maximum(w, 0.0))) @ U.T
+
+
+def certified_lambda(P: np.ndarray, Jx_vertices: np.ndarray) -> float:
+    """Largest λ with ``JᵀP + PJ ≼ −2λP`` for all vertices — from eigenvalues, with a rounding margin."""
+    L = np.linalg.cholesky(P)
+    Li = np.linalg.inv(L)
+    worst = -np.inf
+    for J in Jx_vertices:
+        M = J.T @ P + P @ J
+        S = Li @ M @ Li.T
+        S = 0.5 * (S + S.T)
+        ev = np.linalg.eigvalsh(S)
+        worst = max(worst, float(ev[-1]) + 64 * np.finfo(float).eps * float(np.abs(ev).max() + 1.0)
+                    * np.linalg.cond(P))
+    return -0.5 * worst
+
+
+def certificate_from_P(name: str, P: np.ndarray, enc: JacobianEnclosure, *, norm: Norm = "inf",
+                       max_vertices: int = 1024, stats: dict | None = None) -> Certificate:
+    """Evaluate every constant of a given ``P`` soundly (used after the SDP, and for user-given P)."""
+    P = 0.5 * (np.asarray(P, float) + np.asarray(P, float).T)
+    if np.linalg.eigvalsh(P)[0] <= 0:
+        raise ValueError(f"subsystem {name!r}: P must be positive definite")
+    Ph = _sqrtm_psd(P)
+    verts = interval_vertices(enc.Jx_lo, enc.Jx_hi, max_vertices)
+    lam = certified_lambda(P, verts)
+    up, down = 1 + 1e-12, 1 - 1e-12
+    if norm == "inf":
+        alpha_lo = float(np.min(1.0 / np.sqrt(np.diag(np.linalg.inv(P))))) * down
+        n = P.shape[0]
+        if n <= 16:
+            bits = (np.arange(2 ** max(n - 1, 0))[:, None] >> np.arange(n)) & 1
+            Vv = np.where(bits == 1, -1.0, 1.0)
+            alpha_hi = float(np.sqrt(np.max(np.einsum("ki,ij,kj->k", Vv, P, Vv)))) * up
+        else:  # triangle inequality over the unit vectors: a sound (looser) bound
+            alpha_hi = float(np.sum(np.linalg.norm(Ph, axis=0))) * up
+        sigma_u = inf_to_2_norm(Ph, enc.Ju_lo, enc.Ju_hi) * up
+        sigma_d = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi) * up
+    elif norm == "paper":
+        ev = np.linalg.eigvalsh(P)
+        alpha_lo = float(np.sqrt(ev[0])) * down
+        alpha_hi = float(np.sqrt(ev[-1])) * up
+        sigma_u = _spectral_max(Ph, enc.Ju_lo, enc.Ju_hi, max_vertices) * up
+        sigma_d = _spectral_max(Ph, enc.Jw_lo, enc.Jw_hi, max_vertices) * up
+    else:
+        raise ValueError(f"norm must be 'inf' or 'paper', got {norm!r}")
+    return Certificate(name, P, lam, alpha_lo, alpha_hi, alpha_hi, sigma_u, sigma_d, norm, dict(stats or {}))
+
+
+def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOptions = LyapunovOptions(),
+                      norm: Norm = "inf") -> Certificate:
+    """Maximise λ over quadratic V by bisection + SDP, then re-optimise P's conditioning.
+
+    Raises :class:`CertificateNotFound` when the best λ is ≤ 0.
+    """
+    t0 = time.perf_counter()
+    verts = interval_vertices(enc.Jx_lo, enc.Jx_hi, options.max_vertices)
+    n = verts.shape[1]
+    I = np.eye(n)
+    # bracket: P = I certifies λ = min_J −λ_max(sym J); no P beats min_J −max Re eig(J)
+    lam_lo = min(-float(np.linalg.eigvalsh(0.5 * (J + J.T))[-1]) for J in verts)
+    lam_hi = min(-float(np.max(np.linalg.eigvals(J).real)) for J in verts)
+    P = cp.Variable((n, n), symmetric=True)
+    lam = cp.Parameter()
+    cons = [P >> I, P << options.max_condition * I]
+    cons += [J.T @ P + P @ J + 2 * lam * P << 0 for J in verts]
+    prob = cp.Problem(cp.Minimize(0), cons)
+    best_P = I.copy()
+    solves = 0
+    scale = max(1.0, abs(lam_lo), abs(lam_hi))
+    it = 0
+    while lam_hi - lam_lo > options.bisection_tol * scale and it < options.max_bisection:
+        it += 1
+        mid = 0.5 * (lam_lo + lam_hi)
+        lam.value = mid
+        try:
+            prob.solve(solver=options.solver)
+            ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
+        except cp.SolverError:
+            ok = False
+        solves += 1
+        if ok:
+            cand = 0.5 * (P.value + P.value.T)
+            if np.linalg.eigvalsh(cand)[0] > 0 and certified_lambda(cand, verts) >= mid - 1e-6 * scale:
+                lam_lo, best_P = mid, cand
+                continue
+        lam_hi = mid
+    best_lam = certified_lambda(best_P, verts)
+    if best_lam <= 0:
+        raise CertificateNotFound(name, best_lam)
+    # polish: smallest condition number at λ ≥ fraction·λ*
+    kappa = cp.Variable()
+    target = options.lambda_fraction * best_lam
+    pol = cp.Problem(cp.Minimize(kappa), [P >> I, P << kappa * I]
+                     + [J.T @ P + P @ J + 2 * target * P << 0 for J in verts])
+    try:
+        pol.solve(solver=options.solver)
+        solves += 1
+        if P.value is not None:
+            cand = 0.5 * (P.value + P.value.T)
+            if np.linalg.eigvalsh(cand)[0] > 0 and certified_lambda(cand, verts) > 0.999 * target:
+                best_P = cand
+    except cp.SolverError:
+        pass
+    stats = {"sdp_solves": solves, "seconds": time.perf_counter() - t0, "lambda_upper": lam_hi,
+             "vertices": int(verts.shape[0]), "condition": float(np.linalg.cond(best_P)),
+             "method": "bisection+SDP (clarabel)"}
+    cert = certificate_from_P(name, best_P / np.linalg.eigvalsh(best_P)[0], enc, norm=norm,
+                              max_vertices=options.max_vertices, stats=stats)
+    if cert.lam <= 0:
+        raise CertificateNotFound(name, cert.lam)
+    return cert

@@ -1,0 +1,359 @@
+"""Models: boxes, control systems and networks of control systems (paper Sec. IV, V-A).
+
+A :class:`ControlSystem` holds CasADi SX symbols ``x`` (n), ``u`` (m), ``w`` (p) and the vector field
+``f(x, u, w)``, together with the compact boxes X' and U' on which every bound is computed.  A
+:class:`Network` adds the couplings: ``w_i`` is the stack of the neighbour components listed in
+``couplings[i]`` (DESIGN.md "Coupling"), so W'_i is the product of those components' ranges in the
+neighbours' X'.
+
+CasADi expressions are compiled once, in ``__post_init__``, into named ``casadi.Function`` objects;
+downstream code evaluates them on numpy arrays only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Iterable, Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["Box", "ControlSystem", "Network", "ModelError"]
+
+
+class ModelError(ValueError):
+    """A model is malformed; the message names the system, the parameter and the fix."""
+
+
+@dataclass(frozen=True, eq=False)
+class Box:
+    """Closed axis-aligned box ``[lower, upper]`` (both shape ``(d,)``)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+
+    def __post_init__(self) -> None:
+        lo = np.atleast_1d(np.asarray(self.lower, dtype=float)).copy()
+        hi = np.atleast_1d(np.asarray(self.upper, dtype=float)).copy()
+        if lo.shape != hi.shape or lo.ndim != 1:
+            raise ModelError(f"box bounds must be 1-D of equal length, got {lo.shape} and {hi.shape}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ModelError(f"box bounds must be finite (compact sets), got lower={lo}, upper={hi}")
+        if np.any(lo > hi):
+            k = int(np.argmax(lo > hi))
+            raise ModelError(f"box is empty/inverted on axis {k}: lower={lo[k]} > upper={hi[k]}")
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+
+    @property
+    def dim(self) -> int:
+        return int(self.lower.size)
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.lower + self.upper)
+
+    @property
+    def radius(self) -> np.ndarray:
+        return 0.5 * (self.upper - self.lower)
+
+    def sample(self, rng: np.random.Generator, k: int) -> np.ndarray:
+        """``k`` uniform points, shape ``(k, d)``."""
+        return rng.uniform(self.lower, self.upper, size=(k, self.dim))
+
+    def vertices(self) -> np.ndarray:
+        """All ``2^d`` vertices, shape ``(2^d, d)``."""
+        d = self.dim
+        bits = (np.arange(2**d)[:, None] >> np.arange(d)) & 1
+        return np.where(bits == 1, self.upper, self.lower)
+
+    def product(self, other: "Box") -> "Box":
+        return Box(np.concatenate([self.lower, other.lower]), np.concatenate([self.upper, other.upper]))
+
+    def __repr__(self) -> str:
+        parts = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(self.lower, self.upper))
+        return f"Box({parts})"
+
+
+def _as_box(b: Box | tuple | Sequence, what: str) -> Box:
+    if isinstance(b, Box):
+        return b
+    try:
+        lo, hi = b
+    except Exception as exc:  # noqa: BLE001 - rephrase for the user
+        raise ModelError(f"{what} must be a Box or a (lower, upper) pair, got {b!r}") from exc
+    return Box(np.asarray(lo, float), np.asarray(hi, float))
+
+
+@dataclass(frozen=True, eq=False)
+class ControlSystem:
+    """A control system ``ẋ = f(x, u, w)`` with compact boxes X' (states) and U' (inputs).
+
+    ``x``, ``u``, ``w`` are CasADi SX column symbols (``w`` may have 0 rows for an undisturbed system);
+    ``f`` is an SX expression of shape ``(n, 1)``.  ``fn`` is the compiled ``casadi.Function``
+    ``f(x, u, w) -> xdot``; ``fn_batch(X, U, W)`` evaluates it on arrays of shape ``(k, n)``,
+    ``(k, m)``, ``(k, p)`` and returns ``(k, n)``.
+    """
+
+    name: str
+    x: ca.SX
+    u: ca.SX
+    w: ca.SX
+    f: ca.SX
+    X: Box
+    U: Box
+    fn: ca.Function = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "X", _as_box(self.X, f"system {self.name!r}: X"))
+        object.__setattr__(self, "U", _as_box(self.U, f"system {self.name!r}: U"))
+        for sym, what in ((self.x, "x"), (self.u, "u"), (self.w, "w")):
+            if not isinstance(sym, ca.SX) or (sym.numel() and not sym.is_valid_input()):
+                raise ModelError(f"system {self.name!r}: {what} must be a CasADi SX symbol vector")
+        f = ca.SX(self.f)
+        if f.numel() != self.x.numel():
+            raise ModelError(
+                f"system {self.name!r}: f has {f.numel()} entries but x has {self.x.numel()} "
+                "(dimension mismatch)"
+            )
+        f = ca.reshape(f, self.x.numel(), 1)
+        object.__setattr__(self, "f", f)
+        if self.X.dim != self.n:
+            raise ModelError(f"system {self.name!r}: X' has dimension {self.X.dim} but x has {self.n}")
+        if self.U.dim != self.m:
+            raise ModelError(f"system {self.name!r}: U' has dimension {self.U.dim} but u has {self.m}")
+        free = ca.symvar(f)
+        known = {s.name() for s in ca.symvar(ca.vertcat(self.x, self.u, self.w))}
+        stray = [s.name() for s in free if s.name() not in known]
+        if stray:
+            raise ModelError(f"system {self.name!r}: f depends on unknown symbols {stray}")
+        object.__setattr__(self, "fn", ca.Function(f"f_{self.name}", [self.x, self.u, self.w], [f],
+                                                   ["x", "u", "w"], ["xdot"]))
+
+    # -- sizes ---------------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return int(self.x.numel())
+
+    @property
+    def m(self) -> int:
+        return int(self.u.numel())
+
+    @property
+    def p(self) -> int:
+        return int(self.w.numel())
+
+    # -- compiled evaluation ---------------------------------------------------------------------
+    def fn_batch(self, X: np.ndarray, U: np.ndarray, W: np.ndarray | None = None) -> np.ndarray:
+        """Evaluate ``f`` row-wise: ``X (k,n)``, ``U (k,m)``, ``W (k,p)`` → ``(k,n)``."""
+        X = np.atleast_2d(np.asarray(X, float))
+        k = X.shape[0]
+        U = np.broadcast_to(np.asarray(U, float).reshape(-1, self.m) if self.m else np.zeros((1, 0)),
+                            (k, self.m))
+        if W is None or self.p == 0:
+            W = np.zeros((k, self.p))
+        W = np.broadcast_to(np.asarray(W, float).reshape(-1, self.p), (k, self.p))
+        out = self._mapped(k)(X.T, U.T, W.T)
+        return np.asarray(out).T.reshape(k, self.n)
+
+    def _mapped(self, k: int) -> ca.Function:
+        cache = self.__dict__.setdefault("_map_cache", {})
+        if k not in cache:
+            if len(cache) > 16:
+                cache.clear()
+            cache[k] = self.fn.map(k)
+        return cache[k]
+
+    @cached_property
+    def is_affine(self) -> bool:
+        """True when f is affine in (x, u, w) — then every bound is computed exactly."""
+        z = ca.vertcat(self.x, self.u, self.w)
+        jac = ca.jacobian(self.f, z)
+        return not bool(ca.depends_on(jac, z))
+
+    @cached_property
+    def affine_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, E, c)`` with ``f = A x + B u + E w + c``; only for affine systems."""
+        if not self.is_affine:
+            raise ModelError(f"system {self.name!r} is not affine in (x, u, w)")
+        z = ca.vertcat(self.x, self.u, self.w)
+        J = ca.Function("J", [z], [ca.jacobian(self.f, z), ca.substitute(self.f, z, ca.DM.zeros(z.shape))])
+        jac, c = (np.asarray(v, float) for v in J(np.zeros(z.numel())))
+        A = jac[:, : self.n]
+        B = jac[:, self.n : self.n + self.m]
+        E = jac[:, self.n + self.m :]
+        return A, B, E, c.reshape(-1)
+
+    def depends_on_state(self) -> np.ndarray:
+        """Boolean mask ``(n,)``: does f depend on x_k at all (CasADi sparsity)?"""
+        jac = ca.jacobian(self.f, self.x)
+        sp = jac.sparsity()
+        mask = np.zeros(self.n, bool)
+        for j in range(self.n):
+            col = ca.SX(jac[:, j])
+            mask[j] = sp.colind()[j + 1] > sp.colind()[j] and not col.is_zero()
+        return mask
+
+    def structural_key(self, W: Box | None = None) -> str:
+        """Content hash of (f up to symbol renaming, X', U', W'): identical subsystems share it."""
+        xs = ca.SX.sym("x", self.n)
+        us = ca.SX.sym("u", self.m)
+        ws = ca.SX.sym("w", self.p)
+        g = ca.substitute(self.f, ca.vertcat(self.x, self.u, self.w), ca.vertcat(xs, us, ws))
+        h = hashlib.sha256(str(g).encode())
+        for b in (self.X, self.U) + ((W,) if W is not None else ()):
+            h.update(np.ascontiguousarray(b.lower).tobytes())
+            h.update(np.ascontiguousarray(b.upper).tobytes())
+        return h.hexdigest()[:20]
+
+    def check_finite(self, W: Box | None, *, samples: int = 256, seed: int = 0) -> None:
+        """Raise :class:`ModelError` if f is NaN/inf somewhere on X'×U'×W' (sampled + vertices)."""
+        rng = np.random.default_rng(seed)
+        Z = self.X.product(self.U)
+        if W is not None and W.dim:
+            Z = Z.product(W)
+        pts = Z.sample(rng, samples)
+        if Z.dim <= 10:
+            pts = np.vstack([pts, Z.vertices(), Z.center[None]])
+        vals = self.fn_batch(pts[:, : self.n], pts[:, self.n : self.n + self.m], pts[:, self.n + self.m :])
+        bad = ~np.all(np.isfinite(vals), axis=1)
+        if np.any(bad):
+            z = pts[np.argmax(bad)]
+            raise ModelError(
+                f"system {self.name!r}: f is not finite at x={z[:self.n]}, u={z[self.n:self.n+self.m]}, "
+                f"w={z[self.n+self.m:]} inside X'×U'×W' — shrink the boxes or fix f"
+            )
+
+
+Coupling = tuple[str, int]
+
+
+@dataclass(frozen=True, eq=False)
+class Network:
+    """Systems plus couplings: ``couplings[name]`` lists ``(neighbour, component)`` forming ``w``.
+
+    The k-th entry of ``couplings[i]`` says that ``w_i[k] = x_neighbour[component]``.  Systems whose
+    ``p == 0`` need no entry.  N(i), the neighbour set of the paper, is the set of neighbour names.
+    """
+
+    systems: tuple[ControlSystem, ...]
+    couplings: Mapping[str, tuple[Coupling, ...]] = field(default_factory=dict)
+    specs: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        systems = tuple(self.systems)
+        object.__setattr__(self, "systems", systems)
+        names = [s.name for s in systems]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ModelError(f"network: duplicate system names {dup}")
+        by = {s.name: s for s in systems}
+        cpl: dict[str, tuple[Coupling, ...]] = {}
+        for name, lst in dict(self.couplings).items():
+            if name not in by:
+                raise ModelError(f"network: couplings given for unknown system {name!r}")
+            cpl[name] = tuple((str(j), int(k)) for j, k in lst)
+        for s in systems:
+            lst = cpl.get(s.name, ())
+            if len(lst) != s.p:
+                raise ModelError(
+                    f"system {s.name!r}: w has {s.p} components but {len(lst)} couplings are given "
+                    "(dimension mismatch)"
+                )
+            for j, k in lst:
+                if j == s.name:
+                    raise ModelError(f"system {s.name!r}: self-loop — w may not contain its own state")
+                if j not in by:
+                    raise ModelError(f"system {s.name!r}: unknown neighbour {j!r}")
+                if not 0 <= k < by[j].n:
+                    raise ModelError(
+                        f"system {s.name!r}: coupling component {k} of {j!r} out of range 0..{by[j].n - 1}"
+                    )
+            cpl[s.name] = lst
+        object.__setattr__(self, "couplings", cpl)
+        for name in dict(self.specs):
+            if name not in by:
+                raise ModelError(f"network: spec given for unknown system {name!r}")
+        object.__setattr__(self, "_by_name", by)
+
+    # -- structure ----------------------------------------------------------------------------------
+    def __getitem__(self, name: str) -> ControlSystem:
+        try:
+            return self._by_name[name]  # type: ignore[attr-defined]
+        except KeyError:
+            raise ModelError(f"network: unknown system {name!r}") from None
+
+    def __len__(self) -> int:
+        return len(self.systems)
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.systems]
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def neighbours(self, name: str) -> list[str]:
+        """N(i): distinct neighbour names in order of first appearance in w_i."""
+        seen: dict[str, None] = {}
+        for j, _ in self.couplings[name]:
+            seen.setdefault(j, None)
+        return list(seen)
+
+    def W(self, name: str) -> Box:
+        """W'_i: the box of w_i, from the neighbours' X' on the coupled components."""
+        lst = self.couplings[name]
+        lo = [self[j].X.lower[k] for j, k in lst]
+        hi = [self[j].X.upper[k] for j, k in lst]
+        return Box(np.array(lo, float), np.array(hi, float))
+
+    def validate(self) -> None:
+        """Finite-ness of every f on its X'×U'×W' (raises :class:`ModelError`)."""
+        for s in self.systems:
+            s.check_finite(self.W(s.name))
+
+    def edges(self) -> np.ndarray:
+        """Array ``(E, 2)`` of ``(i, j)`` index pairs, j ∈ N(i)."""
+        idx = {n: k for k, n in enumerate(self.names)}
+        out = [(idx[s.name], idx[j]) for s in self.systems for j in self.neighbours(s.name)]
+        return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+    # -- composition (Sec. V-A) ---------------------------------------------------------------------
+    def compose(self, subset: Iterable[str], name: str | None = None) -> tuple[ControlSystem, tuple[Coupling, ...]]:
+        """The composition ⟦Σ_i⟧_{i∈I'} as a ControlSystem, and the couplings of its external w.
+
+        Internal couplings (neighbour inside I') are substituted by the neighbour's state symbol;
+        external ones stay as entries of the composed ``w`` in order of appearance.
+        """
+        subset = list(dict.fromkeys(subset))
+        if not subset:
+            raise ModelError("compose: the subset I' is empty")
+        members = [self[n] for n in subset]
+        inside = set(subset)
+        ext: list[Coupling] = []
+        ext_sym: list[ca.SX] = []
+        fs = []
+        for s in members:
+            repl = []
+            for j, k in self.couplings[s.name]:
+                if j in inside:
+                    repl.append(self[j].x[k])
+                else:
+                    if (j, k) not in ext:
+                        ext.append((j, k))
+                        ext_sym.append(ca.SX.sym(f"w_{j}_{k}"))
+                    repl.append(ext_sym[ext.index((j, k))])
+            f = s.f
+            if s.p:
+                f = ca.substitute(f, s.w, ca.vertcat(*repl))
+            fs.append(f)
+        X = Box(np.concatenate([s.X.lower for s in members]), np.concatenate([s.X.upper for s in members]))
+        U = Box(np.concatenate([s.U.lower for s in members]), np.concatenate([s.U.upper for s in members]))
+        w = ca.vertcat(*ext_sym) if ext_sym else ca.SX(0, 1)
+        sys = ControlSystem(name or "+".join(subset), ca.vertcat(*[s.x for s in members]),
+                            ca.vertcat(*[s.u for s in members]), w, ca.vertcat(*fs), X, U)
+        return sys, tuple(ext)

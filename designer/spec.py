@@ -1,0 +1,241 @@
+r"""Sets and per-component specifications (paper Sec. VI, eq. (26)).
+
+Every set answers two questions about whole ∞-balls ``B(x, r) = {y : |y_k − x_k| ≤ r_k}``:
+
+* ``contains_ball(x, r)`` — *under*-approximates "B(x, r) ⊆ S" (never says yes wrongly);
+* ``intersects_ball(x, r)`` — *over*-approximates "B(x, r) ∩ S ≠ ∅" (never says no wrongly).
+
+Both are exact for boxes and polytopes' ``contains_ball`` and ellipsoids' ``contains_ball`` (a convex
+set contains a box iff it contains its vertices); Boolean combinations stay on the sound side
+(complement swaps the two, union/intersection combine them).  With r = 0 they are point membership.
+Deflating a set by r is ``contains_ball(·, r)``; a grid cell is the ball of radius η around its
+centre, so the same two calls serve points, cells and deflated sets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union", "ReachAvoid"]
+
+
+def _pts(x) -> np.ndarray:
+    return np.atleast_2d(np.asarray(x, float))
+
+
+class Set:
+    """Base class; combine with ``~`` (complement), ``&`` (intersection), ``|`` (union)."""
+
+    dim: int
+
+    def contains_ball(self, x, r=0.0) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def intersects_ball(self, x, r=0.0) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def contains(self, x) -> np.ndarray:
+        return self.contains_ball(x, 0.0)
+
+    def __invert__(self) -> "Set":
+        return Complement(self)
+
+    def __and__(self, other: "Set") -> "Set":
+        return Intersection((self, other))
+
+    def __or__(self, other: "Set") -> "Set":
+        return Union((self, other))
+
+    def inradius(self, hint) -> float:
+        """Largest r (∞-norm) with ``contains_ball(hint, r)`` for the given hint point (bisection)."""
+        hint = np.asarray(hint, float).reshape(1, -1)
+        if not self.contains_ball(hint, 0.0)[0]:
+            return 0.0
+        lo, hi = 0.0, 1.0
+        while self.contains_ball(hint, hi)[0] and hi < 1e9:
+            lo, hi = hi, 2 * hi
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.contains_ball(hint, mid)[0] else (lo, mid)
+        return lo
+
+
+@dataclass(frozen=True, eq=False)
+class BoxSet(Set):
+    lower: np.ndarray
+    upper: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "lower", np.asarray(self.lower, float).reshape(-1))
+        object.__setattr__(self, "upper", np.asarray(self.upper, float).reshape(-1))
+        if np.any(self.lower > self.upper):
+            raise ValueError(f"BoxSet: lower {self.lower} exceeds upper {self.upper}")
+
+    @property
+    def dim(self):
+        return self.lower.size
+
+    def contains_ball(self, x, r=0.0):
+        x = _pts(x)
+        return np.all((x - r >= self.lower) & (x + r <= self.upper), axis=1)
+
+    def intersects_ball(self, x, r=0.0):
+        x = _pts(x)
+        return np.all((x + r >= self.lower) & (x - r <= self.upper), axis=1)
+
+    def inradius(self, hint=None):
+        return float(0.5 * np.min(self.upper - self.lower))
+
+    def __repr__(self):
+        return "Box(" + " × ".join(f"[{a:g},{b:g}]" for a, b in zip(self.lower, self.upper)) + ")"
+
+
+@dataclass(frozen=True, eq=False)
+class Ellipsoid(Set):
+    """``{x : (x − c)ᵀ Q (x − c) ≤ 1}``, Q ≻ 0."""
+
+    center: np.ndarray
+    Q: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", np.asarray(self.center, float).reshape(-1))
+        Q = np.atleast_2d(np.asarray(self.Q, float))
+        if Q.shape != (self.center.size,) * 2 or np.linalg.eigvalsh(0.5 * (Q + Q.T))[0] <= 0:
+            raise ValueError("Ellipsoid: Q must be a positive definite matrix matching the centre")
+        object.__setattr__(self, "Q", 0.5 * (Q + Q.T))
+
+    @classmethod
+    def ball(cls, center, radius: float) -> "Ellipsoid":
+        c = np.asarray(center, float)
+        return cls(c, np.eye(c.size) / radius**2)
+
+    @property
+    def dim(self):
+        return self.center.size
+
+    def _q(self, y):
+        d = y - self.center
+        return np.einsum("...i,ij,...j->...", d, self.Q, d)
+
+    def contains_ball(self, x, r=0.0):
+        x = _pts(x)
+        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        n = self.dim
+        bits = (np.arange(2**n)[:, None] >> np.arange(n)) & 1
+        V = np.where(bits == 1, 1.0, -1.0) * r  # (2^n, n) vertex offsets
+        return np.all(self._q(x[:, None, :] + V[None]) <= 1.0, axis=1)
+
+    def intersects_ball(self, x, r=0.0):
+        x = _pts(x)
+        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        nearest = np.clip(self.center, x - r, x + r)  # point of the ball nearest to the centre
+        lmin = np.linalg.eigvalsh(self.Q)[0]
+        # necessary for intersection: every y in the ball has (y−c)ᵀQ(y−c) ≥ λ_min(Q)‖nearest − c‖²
+        return lmin * np.sum((nearest - self.center) ** 2, axis=1) <= 1.0
+
+    def inradius(self, hint=None):
+        return super().inradius(self.center if hint is None else hint)
+
+    def __repr__(self):
+        return f"Ellipsoid(c={np.round(self.center, 4).tolist()})"
+
+
+@dataclass(frozen=True, eq=False)
+class Polytope(Set):
+    """``{x : A x ≤ b}``."""
+
+    A: np.ndarray
+    b: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "A", np.atleast_2d(np.asarray(self.A, float)))
+        object.__setattr__(self, "b", np.asarray(self.b, float).reshape(-1))
+        if self.A.shape[0] != self.b.size:
+            raise ValueError(f"Polytope: A has {self.A.shape[0]} rows but b has {self.b.size}")
+
+    @property
+    def dim(self):
+        return self.A.shape[1]
+
+    def contains_ball(self, x, r=0.0):
+        x = _pts(x)
+        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        return np.all(x @ self.A.T + np.abs(self.A) @ r <= self.b, axis=1)
+
+    def intersects_ball(self, x, r=0.0):
+        x = _pts(x)
+        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        return np.all(x @ self.A.T - np.abs(self.A) @ r <= self.b, axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class Complement(Set):
+    inner: Set
+
+    @property
+    def dim(self):
+        return self.inner.dim
+
+    def contains_ball(self, x, r=0.0):
+        return ~self.inner.intersects_ball(x, r)
+
+    def intersects_ball(self, x, r=0.0):
+        return ~self.inner.contains_ball(x, r)
+
+    def __repr__(self):
+        return f"¬{self.inner!r}"
+
+
+@dataclass(frozen=True, eq=False)
+class Intersection(Set):
+    parts: tuple
+
+    @property
+    def dim(self):
+        return self.parts[0].dim
+
+    def contains_ball(self, x, r=0.0):
+        return np.logical_and.reduce([p.contains_ball(x, r) for p in self.parts])
+
+    def intersects_ball(self, x, r=0.0):
+        return np.logical_and.reduce([p.intersects_ball(x, r) for p in self.parts])
+
+    def __repr__(self):
+        return " ∩ ".join(repr(p) for p in self.parts)
+
+
+@dataclass(frozen=True, eq=False)
+class Union(Set):
+    parts: tuple
+
+    @property
+    def dim(self):
+        return self.parts[0].dim
+
+    def contains_ball(self, x, r=0.0):
+        return np.logical_or.reduce([p.contains_ball(x, r) for p in self.parts])
+
+    def intersects_ball(self, x, r=0.0):
+        return np.logical_or.reduce([p.intersects_ball(x, r) for p in self.parts])
+
+    def __repr__(self):
+        return " ∪ ".join(repr(p) for p in self.parts)
+
+
+@dataclass(frozen=True, eq=False)
+class ReachAvoid:
+    """``◇ target ∧ □ safe`` for one component (eq. (26)); ``safe`` is intersected with X'."""
+
+    target: Set
+    safe: Set
+    name: str = "reach-avoid"
+
+    def target_inradius(self, hint=None) -> float:
+        """∞-inradius of the target (at ``hint``, or the target's own centre where it has one)."""
+        if hint is None and isinstance(self.target, (BoxSet, Ellipsoid)):
+            return self.target.inradius()
+        if hint is None:
+            raise ValueError("target_inradius: give a hint point for this kind of target set")
+        return self.target.inradius(hint)
