@@ -294,7 +294,7 @@ def _flat(fn: ca.Function) -> ca.Function:
     z = ca.vertcat(*[ca.vec(i) for i in ins]) if ins else ca.SX(0, 1)
     zs = ca.SX.sym("z", z.numel())
     o = ca.vertcat(*[ca.vec(ca.densify(v)) for v in outs])
-    return ca.Function(f"{fn.name()}_flat", [zs], [ca.substitute(o, z, zs)])
+    return ca.Function("flat", [zs], [ca.substitute(o, z, zs)])
 
 
 def _affine_range(fn: ca.Function, lo: np.ndarray, hi: np.ndarray):

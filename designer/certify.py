@@ -31,7 +31,7 @@ import numpy as np
 from .bounds import Bound, BoundOptions, enclose, sup_abs
 from .lyapunov import (Certificate, JacobianEnclosure, LyapunovOptions, certificate_from_P,
                        certify_quadratic, inf_to_2_norm)
-from .model import ControlSystem, Network
+from .model import ControlSystem, Network, _fname
 from .smallgain import SmallGain, small_gain
 
 __all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "jacobian_enclosure"]
@@ -145,7 +145,7 @@ def jacobian_enclosure(system: ControlSystem, W, *, options: BoundOptions = Boun
         return JacobianEnclosure.constant(A, B, E)
     n, m, p = system.n, system.m, system.p
     z = ca.vertcat(system.x, system.u, system.w)
-    J = ca.Function(f"J_{system.name}", [z], [ca.vec(ca.densify(ca.jacobian(system.f, z)))])
+    J = ca.Function(_fname(f"J_{system.name}"), [z], [ca.vec(ca.densify(ca.jacobian(system.f, z)))])
     lo = np.concatenate([system.X.lower, system.U.lower, W.lower])
     hi = np.concatenate([system.X.upper, system.U.upper, W.upper])
     jlo, jhi = enclose(J, lo, hi, options=options)
@@ -160,7 +160,7 @@ def jacobian_enclosure(system: ControlSystem, W, *, options: BoundOptions = Boun
 
 def _rates(system: ControlSystem, W, options: BoundOptions) -> tuple[Bound, ...]:
     z = ca.vertcat(system.x, system.u, system.w)
-    F = ca.Function(f"F_{system.name}", [z], [system.f])
+    F = ca.Function(_fname(f"F_{system.name}"), [z], [system.f])
     lo = np.concatenate([system.X.lower, system.U.lower, W.lower])
     hi = np.concatenate([system.X.upper, system.U.upper, W.upper])
     return tuple(sup_abs(F, lo, hi, options=options))

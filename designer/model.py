@@ -13,6 +13,7 @@ downstream code evaluates them on numpy arrays only.
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterable, Mapping, Sequence
@@ -79,6 +80,20 @@ class Box:
         return f"Box({parts})"
 
 
+def _fname(name: str) -> str:
+    """A valid CasADi Function name (letters, digits, single underscores) derived from ``name``."""
+    out = re.sub(r"[^0-9A-Za-z]+", "_", name).strip("_")
+    out = re.sub(r"_+", "_", out)
+    return out if out and out[0].isalpha() else f"f_{out}"
+
+
+def _rows(A, k: int, d: int) -> np.ndarray:
+    """``A`` as an array of ``k`` rows of length ``d`` (broadcast; zeros when ``d == 0`` or None)."""
+    if d == 0 or A is None:
+        return np.zeros((k, d))
+    return np.broadcast_to(np.asarray(A, float).reshape(-1, d), (k, d))
+
+
 def _as_box(b: Box | tuple | Sequence, what: str) -> Box:
     if isinstance(b, Box):
         return b
@@ -131,7 +146,7 @@ class ControlSystem:
         stray = [s.name() for s in free if s.name() not in known]
         if stray:
             raise ModelError(f"system {self.name!r}: f depends on unknown symbols {stray}")
-        object.__setattr__(self, "fn", ca.Function(f"f_{self.name}", [self.x, self.u, self.w], [f],
+        object.__setattr__(self, "fn", ca.Function(_fname(f"f_{self.name}"), [self.x, self.u, self.w], [f],
                                                    ["x", "u", "w"], ["xdot"]))
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -150,13 +165,10 @@ class ControlSystem:
     # -- compiled evaluation ---------------------------------------------------------------------
     def fn_batch(self, X: np.ndarray, U: np.ndarray, W: np.ndarray | None = None) -> np.ndarray:
         """Evaluate ``f`` row-wise: ``X (k,n)``, ``U (k,m)``, ``W (k,p)`` → ``(k,n)``."""
-        X = np.atleast_2d(np.asarray(X, float))
+        X = np.asarray(X, float).reshape(-1, self.n)
         k = X.shape[0]
-        U = np.broadcast_to(np.asarray(U, float).reshape(-1, self.m) if self.m else np.zeros((1, 0)),
-                            (k, self.m))
-        if W is None or self.p == 0:
-            W = np.zeros((k, self.p))
-        W = np.broadcast_to(np.asarray(W, float).reshape(-1, self.p), (k, self.p))
+        U = _rows(U, k, self.m)
+        W = _rows(W, k, self.p)
         out = self._mapped(k)(X.T, U.T, W.T)
         return np.asarray(out).T.reshape(k, self.n)
 
