@@ -31,7 +31,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal
 
-import cvxpy as cp
 import numpy as np
 
 __all__ = [
@@ -264,6 +263,8 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
 
     Raises :class:`CertificateNotFound` when the best λ is ≤ 0.
     """
+    import cvxpy as cp  # imported here: the abstraction side must not pay cvxpy's start-up time
+
     t0 = time.perf_counter()
     verts = interval_vertices(enc.Jx_lo, enc.Jx_hi, options.max_vertices)
     n = verts.shape[1]
@@ -287,7 +288,7 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
         try:
             prob.solve(solver=options.solver)
             ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
-        except cp.SolverError:
+        except cp.error.SolverError:
             ok = False
         solves += 1
         if ok:
@@ -311,7 +312,7 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
             cand = 0.5 * (P.value + P.value.T)
             if np.linalg.eigvalsh(cand)[0] > 0 and certified_lambda(cand, verts) > 0.999 * target:
                 best_P = cand
-    except cp.SolverError:
+    except cp.error.SolverError:
         pass
     stats = {"sdp_solves": solves, "seconds": time.perf_counter() - t0, "lambda_upper": lam_hi,
              "vertices": int(verts.shape[0]), "condition": float(np.linalg.cond(best_P)),

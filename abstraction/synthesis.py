@@ -1,0 +1,299 @@
+r"""Explicit (BDD-free) fixed-point synthesis on box-shaped posts (DESIGN.md "Fixed points").
+
+Every post is an index box, so "all successors of (x̂, û) lie in Z" is one test on the summed-area
+table (n-D prefix sum) of Z's indicator: the count of Z-states in the box, from its 2ⁿ corners, equals
+the box volume.  That makes the check O(2ⁿ) per pair whatever the post size.
+
+The fixed points are computed layer by layer (a vectorized backward BFS):
+
+* reachability μZ. T ∪ Pre(Z): layer k adds the states with an input whose post lies in Z_{k−1};
+  only states within the posts' reach radius D (per axis, from :meth:`Abstraction.reach_radius`) of
+  the previous layer's new states can change, so each layer tests only those (frontier dilation) —
+  the total work is proportional to Σ_pairs (how often a pair is near the frontier), not layers×pairs;
+* safety νZ. S ∩ Pre(Z): states near the last removed ones are re-tested until nothing is removed;
+* reach-avoid ◇R ∧ □B: Safe = νZ.B ∩ Pre(Z), then reachability of R ∩ Safe inside Safe; once in
+  R ∩ Safe the safety controller keeps the state in Safe ⊆ B forever.
+
+The controller stores the winning domain, the steps-to-go (worst case), a deterministic input with
+fewest steps and the admissible inputs (bit-packed), and saves to ``.npz`` with a content hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.ndimage import maximum_filter
+
+from .transitions import Abstraction
+
+__all__ = ["Controller", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller", "HashMismatch"]
+
+Kind = Literal["reach", "safety", "reach-avoid"]
+
+
+class HashMismatch(ValueError):
+    """A saved controller belongs to another model/parameters."""
+
+
+@dataclass(frozen=True, eq=False)
+class Controller:
+    """Result of a synthesis: per-state arrays over the abstraction's state grid (flat indices).
+
+    ``winning (S,)`` bool; ``steps (S,)`` int32: worst-case steps to the target (0 in it; −1 outside
+    the domain; for safety 0 on the whole domain); ``choice (S,)`` int32 input index (−1 outside);
+    ``admissible`` bit-packed ``(S, ceil(M/8))``: inputs that keep the guarantee (for reach: lead
+    strictly closer, for safety / in the target: keep invariance).
+    """
+
+    kind: Kind
+    name: str
+    winning: np.ndarray
+    steps: np.ndarray
+    choice: np.ndarray
+    admissible: np.ndarray
+    n_inputs: int
+    key: str
+    params: dict
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def domain_size(self) -> int:
+        return int(self.winning.sum())
+
+    @property
+    def status(self) -> str:
+        if self.domain_size == 0:
+            return (f"{self.name}: the winning domain is empty — the abstract spec is unsatisfiable on this grid "
+                    "(refine eta/omega, shrink epsilon, or enlarge the target)")
+        return f"{self.name}: {self.domain_size} winning states, max {int(self.steps.max())} steps"
+
+    def admissible_inputs(self, state: int) -> np.ndarray:
+        bits = np.unpackbits(self.admissible[state], count=self.n_inputs).astype(bool)
+        return np.flatnonzero(bits)
+
+    def save(self, path: str | Path, **extra) -> Path:
+        path = Path(path)
+        meta = {"kind": self.kind, "name": self.name, "n_inputs": self.n_inputs, "key": self.key,
+                "params": self.params, **extra}
+        np.savez_compressed(path, winning=self.winning, steps=self.steps, choice=self.choice,
+                            admissible=self.admissible, meta=np.array(json.dumps(meta)))
+        return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
+
+    def __repr__(self) -> str:
+        return (f"Controller({self.kind}, {self.name!r}: domain {self.domain_size}/{self.winning.size}, "
+                f"max steps {int(self.steps.max()) if self.domain_size else -1}, key={self.key})")
+
+
+def load_controller(path: str | Path, *, expect_key: str | None = None) -> Controller:
+    """Load a saved controller; refuse with a message if ``expect_key`` (model+parameters hash) differs."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if expect_key is not None and meta["key"] != expect_key:
+            raise HashMismatch(f"{path}: controller was built for key {meta['key']}, this model/parameters "
+                               f"hash to {expect_key} — rebuild it (dbsynth run) instead of reusing it")
+        return Controller(meta["kind"], meta["name"], z["winning"], z["steps"], z["choice"], z["admissible"],
+                          int(meta["n_inputs"]), meta["key"], meta["params"])
+
+
+# ---------------------------------------------------------------------------------------------------
+class _BoxTester:
+    """Tests "post ⊆ Z" for many pairs via the summed-area table of Z.
+
+    Per (slice, input) the 2ⁿ corner positions of the post box in the padded table are precomputed as
+    constants relative to the source state (translation-invariant axes) or absolute (the others), so
+    a test is one gather of 2ⁿ table entries per pair plus a signed sum.
+    """
+
+    def __init__(self, abs_: Abstraction):
+        a = self.a = abs_
+        self.shape = a.states.shape
+        n = self.n = len(self.shape)
+        shp = np.array(self.shape)
+        bits = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)
+        self.sign = np.where((n - bits.sum(1)) % 2 == 0, 1, -1).astype(np.int32)
+        pshape = shp + 1
+        self.pstrides = np.array([int(np.prod(pshape[k + 1:])) for k in range(n)], np.int64)
+        rel = self.rel = a.relative
+        lo = a.lo.astype(np.int64)
+        hi = a.hi.astype(np.int64)
+        ok = a.valid.copy()
+        dep = ~rel
+        if dep.any():  # absolute axes: the post must lie inside the grid
+            ok &= np.all((lo[..., dep] >= 0) & (hi[..., dep] <= shp[dep] - 1), axis=-1)
+        # relative axes: allowed source positions so that the shifted post stays inside the grid
+        self.smin = (-lo[..., rel]).astype(np.int32)
+        self.smax = (shp[rel] - 1 - hi[..., rel]).astype(np.int32)
+        corner = np.where(bits[None, None], hi[:, :, None, :] + 1, lo[:, :, None, :])  # (S, M, 2^n, n)
+        const = corner @ self.pstrides
+        big = np.iinfo(np.int32).max // 2
+        self.const = np.where(ok[..., None], const, 0).clip(-big, big).astype(np.int32)
+        self.vol = np.where(ok, np.prod(hi - lo + 1, axis=-1), -1).clip(-1, big).astype(np.int32)
+        self.ok = ok
+
+    def table(self, Z: np.ndarray) -> np.ndarray:
+        C = Z.reshape(self.shape).astype(np.int32)
+        for k in range(self.n):
+            np.cumsum(C, axis=k, dtype=np.int32, out=C)
+        return np.pad(C, [(1, 0)] * self.n).ravel()
+
+    def inside(self, C: np.ndarray, states: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+        """``(k, M)`` bool: pair allowed and its whole post in Z (C = :meth:`table` of Z)."""
+        a = self.a
+        out = np.empty((states.size, a.n_inputs), bool)
+        step = max(1, chunk // max(1, a.n_inputs))
+        rel = self.rel
+        for s in range(0, states.size, step):
+            multi = a.states.multi_index(states[s:s + step])
+            sl = a.slice_of(multi)
+            ok = self.ok[sl]
+            base = np.zeros(multi.shape[0], np.int64)
+            if rel.any():
+                src = multi[:, rel].astype(np.int32)[:, None, :]
+                ok = ok & np.all((src >= self.smin[sl]) & (src <= self.smax[sl]), axis=-1)
+                base = multi[:, rel] @ self.pstrides[rel]
+            idx = self.const[sl] + base[:, None, None]
+            cnt = np.take(C, idx, mode="clip") @ self.sign
+            out[s:s + step] = ok & (cnt == self.vol[sl])
+        return out
+
+
+def _dilate(mask: np.ndarray, shape, D) -> np.ndarray:
+    """States within D (per axis, index units) of a state in ``mask``."""
+    idx = np.flatnonzero(mask)
+    window = int(np.prod(2 * np.asarray(D) + 1))
+    if idx.size == 0:
+        return mask
+    if idx.size * window < mask.size // 8:  # small frontier: enumerate the window offsets directly
+        multi = np.stack(np.unravel_index(idx, shape), -1)
+        offs = np.stack(np.meshgrid(*[np.arange(-d, d + 1) for d in D], indexing="ij"), -1).reshape(-1, len(shape))
+        cand = (multi[:, None, :] + offs[None]).reshape(-1, len(shape))
+        keep = np.all((cand >= 0) & (cand < np.array(shape)), axis=1)
+        out = np.zeros(mask.size, bool)
+        out[np.ravel_multi_index(tuple(cand[keep].T), shape)] = True
+        return out
+    size = tuple(int(2 * d + 1) for d in D)
+    return maximum_filter(mask.reshape(shape).view(np.uint8), size=size, mode="constant").ravel().astype(bool)
+
+
+def _pack(adm: np.ndarray, states: np.ndarray, S: int, M: int, into: np.ndarray | None = None) -> np.ndarray:
+    out = np.zeros((S, (M + 7) // 8), np.uint8) if into is None else into
+    if states.size:
+        out[states] = np.packbits(adm, axis=1)
+    return out
+
+
+def _key(abs_: Abstraction, kind: str, *masks: np.ndarray) -> str:
+    h = hashlib.sha256(abs_.key.encode() + kind.encode())
+    for m in masks:
+        h.update(np.packbits(m).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester):
+    shape, D = abs_.states.shape, abs_.reach_radius()
+    Z = safe.copy()
+    check = Z.copy()
+    it = 0
+    while True:
+        it += 1
+        cand = np.flatnonzero(check & Z)
+        if cand.size == 0:
+            break
+        C = tester.table(Z)
+        keep = tester.inside(C, cand).any(1)
+        removed = cand[~keep]
+        if removed.size == 0:
+            break
+        Z[removed] = False
+        rm = np.zeros_like(Z)
+        rm[removed] = True
+        check = _dilate(rm, shape, D)
+    return Z, it
+
+
+def solve_safety(abs_: Abstraction, safe: np.ndarray) -> Controller:
+    """Maximal controlled invariant inside ``safe`` (flat bool mask), maximally permissive."""
+    t0 = time.perf_counter()
+    safe = np.asarray(safe, bool).ravel()
+    tester = _BoxTester(abs_)
+    Z, iters = _safety_core(abs_, safe, tester)
+    dom = np.flatnonzero(Z)
+    adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
+    S, M = abs_.n_states, abs_.n_inputs
+    choice = np.full(S, -1, np.int32)
+    choice[dom] = np.argmax(adm, axis=1)
+    steps = np.where(Z, 0, -1).astype(np.int32)
+    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, _key(abs_, "safety", safe),
+                      dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
+
+
+def _reach_core(abs_, target, within, tester, S, M):
+    """Layered backward BFS: returns steps (−1 unreached), choice, admissible (packed), layers."""
+    shape, D = abs_.states.shape, abs_.reach_radius()
+    Z = target & within
+    steps = np.where(Z, 0, -1).astype(np.int32)
+    choice = np.full(S, -1, np.int32)
+    adm = np.zeros((S, (M + 7) // 8), np.uint8)
+    frontier = Z.copy()
+    layer = 0
+    while frontier.any():
+        layer += 1
+        cand = np.flatnonzero(_dilate(frontier, shape, D) & within & ~Z)
+        if cand.size == 0:
+            break
+        ins = tester.inside(tester.table(Z), cand)
+        won = ins.any(1)
+        new = cand[won]
+        if new.size == 0:
+            break
+        choice[new] = np.argmax(ins[won], axis=1)
+        _pack(ins[won], new, S, M, into=adm)
+        steps[new] = layer
+        Z[new] = True
+        frontier = np.zeros_like(Z)
+        frontier[new] = True
+    return Z, steps, choice, adm, layer
+
+
+def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | None = None) -> Controller:
+    """Least fixed point: states that reach ``target`` for sure, with worst-case steps.
+
+    ``avoid``: states that get no transitions (e.g. cells touching obstacles); they are never entered
+    because no post containing them is ⊆ the winning set.
+    """
+    t0 = time.perf_counter()
+    target = np.asarray(target, bool).ravel()
+    within = np.ones_like(target) if avoid is None else ~np.asarray(avoid, bool).ravel()
+    tester = _BoxTester(abs_)
+    S, M = abs_.n_states, abs_.n_inputs
+    Z, steps, choice, adm, layers = _reach_core(abs_, target, within, tester, S, M)
+    key = _key(abs_, "reach", target, within)
+    return Controller("reach", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
+                      {"seconds": time.perf_counter() - t0, "layers": layers})
+
+
+def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray) -> Controller:
+    """◇R ∧ □B: reach ``target`` inside the maximal invariant of ``safe``, then stay in it forever."""
+    t0 = time.perf_counter()
+    target = np.asarray(target, bool).ravel()
+    safe = np.asarray(safe, bool).ravel()
+    tester = _BoxTester(abs_)
+    S, M = abs_.n_states, abs_.n_inputs
+    inv, iters = _safety_core(abs_, safe, tester)
+    Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, tester, S, M)
+    # in R ∩ Safe: the safety controller's inputs
+    tgt = np.flatnonzero(target & inv)
+    if tgt.size:
+        ins = tester.inside(tester.table(inv), tgt)
+        choice[tgt] = np.argmax(ins, axis=1)
+        _pack(ins, tgt, S, M, into=adm)
+    key = _key(abs_, "reach-avoid", target, safe)
+    return Controller("reach-avoid", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
+                      {"seconds": time.perf_counter() - t0, "layers": layers, "safety_iterations": iters,
+                       "invariant": int(inv.sum())})

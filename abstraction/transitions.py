@@ -1,0 +1,395 @@
+r"""Grid abstractions: one post operator, two relations (paper Def. 4; SCOTS-style growth bounds).
+
+For a state grid point x̂ (or a cell x̂ ± η) and an input grid point û, the post is the index box of
+grid points within η (∞-norm) of an enclosure ``[c − r, c + r]`` of the time-τ successors:
+
+* ``relation='bisimulation'`` (the paper's Def. 4): successors of the *centre* x̂ for *all* coupling
+  values ŵ on the neighbours' grids (their box hull), inflated by η.  Linear f: exact hull,
+  ``c = Φx̂ + Γ_u û + Γ_w w_c``, ``r = |Γ_w| w_r`` (Φ = e^{Aτ}, Γ = ∫₀^τ e^{As}ds·B via one expm).
+* ``relation='growth'`` (feedback refinement): successors of every point of the *cell* x̂ ± η:
+  linear ``r = |Φ|η + |Γ_w| w_r``; nonlinear from a growth bound (user-given, or derived below).
+  "Cells the box touches" and "grid points within η of the box" are the same index range, so both
+  relations share :func:`_index_box`.
+
+*Nonlinear enclosure (derived, sound).*  With the a-priori enclosure K ⊇ every trajectory piece of
+length τ from X' (K = X' ⊕ δ, δ ≥ τ·sup_K|f|, checked), the Metzler bound M (M_kk ≥ sup ∂f_k/∂x_k,
+M_kl ≥ sup|∂f_k/∂x_l|) and G ≥ sup|∂f/∂w| on K×{û}×W, and D ≥ sup|(∂f/∂x) f| on K×{û}×{w_c}, Euler
+sub-steps of length h give, for the error e_j between any true trajectory and the Euler centre c_j,
+
+    |e_{j+1}| ≤ e^{Mh}|e_j| + (∫₀^h e^{Ms}ds) G w_r + (h²/2) D,
+
+(exact flow from the true state vs from c_j: growth bound; ŵ vs w_c: variation of constants;
+Euler's local error: Taylor with the remainder's sup), all componentwise.  ``|e_0|`` = η (cell) or 0.
+
+*Translation invariance.*  When f does not depend on x_k (CasADi sparsity), the flow commutes with
+shifts along e_k, so posts are computed for one slice and stored as offsets along those axes.
+
+Storage: ``lo``, ``hi`` integer arrays of shape ``(slices, inputs, n)``; no per-cell objects.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import expm
+
+from designer.bounds import BoundOptions, enclose, interval_eval
+from designer.model import ControlSystem
+
+from .grid import Grid, SizeError
+
+__all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size", "flow_operators"]
+
+_TOL = 1e-9
+Relation = Literal["bisimulation", "growth"]
+GrowthBound = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class AbstractionOptions:
+    """Options of :func:`abstract`.
+
+    ``growth_bound(r, u, tau) -> r'`` (arrays ``(k, n)``, ``(k, m)``): a user-given growth bound for
+    ``relation='growth'`` on nonlinear systems, used with ``integrator='rk4'`` centres (the SCOTS
+    reference; *its* soundness is the user's claim).  Without it the derived enclosure above is used
+    (``integrator='euler-enclosure'``, sound).  ``memory_budget``: bytes the post arrays may take.
+    """
+
+    relation: Relation = "bisimulation"
+    substeps: int = 10
+    integrator: Literal["euler-enclosure", "rk4"] = "euler-enclosure"
+    growth_bound: GrowthBound | None = None
+    memory_budget: int = 8 << 30
+    chunk_pairs: int = 1 << 21
+    bound_splits: int = 4
+
+    def __post_init__(self) -> None:
+        if self.relation not in ("bisimulation", "growth"):
+            raise ValueError(f"AbstractionOptions.relation must be 'bisimulation' or 'growth', got {self.relation!r}")
+        if self.substeps < 1:
+            raise ValueError(f"AbstractionOptions.substeps must be >= 1, got {self.substeps}")
+        if self.integrator == "rk4" and self.growth_bound is None:
+            raise ValueError("AbstractionOptions: integrator='rk4' needs a user growth_bound (RK4 centres carry "
+                             "no error bound); use 'euler-enclosure' for the derived sound enclosure")
+        if self.growth_bound is not None and self.relation != "growth":
+            raise ValueError("AbstractionOptions: growth_bound is only used with relation='growth'")
+        if self.memory_budget <= 0:
+            raise ValueError(f"AbstractionOptions.memory_budget must be > 0, got {self.memory_budget}")
+
+
+@dataclass(frozen=True, eq=False)
+class Abstraction:
+    """A finite abstraction: grids, and the post index box of every (state, input) pair.
+
+    ``relative[k]``: axis k is translation-invariant — ``lo/hi[..., k]`` are offsets from the source
+    index; otherwise absolute.  ``lo, hi``: ``(slices, inputs, n)``, where the slice of a state is its
+    multi-index on the non-relative axes (raveled).  ``valid``: ``(slices, inputs)`` pairs whose post
+    was computable (e.g. stayed in the a-priori enclosure).
+    """
+
+    name: str
+    states: Grid
+    inputs: Grid
+    tau: float
+    relation: Relation
+    relative: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    valid: np.ndarray
+    params: dict
+    key: str
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_states(self) -> int:
+        return self.states.size
+
+    @property
+    def n_inputs(self) -> int:
+        return self.inputs.size
+
+    @property
+    def slice_shape(self) -> tuple[int, ...]:
+        return tuple(s for s, r in zip(self.states.shape, self.relative) if not r)
+
+    def slice_of(self, multi: np.ndarray) -> np.ndarray:
+        dep = ~self.relative
+        if not dep.any():
+            return np.zeros(multi.shape[0], np.int64)
+        return np.ravel_multi_index(tuple(multi[:, dep].T), self.slice_shape)
+
+    def boxes(self, states: np.ndarray, inputs: np.ndarray | None = None):
+        """Index boxes of the pairs ``states × inputs`` (flat state indices ``(k,)``).
+
+        Returns ``lo, hi`` of shape ``(k, M, n)`` (int64, absolute) and ``ok`` ``(k, M)``: the post is
+        valid and lies inside the grid (a pair whose post leaves X' is not allowed).
+        """
+        states = np.asarray(states, np.int64)
+        multi = self.states.multi_index(states)
+        sl = self.slice_of(multi)
+        inp = slice(None) if inputs is None else np.asarray(inputs, np.int64)
+        lo = self.lo[sl][:, inp].astype(np.int64)
+        hi = self.hi[sl][:, inp].astype(np.int64)
+        rel = self.relative
+        if rel.any():
+            lo[..., rel] += multi[:, None, rel]
+            hi[..., rel] += multi[:, None, rel]
+        shape = np.array(self.states.shape)
+        ok = self.valid[sl][:, inp] & np.all((lo >= 0) & (hi < shape), axis=-1)
+        return lo, hi, ok
+
+    def reach_radius(self) -> np.ndarray:
+        """Per axis, max over pairs of |post index − source index| (for frontier dilation)."""
+        D = np.zeros(self.states.dim, np.int64)
+        for k in range(self.states.dim):
+            lo, hi = self.lo[..., k][self.valid], self.hi[..., k][self.valid]
+            if lo.size == 0:
+                continue
+            if self.relative[k]:
+                D[k] = max(abs(int(lo.min())), abs(int(hi.max())))
+            else:
+                # absolute axis: the source index along k is part of the slice index
+                dep = np.flatnonzero(~self.relative)
+                pos = list(dep).index(k)
+                src = np.unravel_index(np.arange(self.lo.shape[0]), self.slice_shape)[pos]
+                src = np.broadcast_to(src[:, None], self.valid.shape)[self.valid]
+                D[k] = int(max(np.abs(lo - src).max(), np.abs(hi - src).max()))
+        return D
+
+    def transition_count(self, state_mask: np.ndarray | None = None, chunk: int = 1 << 13) -> int:
+        """Σ post sizes over allowed pairs (of states in ``state_mask``, default all)."""
+        idx = np.arange(self.n_states) if state_mask is None else np.flatnonzero(state_mask)
+        total = 0
+        for s in range(0, idx.size, chunk):
+            lo, hi, ok = self.boxes(idx[s:s + chunk])
+            vol = np.prod(hi - lo + 1, axis=-1)
+            total += int(vol[ok].sum())
+        return total
+
+    def __repr__(self) -> str:
+        return (f"Abstraction({self.name!r}, {self.relation}, τ={self.tau:g}: {self.n_states} states × "
+                f"{self.n_inputs} inputs, {self.lo.shape[0]} slice(s), key={self.key})")
+
+
+# ---------------------------------------------------------------------------------------------------
+def flow_operators(A: np.ndarray, B: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Φ = e^{Aτ}`` and ``Γ = ∫₀^τ e^{As} ds · B`` from one matrix exponential."""
+    n, q = A.shape[0], B.shape[1]
+    M = np.zeros((n + q, n + q))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    F = expm(M * tau)
+    return F[:n, :n], F[:n, n:]
+
+
+def predict_size(states: Grid, inputs: Grid, relative: np.ndarray | None = None) -> dict:
+    """Predicted pairs and bytes of the post arrays before anything is built."""
+    n = states.dim
+    rel = np.zeros(n, bool) if relative is None else relative
+    slices = int(np.prod([s for s, r in zip(states.shape, rel) if not r], dtype=np.int64))
+    itemsize = 2 if max(states.shape) < 2**15 - 1 else 4
+    post_bytes = 2 * slices * inputs.size * n * itemsize + slices * inputs.size
+    return {"states": states.size, "inputs": inputs.size, "pairs": states.size * inputs.size,
+            "slices": slices, "post_bytes": post_bytes, "itemsize": itemsize}
+
+
+def _index_box(grid: Grid, c: np.ndarray, r: np.ndarray, relative: np.ndarray, src: np.ndarray):
+    """Indices of grid points within η of [c − r, c + r]; relative axes as offsets from ``src``."""
+    h = grid.spacing
+    a = (c - r - grid.eta - grid.first) / h
+    b = (c + r + grid.eta - grid.first) / h
+    lo = np.ceil(a - _TOL)
+    hi = np.floor(b + _TOL)
+    lo = np.where(relative, lo - src, lo)
+    hi = np.where(relative, hi - src, hi)
+    return lo, hi
+
+
+def _content_key(system: ControlSystem, states: Grid, inputs: Grid, tau: float, relation: str,
+                 w_box, extra: str) -> str:
+    h = hashlib.sha256()
+    h.update(system.structural_key().encode())
+    for arr in (states.lower, states.upper, states.eta, inputs.lower, inputs.upper, inputs.eta,
+                np.asarray(w_box[0], float), np.asarray(w_box[1], float)):
+        h.update(np.ascontiguousarray(arr, float).tobytes())
+    h.update(f"{tau!r}|{relation}|{extra}".encode())
+    return h.hexdigest()[:16]
+
+
+def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w_lower=None, w_upper=None,
+             options: AbstractionOptions = AbstractionOptions()) -> Abstraction:
+    """Build the abstraction of ``system`` on ``states × inputs`` for sampling time ``tau``.
+
+    ``w_lower, w_upper``: the box hull of the coupling values ŵ (the neighbours' grid points on the
+    coupled components); required when ``system.p > 0``.  Refuses (``SizeError``) when the predicted
+    post arrays exceed ``options.memory_budget``.
+    """
+    t0 = time.perf_counter()
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    if states.dim != system.n or inputs.dim != system.m:
+        raise ValueError(f"system {system.name!r}: grids have dimensions {states.dim}/{inputs.dim}, "
+                         f"the system {system.n}/{system.m}")
+    if system.p:
+        if w_lower is None or w_upper is None:
+            raise ValueError(f"system {system.name!r}: w has {system.p} components — give w_lower/w_upper "
+                             "(the hull of the neighbours' grid values)")
+        wl = np.asarray(w_lower, float).reshape(system.p)
+        wu = np.asarray(w_upper, float).reshape(system.p)
+    else:
+        wl = wu = np.zeros(0)
+    wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
+    relative = ~system.depends_on_state()
+    size = predict_size(states, inputs, relative)
+    if size["post_bytes"] > options.memory_budget:
+        raise SizeError(
+            f"system {system.name!r}: the abstraction needs {size['post_bytes'] / 2**30:.2f} GiB for "
+            f"{size['pairs']:.3g} (state, input) pairs > memory_budget {options.memory_budget / 2**30:.2f} GiB — "
+            "coarsen eta/omega or raise the budget"
+        )
+    dep = ~relative
+    slice_shape = tuple(s for s, r in zip(states.shape, relative) if not r)
+    n_slices = size["slices"]
+    # one representative state per slice: index 0 along relative axes
+    sl_multi = np.zeros((n_slices, states.dim), np.int64)
+    if dep.any():
+        sl_multi[:, dep] = np.stack(np.unravel_index(np.arange(n_slices), slice_shape), -1)
+    U = inputs.points()
+    M = U.shape[0]
+    itype = np.int16 if size["itemsize"] == 2 else np.int32
+    lo_arr = np.empty((n_slices, M, states.dim), itype)
+    hi_arr = np.empty_like(lo_arr)
+    valid = np.ones((n_slices, M), bool)
+    growth = options.relation == "growth"
+    if system.is_affine:
+        A, B, E, c0 = system.affine_matrices
+        Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
+        Gu, Gw, gc = G[:, :system.m], G[:, system.m:system.m + system.p], G[:, -1]
+        r_const = np.abs(Gw) @ wr + (np.abs(Phi) @ states.eta if growth else 0.0)
+        uterm = U @ Gu.T + Gw @ wc + gc  # (M, n)
+        step = max(1, options.chunk_pairs // max(M, 1))
+        for s in range(0, n_slices, step):
+            src = sl_multi[s:s + step]
+            X = states.first + states.spacing * src
+            c = (X @ Phi.T)[:, None, :] + uterm[None]
+            lo, hi = _index_box(states, c, r_const, relative, src[:, None, :])
+            lo_arr[s:s + step] = np.clip(lo, np.iinfo(itype).min, np.iinfo(itype).max)
+            hi_arr[s:s + step] = np.clip(hi, np.iinfo(itype).min, np.iinfo(itype).max)
+        method = "linear (exact flow, expm)"
+    else:
+        X = states.first + states.spacing * sl_multi
+        if options.growth_bound is not None:
+            c, r, ok = _rk4_user_growth(system, X, U, wc, tau, states.eta, options)
+            method = f"rk4 ({options.substeps} sub-steps) + user growth bound"
+        else:
+            c, r, ok = _euler_enclosure(system, X, U, wl, wu, tau, states, growth, options)
+            method = f"euler enclosure ({options.substeps} sub-steps, interval bounds)"
+        lo, hi = _index_box(states, c, r, relative, sl_multi[:, None, :])
+        big = np.iinfo(itype).max
+        lo_arr[:] = np.clip(np.where(ok[..., None], lo, big), np.iinfo(itype).min, big)
+        hi_arr[:] = np.clip(np.where(ok[..., None], hi, big), np.iinfo(itype).min, big)
+        valid &= ok
+    key = _content_key(system, states, inputs, tau, options.relation, (wl, wu),
+                       f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}")
+    params = {"tau": tau, "eta": states.eta.tolist(), "omega": inputs.eta.tolist(), "relation": options.relation,
+              "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method}
+    stats = {"seconds": time.perf_counter() - t0, **size}
+    return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,
+                       params, key, stats)
+
+
+# ---------------------------------------------------------------------------------------------------
+def _rk4_user_growth(system, X, U, wc, tau, eta, options):
+    k, M = X.shape[0], U.shape[0]
+    Xs = np.repeat(X, M, axis=0)
+    Us = np.tile(U, (k, 1))
+    W = np.broadcast_to(wc, (Xs.shape[0], system.p))
+    h = tau / options.substeps
+    f = system.fn_batch
+    for _ in range(options.substeps):
+        k1 = f(Xs, Us, W)
+        k2 = f(Xs + 0.5 * h * k1, Us, W)
+        k3 = f(Xs + 0.5 * h * k2, Us, W)
+        k4 = f(Xs + h * k3, Us, W)
+        Xs = Xs + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    r = options.growth_bound(np.broadcast_to(eta, Xs.shape).copy(), Us, tau)
+    return Xs.reshape(k, M, -1), np.asarray(r).reshape(k, M, -1), np.ones((k, M), bool)
+
+
+def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
+    """Interval enclosure of ``fn(x, u, w)`` over K×{û}×W for each input row, subdividing K."""
+    n = K_lo.size
+    s = max(1, splits)
+    t = np.linspace(0, 1, s + 1)
+    idx = np.stack(np.meshgrid(*[np.arange(s)] * n, indexing="ij"), -1).reshape(-1, n)
+    blo = K_lo + (K_hi - K_lo) * t[idx]
+    bhi = K_lo + (K_hi - K_lo) * t[idx + 1]
+    B, M = blo.shape[0], U.shape[0]
+    lo = np.hstack([np.repeat(blo, M, 0), np.tile(U, (B, 1)), np.broadcast_to(W_lo, (B * M, W_lo.size))])
+    hi = np.hstack([np.repeat(bhi, M, 0), np.tile(U, (B, 1)), np.broadcast_to(W_hi, (B * M, W_hi.size))])
+    olo, ohi = interval_eval(fn, lo, hi)
+    olo = olo.reshape(B, M, -1).min(0)
+    ohi = ohi.reshape(B, M, -1).max(0)
+    return olo, ohi
+
+
+def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, options):
+    n = system.n
+    z = ca.vertcat(system.x, system.u, system.w)
+    Jx = ca.jacobian(system.f, system.x)
+    F_all = ca.Function("enc", [z], [ca.vertcat(ca.vec(ca.densify(Jx)),
+                                                 ca.vec(ca.densify(ca.jacobian(system.f, system.w))),
+                                                 ca.densify(Jx @ system.f), system.f)])
+    # a-priori enclosure: K = X' ⊕ 2δ with δ ≥ τ·sup_K |f| (fixed point by iteration)
+    lo0, hi0 = states.lower, states.upper
+    Ulo, Uhi = U.min(0), U.max(0)
+    delta = np.zeros(n)
+    fx = ca.Function("fz", [z], [system.f])
+    for _ in range(20):
+        Klo, Khi = lo0 - 2 * delta, hi0 + 2 * delta
+        flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
+                           options=BoundOptions(splits=2, refine_rounds=2))
+        need = 1.01 * tau * np.maximum(np.abs(flo), np.abs(fhi))
+        if np.all(need <= delta + 1e-15):
+            break
+        delta = np.maximum(delta, need)
+    else:
+        raise ValueError(f"system {system.name!r}: no a-priori enclosure of the τ-flow found (f grows too fast "
+                         "on the enlarged X'); reduce tau")
+    p = system.p
+    olo, ohi = _per_input_sup(F_all, Klo, Khi, U, wl, wu, options.bound_splits)
+    Jxl, Jxh = olo[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1), ohi[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1)
+    Jwl = olo[:, n * n:n * n + n * p].reshape(-1, p, n).transpose(0, 2, 1)
+    Jwh = ohi[:, n * n:n * n + n * p].reshape(-1, p, n).transpose(0, 2, 1)
+    Dl, Dh = olo[:, n * n + n * p:n * n + n * p + n], ohi[:, n * n + n * p:n * n + n * p + n]
+    if not all(np.all(np.isfinite(a)) for a in (Jxl, Jxh, Jwl, Jwh, Dl, Dh)):
+        raise ValueError(f"system {system.name!r}: unbounded Jacobian on the a-priori enclosure")
+    Mz = np.maximum(np.abs(Jxl), np.abs(Jxh))
+    diag = np.arange(n)
+    Mz[:, diag, diag] = Jxh[:, diag, diag]  # Metzler: the diagonal keeps its sign
+    Gw = np.maximum(np.abs(Jwl), np.abs(Jwh))
+    D = np.maximum(np.abs(Dl), np.abs(Dh))
+    h = tau / options.substeps
+    # per-input step maps: e^{Mh} and (∫₀^h e^{Ms}ds) via one expm each (M inputs, small n)
+    EM = np.empty_like(Mz)
+    IM = np.empty_like(Mz)
+    for j in range(Mz.shape[0]):
+        EM[j], IM[j] = flow_operators(Mz[j], np.eye(n), h)
+    k, Mi = X.shape[0], U.shape[0]
+    c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
+    r = np.broadcast_to(states.eta if growth else 0.0, c.shape).astype(float).copy()
+    add = np.einsum("mij,mj->mi", IM, np.einsum("mij,j->mi", Gw, 0.5 * (wu - wl))) + 0.5 * h * h * D  # (M, n)
+    Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
+    Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
+    ok = np.ones((k, Mi), bool)
+    Kin_lo, Kin_hi = lo0 - delta, hi0 + delta
+    for _ in range(options.substeps):
+        c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
+        r = np.einsum("mij,kmj->kmi", EM, r) + add[None]
+        ok &= np.all((c >= Kin_lo) & (c <= Kin_hi), axis=-1)
+    return c, r, ok
