@@ -110,8 +110,9 @@ class _BoxTester:
     a test is one gather of 2ⁿ table entries per pair plus a signed sum.
     """
 
-    def __init__(self, abs_: Abstraction):
+    def __init__(self, abs_: Abstraction, allowed: np.ndarray | None = None):
         a = self.a = abs_
+        self.allowed = None if allowed is None else np.asarray(allowed, bool).reshape(a.n_states, a.n_inputs)
         self.shape = a.states.shape
         n = self.n = len(self.shape)
         shp = np.array(self.shape)
@@ -152,6 +153,8 @@ class _BoxTester:
             multi = a.states.multi_index(states[s:s + step])
             sl = a.slice_of(multi)
             ok = self.ok[sl]
+            if self.allowed is not None:
+                ok = ok & self.allowed[states[s:s + step]]
             base = np.zeros(multi.shape[0], np.int64)
             if rel.any():
                 src = multi[:, rel].astype(np.int32)[:, None, :]
@@ -188,10 +191,11 @@ def _pack(adm: np.ndarray, states: np.ndarray, S: int, M: int, into: np.ndarray 
     return out
 
 
-def _key(abs_: Abstraction, kind: str, *masks: np.ndarray) -> str:
+def _key(abs_: Abstraction, kind: str, *masks: np.ndarray | None) -> str:
+    """Content hash of the abstraction's key, the spec masks and the allowed-pair mask."""
     h = hashlib.sha256(abs_.key.encode() + kind.encode())
     for m in masks:
-        h.update(np.packbits(m).tobytes())
+        h.update(b"-" if m is None else np.packbits(np.asarray(m, bool)).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -217,11 +221,15 @@ def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester):
     return Z, it
 
 
-def solve_safety(abs_: Abstraction, safe: np.ndarray) -> Controller:
-    """Maximal controlled invariant inside ``safe`` (flat bool mask), maximally permissive."""
+def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | None = None) -> Controller:
+    """Maximal controlled invariant inside ``safe`` (flat bool mask), maximally permissive.
+
+    ``allowed``: optional ``(states, inputs)`` mask of pairs that may be used at all (e.g. the
+    inter-sample tube check of :func:`abstraction.spec.intersample_allowed`).
+    """
     t0 = time.perf_counter()
     safe = np.asarray(safe, bool).ravel()
-    tester = _BoxTester(abs_)
+    tester = _BoxTester(abs_, allowed)
     Z, iters = _safety_core(abs_, safe, tester)
     dom = np.flatnonzero(Z)
     adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
@@ -229,7 +237,7 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray) -> Controller:
     choice = np.full(S, -1, np.int32)
     choice[dom] = np.argmax(adm, axis=1)
     steps = np.where(Z, 0, -1).astype(np.int32)
-    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, _key(abs_, "safety", safe),
+    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, _key(abs_, "safety", safe, allowed),
                       dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
 
 
@@ -261,7 +269,8 @@ def _reach_core(abs_, target, within, tester, S, M):
     return Z, steps, choice, adm, layer
 
 
-def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | None = None) -> Controller:
+def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | None = None,
+                allowed: np.ndarray | None = None) -> Controller:
     """Least fixed point: states that reach ``target`` for sure, with worst-case steps.
 
     ``avoid``: states that get no transitions (e.g. cells touching obstacles); they are never entered
@@ -270,20 +279,21 @@ def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | No
     t0 = time.perf_counter()
     target = np.asarray(target, bool).ravel()
     within = np.ones_like(target) if avoid is None else ~np.asarray(avoid, bool).ravel()
-    tester = _BoxTester(abs_)
+    tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
     Z, steps, choice, adm, layers = _reach_core(abs_, target, within, tester, S, M)
-    key = _key(abs_, "reach", target, within)
+    key = _key(abs_, "reach", target, within, allowed)
     return Controller("reach", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers})
 
 
-def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray) -> Controller:
+def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *,
+                      allowed: np.ndarray | None = None) -> Controller:
     """◇R ∧ □B: reach ``target`` inside the maximal invariant of ``safe``, then stay in it forever."""
     t0 = time.perf_counter()
     target = np.asarray(target, bool).ravel()
     safe = np.asarray(safe, bool).ravel()
-    tester = _BoxTester(abs_)
+    tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
     inv, iters = _safety_core(abs_, safe, tester)
     Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, tester, S, M)
@@ -293,7 +303,7 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray) -
         ins = tester.inside(tester.table(inv), tgt)
         choice[tgt] = np.argmax(ins, axis=1)
         _pack(ins, tgt, S, M, into=adm)
-    key = _key(abs_, "reach-avoid", target, safe)
+    key = _key(abs_, "reach-avoid", target, safe, allowed)
     return Controller("reach-avoid", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers, "safety_iterations": iters,
                        "invariant": int(inv.sum())})

@@ -345,16 +345,18 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     F_all = ca.Function("enc", [z], [ca.vertcat(ca.vec(ca.densify(Jx)),
                                                  ca.vec(ca.densify(ca.jacobian(system.f, system.w))),
                                                  ca.densify(Jx @ system.f), system.f)])
-    # a-priori enclosure: K = X' ⊕ 2δ with δ ≥ τ·sup_K |f| (fixed point by iteration)
+    # a-priori enclosure: K = X' ⊕ δ with δ ≥ τ·sup_K |f| contains every true trajectory piece of length
+    # ≤ τ that starts in X' (fixed point by iteration; converges when τ·Lipschitz < 1)
     lo0, hi0 = states.lower, states.upper
     Ulo, Uhi = U.min(0), U.max(0)
     delta = np.zeros(n)
     fx = ca.Function("fz", [z], [system.f])
-    for _ in range(20):
-        Klo, Khi = lo0 - 2 * delta, hi0 + 2 * delta
+    for _ in range(50):
+        Klo, Khi = lo0 - delta, hi0 + delta
         flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
                            options=BoundOptions(splits=2, refine_rounds=2))
-        need = 1.01 * tau * np.maximum(np.abs(flo), np.abs(fhi))
+        F = np.maximum(np.abs(flo), np.abs(fhi))
+        need = 1.01 * tau * F
         if np.all(need <= delta + 1e-15):
             break
         delta = np.maximum(delta, need)
@@ -364,8 +366,9 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     p = system.p
     olo, ohi = _per_input_sup(F_all, Klo, Khi, U, wl, wu, options.bound_splits)
     Jxl, Jxh = olo[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1), ohi[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1)
-    Jwl = olo[:, n * n:n * n + n * p].reshape(-1, p, n).transpose(0, 2, 1)
-    Jwh = ohi[:, n * n:n * n + n * p].reshape(-1, p, n).transpose(0, 2, 1)
+    Mi = U.shape[0]
+    Jwl = olo[:, n * n:n * n + n * p].reshape(Mi, p, n).transpose(0, 2, 1)
+    Jwh = ohi[:, n * n:n * n + n * p].reshape(Mi, p, n).transpose(0, 2, 1)
     Dl, Dh = olo[:, n * n + n * p:n * n + n * p + n], ohi[:, n * n + n * p:n * n + n * p + n]
     if not all(np.all(np.isfinite(a)) for a in (Jxl, Jxh, Jwl, Jwh, Dl, Dh)):
         raise ValueError(f"system {system.name!r}: unbounded Jacobian on the a-priori enclosure")
@@ -380,14 +383,15 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     IM = np.empty_like(Mz)
     for j in range(Mz.shape[0]):
         EM[j], IM[j] = flow_operators(Mz[j], np.eye(n), h)
-    k, Mi = X.shape[0], U.shape[0]
+    k = X.shape[0]
     c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
     r = np.broadcast_to(states.eta if growth else 0.0, c.shape).astype(float).copy()
     add = np.einsum("mij,mj->mi", IM, np.einsum("mij,j->mi", Gw, 0.5 * (wu - wl))) + 0.5 * h * h * D  # (M, n)
     Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
     Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
     ok = np.ones((k, Mi), bool)
-    Kin_lo, Kin_hi = lo0 - delta, hi0 + delta
+    # Euler centres must stay where a true flow of length h from them remains inside K
+    Kin_lo, Kin_hi = Klo + h * F, Khi - h * F
     for _ in range(options.substeps):
         c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
         r = np.einsum("mij,kmj->kmi", EM, r) + add[None]

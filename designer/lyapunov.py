@@ -64,16 +64,17 @@ class LyapunovOptions:
     """Options of the certificate search.
 
     ``max_condition``: upper bound κ on cond(P) in the SDP (``I ≼ P ≼ κI``); ``bisection_tol``:
-    relative gap at which the λ-bisection stops; ``lambda_fraction``: after the best λ* is found, P is
-    re-optimised for the smallest condition number subject to ``λ ≥ lambda_fraction·λ*`` (a
-    well-conditioned P gives a larger η bound: γ/α and σ/α shrink); ``max_vertices``: cap on the
+    relative gap at which the λ-bisection stops; ``lambda_fractions``: after the best λ* is found, P is
+    re-optimised for the smallest condition number subject to ``λ ≥ f·λ*`` for each f, and the P
+    with the largest ``λ·α/γ`` is kept (a well-conditioned P gives a larger η bound; trading a little
+    λ for conditioning often pays); ``max_vertices``: cap on the
     vertex set of the Jacobian enclosure.
     """
 
     max_condition: float = 1e4
     bisection_tol: float = 1e-4
     max_bisection: int = 40
-    lambda_fraction: float = 0.999
+    lambda_fractions: tuple[float, ...] = (0.999, 0.95, 0.9, 0.75, 0.5, 0.3)
     max_vertices: int = 1024
     solver: str = "CLARABEL"
 
@@ -82,8 +83,8 @@ class LyapunovOptions:
             raise ValueError(f"LyapunovOptions.max_condition must be > 1, got {self.max_condition}")
         if not 0 < self.bisection_tol < 1:
             raise ValueError(f"LyapunovOptions.bisection_tol must be in (0, 1), got {self.bisection_tol}")
-        if not 0 < self.lambda_fraction <= 1:
-            raise ValueError(f"LyapunovOptions.lambda_fraction must be in (0, 1], got {self.lambda_fraction}")
+        if not self.lambda_fractions or not all(0 < f <= 1 for f in self.lambda_fractions):
+            raise ValueError(f"LyapunovOptions.lambda_fractions must be values in (0, 1], got {self.lambda_fractions}")
         if self.max_vertices < 1:
             raise ValueError(f"LyapunovOptions.max_vertices must be >= 1, got {self.max_vertices}")
 
@@ -300,21 +301,33 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
     best_lam = certified_lambda(best_P, verts)
     if best_lam <= 0:
         raise CertificateNotFound(name, best_lam)
-    # polish: smallest condition number at λ ≥ fraction·λ*
+    # polish: for a few targets λ ≥ f·λ*, the best-conditioned P; keep the one with the largest
+    # λ·α/γ — the leading term of the η bound (Cor. 1: γη ≲ τ·λαε for small τ), scale-free in P
     kappa = cp.Variable()
-    target = options.lambda_fraction * best_lam
+    target = cp.Parameter()
     pol = cp.Problem(cp.Minimize(kappa), [P >> I, P << kappa * I]
                      + [J.T @ P + P @ J + 2 * target * P << 0 for J in verts])
-    try:
-        pol.solve(solver=options.solver)
+    best_merit = -np.inf
+    for frac in options.lambda_fractions:
+        target.value = frac * best_lam
+        try:
+            pol.solve(solver=options.solver)
+        except cp.error.SolverError:
+            continue
         solves += 1
-        if P.value is not None:
-            cand = 0.5 * (P.value + P.value.T)
-            if np.linalg.eigvalsh(cand)[0] > 0 and certified_lambda(cand, verts) > 0.999 * target:
-                best_P = cand
-    except cp.error.SolverError:
-        pass
+        if P.value is None:
+            continue
+        cand = 0.5 * (P.value + P.value.T)
+        if np.linalg.eigvalsh(cand)[0] <= 0:
+            continue
+        c = certificate_from_P(name, cand, enc, norm=norm, max_vertices=options.max_vertices)
+        merit = c.lam * c.alpha_lo / c.gamma
+        if c.lam > 0 and merit > best_merit:
+            best_merit, polished = merit, cand
+    if best_merit > -np.inf:
+        best_P = polished
     stats = {"sdp_solves": solves, "seconds": time.perf_counter() - t0, "lambda_upper": lam_hi,
+             "lambda_max": best_lam,
              "vertices": int(verts.shape[0]), "condition": float(np.linalg.cond(best_P)),
              "method": "bisection+SDP (clarabel)"}
     cert = certificate_from_P(name, best_P / np.linalg.eigvalsh(best_P)[0], enc, norm=norm,

@@ -21,6 +21,8 @@ from typing import Iterable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .npfun import NumpyFunction
+
 __all__ = ["Box", "ControlSystem", "Network", "ModelError"]
 
 
@@ -169,16 +171,14 @@ class ControlSystem:
         k = X.shape[0]
         U = _rows(U, k, self.m)
         W = _rows(W, k, self.p)
-        out = self._mapped(k)(X.T, U.T, W.T)
-        return np.asarray(out).T.reshape(k, self.n)
+        return self._np(np.hstack([X, U, W]))
 
-    def _mapped(self, k: int) -> ca.Function:
-        cache = self.__dict__.setdefault("_map_cache", {})
-        if k not in cache:
-            if len(cache) > 16:
-                cache.clear()
-            cache[k] = self.fn.map(k)
-        return cache[k]
+    @cached_property
+    def _np(self) -> NumpyFunction:
+        """f as one vectorized numpy kernel of the stacked (x, u, w) — built once from the SX graph."""
+        z = ca.vertcat(self.x, self.u, self.w)
+        zs = ca.SX.sym("z", z.numel())
+        return NumpyFunction(ca.Function("fz", [zs], [ca.substitute(self.f, z, zs)]))
 
     @cached_property
     def is_affine(self) -> bool:

@@ -4,6 +4,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from models import pendulum_network
+
 from designer import (Box, CertificateNotFound, CertifyOptions, ControlSystem, Network, cascade, certify,
                       eta_bound)
 
@@ -92,7 +94,9 @@ def test_sdp_linear_falsification(rng):
     cert = certify(net)
     s = cert["lin3"]
     abscissa = -np.max(np.linalg.eigvals(A).real)
-    assert 0.99 * abscissa <= s.certificate.lam <= abscissa + 1e-9
+    # the bisection reaches the spectral abscissa; the kept P may trade λ for conditioning (λ·α/γ)
+    assert 0.99 * abscissa <= s.certificate.stats["lambda_max"] <= abscissa + 1e-9
+    assert 0 < s.certificate.lam <= abscissa + 1e-9
     _falsify_lyapunov(net["lin3"], net.W("lin3"), s, rng)
     # χ is exact for affine f: equal to the sampled max over vertices
     assert s.chi.upper == pytest.approx(s.chi.sampled, rel=1e-9)
@@ -100,13 +104,7 @@ def test_sdp_linear_falsification(rng):
 
 
 def _pendulum():
-    x, u, w = ca.SX.sym("xp", 2), ca.SX.sym("up"), ca.SX.sym("wp")
-    f = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 1.5 * x[1] + u + 0.2 * w)
-    p = ControlSystem("pend", x, u, w, f, Box([-1.0, -1.5], [1.0, 1.5]), Box([-1], [1]))
-    z, v = ca.SX.sym("zq", 2), ca.SX.sym("vq")
-    q = ControlSystem("drv", z, v, ca.SX.sym("wq", 0), ca.vertcat(-z[0] + v, -z[1] + 0.5 * ca.sin(z[0])),
-                      Box([-1, -1], [1, 1]), Box([-1], [1]))
-    return Network((p, q), {"pend": (("drv", 1),)})
+    return pendulum_network()
 
 
 def test_sdp_nonlinear_falsification(rng):

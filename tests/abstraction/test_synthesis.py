@@ -1,0 +1,154 @@
+"""Fixed points against a naive set-based implementation on tiny random abstractions (hypothesis)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from abstraction import Abstraction, Grid, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
+
+
+@st.composite
+def tiny_abstractions(draw):
+    a, b = draw(st.integers(2, 12)), draw(st.integers(2, 12))
+    a = min(a, 200 // b)
+    M = draw(st.integers(1, 4))
+    states = Grid.from_box([0, 0], [a - 1, b - 1], 0.5)
+    inputs = Grid.from_box([0], [M - 1], 0.5)
+    seed = draw(st.integers(0, 2**31))
+    rng = np.random.default_rng(seed)
+    S = states.size
+    multi = states.multi_index(np.arange(S))
+    shift = rng.integers(-2, 3, size=(S, M, 2))
+    lo = multi[:, None, :] + shift
+    hi = lo + rng.integers(0, 3, size=(S, M, 2))
+    valid = rng.random((S, M)) < 0.9
+    ab = Abstraction("tiny", states, inputs, 1.0, "growth", np.zeros(2, bool), lo.astype(np.int32),
+                     hi.astype(np.int32), valid, {}, f"t{seed}")
+    target = rng.random(S) < draw(st.floats(0.02, 0.3))
+    safe = rng.random(S) < draw(st.floats(0.5, 1.0))
+    allowed = rng.random((S, M)) < 0.95
+    return ab, target, safe, allowed
+
+
+def _posts(ab, allowed):
+    shape = np.array(ab.states.shape)
+    out = {}
+    for s in range(ab.n_states):
+        for u in range(ab.n_inputs):
+            lo, hi = ab.lo[s, u], ab.hi[s, u]
+            if not ab.valid[s, u] or not allowed[s, u] or np.any(lo < 0) or np.any(hi >= shape):
+                continue
+            cells = {int(np.ravel_multi_index((i, j), ab.states.shape))
+                     for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)}
+            out[(s, u)] = cells
+    return out
+
+
+def _pre(posts, Z):
+    return {s for (s, u), c in posts.items() if c <= Z}
+
+
+def _naive_safety(posts, safe):
+    Z = set(np.flatnonzero(safe).tolist())
+    while True:
+        nZ = Z & _pre(posts, Z)
+        if nZ == Z:
+            return Z
+        Z = nZ
+
+
+def _naive_reach(posts, target, within):
+    Z = set(np.flatnonzero(target).tolist()) & within
+    steps = {s: 0 for s in Z}
+    k = 0
+    while True:
+        k += 1
+        new = (_pre(posts, Z) & within) - Z
+        if not new:
+            return Z, steps
+        steps.update({s: k for s in new})
+        Z |= new
+
+
+def _check_controller(ctrl, posts, steps_ref, inv=None):
+    for s in np.flatnonzero(ctrl.winning):
+        if steps_ref[s] == 0 and inv is None:
+            assert ctrl.choice[s] == -1  # plain reachability: in the target, nothing is left to do
+            continue
+        adm = ctrl.admissible_inputs(s)
+        assert ctrl.choice[s] in adm
+        for u in adm:
+            succ = posts[(s, u)]
+            if steps_ref[s] > 0:
+                assert all(steps_ref[t] < steps_ref[s] for t in succ)
+            elif inv is not None:
+                assert succ <= inv
+
+
+@settings(max_examples=150, deadline=None)
+@given(tiny_abstractions())
+def test_fixed_points_match_naive(case):
+    ab, target, safe, allowed = case
+    posts = _posts(ab, allowed)
+    S = ab.n_states
+    # reachability (avoid = ~safe)
+    Z, steps = _naive_reach(posts, target, set(np.flatnonzero(safe).tolist()))
+    c = solve_reach(ab, target, avoid=~safe, allowed=allowed)
+    assert set(np.flatnonzero(c.winning).tolist()) == Z
+    assert all(c.steps[s] == steps[s] for s in Z) and np.all(c.steps[~c.winning] == -1)
+    _check_controller(c, posts, c.steps)
+    # safety
+    inv = _naive_safety(posts, safe)
+    cs = solve_safety(ab, safe, allowed=allowed)
+    assert set(np.flatnonzero(cs.winning).tolist()) == inv
+    for s in inv:
+        assert all(posts[(s, u)] <= inv for u in cs.admissible_inputs(s))
+        assert {u for (t, u) in posts if t == s and posts[(t, u)] <= inv} == set(cs.admissible_inputs(s).tolist())
+    # reach-avoid: reach target ∩ inv inside inv
+    Zra, steps_ra = _naive_reach(posts, target & np.isin(np.arange(S), list(inv)), inv)
+    cra = solve_reach_avoid(ab, target, safe, allowed=allowed)
+    assert set(np.flatnonzero(cra.winning).tolist()) == Zra
+    assert all(cra.steps[s] == steps_ra[s] for s in Zra)
+    _check_controller(cra, posts, cra.steps, inv)
+
+
+def test_translation_invariant_storage_matches_explicit():
+    """Relative (offset) storage along an axis gives the same fixed point as explicit per-state boxes."""
+    rng = np.random.default_rng(3)
+    states = Grid.from_box([0, 0], [9, 7], 0.5)
+    inputs = Grid.from_box([0], [2], 0.5)
+    off_lo = rng.integers(-2, 1, size=(8, 3, 2))
+    off_hi = off_lo + rng.integers(0, 2, size=(8, 3, 2))
+    # axis 0 relative: slices are indexed by axis 1 only; axis-1 entries are absolute
+    lo_rel = off_lo.copy()
+    hi_rel = off_hi.copy()
+    lo_rel[..., 1] += np.arange(8)[:, None]
+    hi_rel[..., 1] += np.arange(8)[:, None]
+    rel = Abstraction("r", states, inputs, 1.0, "growth", np.array([True, False]), lo_rel.astype(np.int32),
+                      hi_rel.astype(np.int32), np.ones((8, 3), bool), {}, "r")
+    multi = states.multi_index(np.arange(states.size))
+    lo = multi[:, None, :] + off_lo[multi[:, 1]]
+    hi = multi[:, None, :] + off_hi[multi[:, 1]]
+    exp = Abstraction("e", states, inputs, 1.0, "growth", np.zeros(2, bool), lo.astype(np.int32),
+                      hi.astype(np.int32), np.ones((states.size, 3), bool), {}, "e")
+    target = np.zeros(states.size, bool)
+    target[rng.choice(states.size, 6, replace=False)] = True
+    a, b = solve_reach(rel, target), solve_reach(exp, target)
+    np.testing.assert_array_equal(a.winning, b.winning)
+    np.testing.assert_array_equal(a.steps, b.steps)
+    assert rel.transition_count() == exp.transition_count()
+
+
+def test_save_load_and_hash_refusal(tmp_path):
+    states = Grid.from_box([0, 0], [3, 3], 0.5)
+    inputs = Grid.from_box([0], [0], 0.5)
+    multi = states.multi_index(np.arange(16))
+    ab = Abstraction("s", states, inputs, 1.0, "growth", np.zeros(2, bool), multi[:, None, :].astype(np.int32),
+                     multi[:, None, :].astype(np.int32), np.ones((16, 1), bool), {}, "k1")
+    c = solve_safety(ab, np.ones(16, bool))
+    p = c.save(tmp_path / "c.npz")
+    d = load_controller(p, expect_key=c.key)
+    np.testing.assert_array_equal(d.winning, c.winning)
+    with pytest.raises(HashMismatch, match="rebuild it"):
+        load_controller(p, expect_key="0000")

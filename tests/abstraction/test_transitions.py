@@ -1,0 +1,133 @@
+"""Soundness of the stored posts, per relation, by integrating the real ODE (10⁵ samples each)."""
+
+import numpy as np
+import pytest
+from models import in_post, pendulum_network, rk4
+
+from abstraction import AbstractionOptions, Grid, SizeError, abstract, predict_size
+from designer import cascade, certify, eta_bound
+
+K = 100_000
+
+
+def _sample_pairs(ab, rng, k, interior=0.0):
+    S = ab.n_states
+    s = rng.integers(0, S, k)
+    u = rng.integers(0, ab.n_inputs, k)
+    lo, hi, ok = ab.boxes(s, None)
+    sel = np.arange(k)
+    lo, hi, ok = lo[sel, u], hi[sel, u], ok[sel, u]
+    xh = ab.states.points(s)
+    inner = np.all((xh - interior >= ab.states.lower) & (xh + interior <= ab.states.upper), axis=1)
+    keep = ok & inner
+    return s[keep], u[keep], lo[keep], hi[keep]
+
+
+@pytest.mark.parametrize("which", ["linear", "nonlinear"])
+def test_growth_bound_posts_contain_real_successors(which, rng):
+    if which == "linear":
+        net = cascade(1)
+        sysm = net["s2_1"]
+        W = net.W("s2_1")
+        states, inputs = Grid.from_box(sysm.X.lower, sysm.X.upper, 0.1), Grid.from_box([-7], [7], 0.5)
+    else:
+        net = pendulum_network()
+        sysm = net["pend"]
+        W = net.W("pend")
+        states, inputs = Grid.from_box(sysm.X.lower, sysm.X.upper, 0.05), Grid.from_box([-1], [1], 0.25)
+    tau = 0.2
+    ab = abstract(sysm, states, inputs, tau=tau, w_lower=W.lower, w_upper=W.upper,
+                  options=AbstractionOptions(relation="growth", substeps=20))
+    s, u, lo, hi = _sample_pairs(ab, rng, K)
+    assert s.size > K // 4
+    x0 = ab.states.points(s) + rng.uniform(-1, 1, (s.size, sysm.n)) * states.eta  # any point of the cell
+    U = ab.inputs.points(u)
+    wconst = W.lower + rng.random((s.size, sysm.p)) * (W.upper - W.lower)   # any constant coupling value
+    x1 = rk4(sysm, x0, U, lambda t: wconst, tau)
+    assert np.all(in_post(states, lo, hi, x1))
+
+
+def _db_setup(which):
+    if which == "linear":
+        net = cascade(2)
+        name, nb = "s2_2", "s1_2"
+        tau, eps, omega = 0.1, np.full(4, 0.7), 0.1
+    else:
+        net = pendulum_network(coupling=0.05)
+        name, nb = "pend", "drv"
+        tau, eps, omega = 0.05, np.array([0.5, 0.1]), 0.05
+    cert = certify(net)
+    eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=tau, epsilon=eps, omega=omega)
+    eta = float(eb.eta[net.index(name)])
+    assert eta > 0
+    return net, cert, name, nb, tau, float(eps[net.index(name)]), float(eps[net.index(nb)]), omega, eta
+
+
+@pytest.mark.parametrize("which", ["linear", "nonlinear"])
+def test_disturbance_bisimulation_step_is_sound(which, rng):
+    """Def. 3 (b)/(c), Thm. 2: the real successor of a related pair is related to a stored successor."""
+    net, cert, name, nb, tau, eps, eps_nb, omega, eta = _db_setup(which)
+    sysm = net[name]
+    c = cert[name].certificate
+    states = Grid.from_box(sysm.X.lower, sysm.X.upper, eta)
+    inputs = Grid.from_box(sysm.U.lower, sysm.U.upper, omega)
+    # ŵ: the neighbour's grid values on the coupled component (its own η: hand-given here)
+    (j, comp), = net.couplings[name]
+    ngrid = Grid.from_box(net[j].X.lower, net[j].X.upper, 0.05)
+    w_vals = ngrid.axis_points(comp)
+    ab = abstract(sysm, states, inputs, tau=tau, w_lower=[w_vals[0]], w_upper=[w_vals[-1]])
+    s, u, lo, hi = _sample_pairs(ab, rng, K, interior=eps)
+    k = s.size
+    qh = states.points(s)
+    d = rng.standard_normal((k, sysm.n))
+    d /= c.V(d, np.zeros_like(d))[:, None]
+    q = qh + c.alpha_lo * eps * rng.uniform(0.9, 1.0, (k, 1)) * d              # V(q, q̂) ≤ αε, near the edge
+    uh = inputs.points(u)
+    # half the samples: Def. 3 (c), the real input is û; the others (b): any input within ω of û
+    real_u = np.clip(uh + omega * rng.uniform(-1, 1, (k, 1)) * (rng.random((k, 1)) < 0.5), sysm.U.lower, sysm.U.upper)
+    wh = rng.choice(w_vals, (k, 1))
+    rate = cert[j].rates[comp].upper
+    w0 = np.clip(wh + eps_nb * rng.uniform(-1, 1, (k, 1)), net[j].X.lower[comp], net[j].X.upper[comp])
+    slope = rate * rng.choice([-1.0, 1.0], (k, 1)) * rng.uniform(0.5, 1.0, (k, 1))
+    omega_t = rng.uniform(5, 40, (k, 1))
+    lo_w, hi_w = net[j].X.lower[comp], net[j].X.upper[comp]
+
+    def w_of_t(t):  # continuous, |ẇ| ≤ rate, inside the neighbour's X'
+        return np.clip(w0 + slope * np.sin(omega_t * t) / omega_t, lo_w, hi_w)
+
+    q1 = rk4(sysm, q, real_u, w_of_t, tau)
+    # some stored successor x̂' of (q̂, û) with V(q', x̂') ≤ αε: enumerate the post box
+    ext = int((hi - lo + 1).max())
+    offs = np.stack(np.meshgrid(*[np.arange(ext)] * sysm.n, indexing="ij"), -1).reshape(-1, sysm.n)
+    best = np.full(k, np.inf)
+    for o in offs:
+        idx = lo + o
+        inside = np.all(idx <= hi, axis=1)
+        pts = states.first + states.spacing * idx
+        best = np.where(inside, np.minimum(best, c.V(q1, pts)), best)
+    assert np.all(best <= c.alpha_lo * eps * (1 + 1e-9)), f"{np.sum(best > c.alpha_lo * eps)} violations"
+
+
+def test_size_prediction_and_refusal():
+    net = cascade(1)
+    s = net["s2_1"]
+    states = Grid.from_box(s.X.lower, s.X.upper, 0.001)
+    inputs = Grid.from_box(s.U.lower, s.U.upper, 0.01)
+    pred = predict_size(states, inputs)
+    assert pred["pairs"] == states.size * inputs.size
+    with pytest.raises(SizeError, match=r"GiB .* memory_budget"):
+        abstract(s, states, inputs, tau=0.1, w_lower=[-3.2], w_upper=[3.2],
+                 options=AbstractionOptions(memory_budget=1 << 30))
+
+
+def test_translation_invariance_detected():
+    import casadi as ca
+
+    from designer import ControlSystem
+
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    f = ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1])
+    s = ControlSystem("car", x, u, ca.SX(0, 1), f, ([0, 0, -1], [2, 2, 1]), ([-1, -1], [1, 1]))
+    ab = abstract(s, Grid.from_box(s.X.lower, s.X.upper, 0.1), Grid.from_box(s.U.lower, s.U.upper, 0.5),
+                  tau=0.2, options=AbstractionOptions(relation="growth"))
+    assert ab.relative.tolist() == [True, True, False] and ab.lo.shape[0] == ab.states.shape[2]
