@@ -25,6 +25,11 @@ def _pts(x) -> np.ndarray:
     return np.atleast_2d(np.asarray(x, float))
 
 
+def _radii(r, x: np.ndarray) -> np.ndarray:
+    """Radii as rows matching the points ``x (k, n)``: scalar, per axis ``(n,)`` or per row ``(k, n)``."""
+    return np.broadcast_to(np.asarray(r, float), x.shape)
+
+
 class Set:
     """Base class; combine with ``~`` (complement), ``&`` (intersection), ``|`` (union)."""
 
@@ -121,15 +126,15 @@ class Ellipsoid(Set):
 
     def contains_ball(self, x, r=0.0):
         x = _pts(x)
-        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        r = _radii(r, x)
         n = self.dim
         bits = (np.arange(2**n)[:, None] >> np.arange(n)) & 1
-        V = np.where(bits == 1, 1.0, -1.0) * r  # (2^n, n) vertex offsets
-        return np.all(self._q(x[:, None, :] + V[None]) <= 1.0, axis=1)
+        V = np.where(bits == 1, 1.0, -1.0)[None] * r[:, None, :]  # (k, 2^n, n) vertex offsets
+        return np.all(self._q(x[:, None, :] + V) <= 1.0, axis=1)
 
     def intersects_ball(self, x, r=0.0):
         x = _pts(x)
-        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        r = _radii(r, x)
         nearest = np.clip(self.center, x - r, x + r)  # point of the ball nearest to the centre
         lmin = np.linalg.eigvalsh(self.Q)[0]
         # necessary for intersection: every y in the ball has (y−c)ᵀQ(y−c) ≥ λ_min(Q)‖nearest − c‖²
@@ -161,13 +166,11 @@ class Polytope(Set):
 
     def contains_ball(self, x, r=0.0):
         x = _pts(x)
-        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
-        return np.all(x @ self.A.T + np.abs(self.A) @ r <= self.b, axis=1)
+        return np.all(x @ self.A.T + _radii(r, x) @ np.abs(self.A).T <= self.b, axis=1)
 
     def intersects_ball(self, x, r=0.0):
         x = _pts(x)
-        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
-        return np.all(x @ self.A.T - np.abs(self.A) @ r <= self.b, axis=1)
+        return np.all(x @ self.A.T - _radii(r, x) @ np.abs(self.A).T <= self.b, axis=1)
 
 
 @dataclass(frozen=True, eq=False)

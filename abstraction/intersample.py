@@ -1,0 +1,88 @@
+r"""Inter-sample safety of a pair (x̂, û) — a sharper, proven replacement of the χτ/2 deflation.
+
+The paper keeps the continuous trajectory safe between samples by deflating the safe set by χτ/2
+with χ = sup‖f‖ on all of X'×U'×W' (Sec. VI-A).  For the cascade that is ≈ 0.8 at τ = 0.1 and
+leaves no room for the paper's own target next to the obstacle.  For affine f we bound the tube
+instead, per pair.  In the closed loop the real state starts in ``B∞(x̂, ε)`` (the relation), the
+real input is û, and ``w(s)`` is any measurable signal in W' (the neighbours' X').  At sub-sample
+times ``t_j = jτ/K``
+
+    q(t_j) ∈ Φ(t_j)x̂ + Γ_u(t_j)û + Γ_w(t_j)w_c + Γ_c(t_j) ⊕ [ |Φ(t_j)|ε + (∫₀^{t_j} e^{Ms}ds)|E| w_r ],
+
+using ``|e^{As}| ≤ e^{Ms}`` elementwise for the Metzler majorant M of A (M_kk = A_kk, M_kl = |A_kl|).
+Between sub-samples, as long as the trajectory is in X', ``‖q̇‖ ≤ χ_û := sup_{X'×{û}×W'}|f|`` per
+component, so ``q(t) ∈ box_j ⊕ χ_û τ/K`` on ``[t_j, t_{j+1}]``.  If every ``box_j ⊕ χ_û τ/K`` lies in
+B ∩ X' (and ``box_K`` does), the trajectory cannot leave B during the period (induction on the first
+exit time).  Pairs that fail are not allowed; the sample-time safe set is then deflated by ε only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from designer.model import ControlSystem
+from designer.spec import BoxSet, Set
+
+from .grid import Grid
+from .transitions import flow_operators
+
+__all__ = ["intersample_allowed"]
+
+
+def _metzler(A: np.ndarray) -> np.ndarray:
+    M = np.abs(A)
+    np.fill_diagonal(M, np.diag(A))
+    return M
+
+
+def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, epsilon,
+                        safe: Set, w_lower=None, w_upper=None, substeps: int = 10,
+                        chunk_pairs: int = 1 << 21) -> np.ndarray:
+    """``(states, inputs)`` bool: the whole inter-sample tube of the pair stays in ``safe ∩ X'``.
+
+    ``w_lower, w_upper``: the box of the *real* coupling signal (the neighbours' X' on the coupled
+    components).  Affine systems only (raises ``NotImplementedError`` otherwise — use the χτ/2
+    deflation of :func:`abstraction.spec.abstract_spec` there).
+    """
+    if not system.is_affine:
+        raise NotImplementedError(f"system {system.name!r} is nonlinear: the tube check is implemented for "
+                                  "affine f; deflate the safe set by χτ/2 instead (abstract_spec(chi_tau_half=...))")
+    A, B, E, c0 = system.affine_matrices
+    n, m, p = system.n, system.m, system.p
+    wl = np.zeros(p) if w_lower is None else np.asarray(w_lower, float).reshape(p)
+    wu = np.zeros(p) if w_upper is None else np.asarray(w_upper, float).reshape(p)
+    wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
+    eps = np.broadcast_to(np.asarray(epsilon, float), (n,))
+    region = safe & BoxSet(system.X.lower, system.X.upper)
+    U = inputs.points()
+    # χ_û per input and component: sup over X'×{û}×W' of |f| (exact for affine f)
+    fc = U @ B.T + (system.X.center @ A.T + E @ wc + c0)[None]
+    chi = np.abs(fc) + (np.abs(A) @ system.X.radius + np.abs(E) @ wr)[None]     # (M, n)
+    margin = chi * tau / substeps
+    Mz = _metzler(A)
+    ops = []
+    for j in range(substeps + 1):
+        t = tau * j / substeps
+        Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), t)
+        _, IM = flow_operators(Mz, np.eye(n), t)
+        rad = np.abs(Phi) @ eps + IM @ (np.abs(E) @ wr)
+        uterm = U @ G[:, :m].T + G[:, m:m + p] @ wc + G[:, -1]
+        ops.append((Phi, uterm, rad, margin if j < substeps else 0.0 * margin))
+    S, Mi = states.size, U.shape[0]
+    out = np.ones((S, Mi), bool)
+    step = max(1, chunk_pairs // Mi)
+    for a in range(0, S, step):
+        X = states.points(np.arange(a, min(a + step, S)))
+        ok = np.ones((X.shape[0], Mi), bool)
+        for Phi, uterm, rad, mg in ops:
+            cen = (X @ Phi.T)[:, None, :] + uterm[None]
+            r = rad[None, None, :] + mg[None]
+            live = np.flatnonzero(ok.ravel())
+            if live.size == 0:
+                break
+            res = region.contains_ball(cen.reshape(-1, n)[live], np.broadcast_to(r, cen.shape).reshape(-1, n)[live])
+            flat = ok.ravel()
+            flat[live] = res
+            ok = flat.reshape(ok.shape)
+        out[a:a + X.shape[0]] = ok
+    return out
