@@ -67,22 +67,33 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
         _, IM = flow_operators(Mz, np.eye(n), t)
         rad = np.abs(Phi) @ eps + IM @ (np.abs(E) @ wr)
         uterm = U @ G[:, :m].T + G[:, m:m + p] @ wc + G[:, -1]
-        ops.append((Phi, uterm, rad, margin if j < substeps else 0.0 * margin))
+        ops.append((Phi, uterm, rad, margin if j < substeps else np.zeros_like(margin)))
     S, Mi = states.size, U.shape[0]
     out = np.ones((S, Mi), bool)
+    ulo = np.min([uterm - mg for _, uterm, _, mg in ops], axis=0)
+    uhi = np.max([uterm + mg for _, uterm, _, mg in ops], axis=0)
     step = max(1, chunk_pairs // Mi)
     for a in range(0, S, step):
         X = states.points(np.arange(a, min(a + step, S)))
-        ok = np.ones((X.shape[0], Mi), bool)
-        for Phi, uterm, rad, mg in ops:
-            cen = (X @ Phi.T)[:, None, :] + uterm[None]
-            r = rad[None, None, :] + mg[None]
-            live = np.flatnonzero(ok.ravel())
-            if live.size == 0:
-                break
-            res = region.contains_ball(cen.reshape(-1, n)[live], np.broadcast_to(r, cen.shape).reshape(-1, n)[live])
-            flat = ok.ravel()
-            flat[live] = res
-            ok = flat.reshape(ok.shape)
-        out[a:a + X.shape[0]] = ok
+        # 1) one test on a hull of all sub-sample boxes, split into a state part and an input part
+        #    (min_j(a_j + b_j) ≥ min_j a_j + min_j b_j: a larger, still enclosing box): most pairs pass it
+        xlo = np.min([X @ Phi.T - rad for Phi, _, rad, _ in ops], axis=0)
+        xhi = np.max([X @ Phi.T + rad for Phi, _, rad, _ in ops], axis=0)
+        hlo = xlo[:, None, :] + ulo[None]
+        hhi = xhi[:, None, :] + uhi[None]
+        ok = region.contains_ball(((hlo + hhi) / 2).reshape(-1, n), ((hhi - hlo) / 2).reshape(-1, n))
+        # 2) the exact per-sub-sample test for the pairs whose hull touches the boundary
+        redo = np.flatnonzero(~ok)
+        if redo.size:
+            si, ui = np.divmod(redo, Mi)
+            live = np.arange(redo.size)
+            for Phi, uterm, rad, mg in ops[::-1]:  # the end of the period fails most often: test it first
+                cen = X[si[live]] @ Phi.T + uterm[ui[live]]
+                live = live[region.contains_ball(cen, rad[None, :] + mg[ui[live]])]
+                if live.size == 0:
+                    break
+            good = np.zeros(redo.size, bool)
+            good[live] = True
+            ok[redo] = good
+        out[a:a + X.shape[0]] = ok.reshape(X.shape[0], Mi)
     return out

@@ -121,20 +121,34 @@ class _BoxTester:
         pshape = shp + 1
         self.pstrides = np.array([int(np.prod(pshape[k + 1:])) for k in range(n)], np.int64)
         rel = self.rel = a.relative
-        lo = a.lo.astype(np.int64)
-        hi = a.hi.astype(np.int64)
+        lo = a.lo.astype(np.int32)
+        hi = a.hi.astype(np.int32)
         ok = a.valid.copy()
         dep = ~rel
-        if dep.any():  # absolute axes: the post must lie inside the grid
-            ok &= np.all((lo[..., dep] >= 0) & (hi[..., dep] <= shp[dep] - 1), axis=-1)
+        for k in np.flatnonzero(dep):  # absolute axes: the post must lie inside the grid
+            ok &= (lo[..., k] >= 0) & (hi[..., k] <= shp[k] - 1)
         # relative axes: allowed source positions so that the shifted post stays inside the grid
-        self.smin = (-lo[..., rel]).astype(np.int32)
+        self.smin = -lo[..., rel]
         self.smax = (shp[rel] - 1 - hi[..., rel]).astype(np.int32)
-        corner = np.where(bits[None, None], hi[:, :, None, :] + 1, lo[:, :, None, :])  # (S, M, 2^n, n)
-        const = corner @ self.pstrides
-        big = np.iinfo(np.int32).max // 2
-        self.const = np.where(ok[..., None], const, 0).clip(-big, big).astype(np.int32)
-        self.vol = np.where(ok, np.prod(hi - lo + 1, axis=-1), -1).clip(-1, big).astype(np.int32)
+        # corner b of the padded table sits at lo_flat + Σ_{k∈b} (hi_k + 1 − lo_k)·stride_k
+        ps = self.pstrides.astype(np.int32)
+        lo = np.where(ok[..., None], lo, 0)
+        hi = np.where(ok[..., None], hi, 0)
+        lo_flat = np.zeros(ok.shape, np.int32)
+        ext = []
+        vol = np.ones(ok.shape, np.int32)
+        for k in range(n):
+            lo_flat += lo[..., k] * ps[k]
+            width = hi[..., k] - lo[..., k] + 1
+            ext.append(width * ps[k])
+            vol *= width
+        self.const = np.empty(ok.shape + (2**n,), np.int32)
+        for b in range(2**n):
+            c = lo_flat.copy()
+            for k in np.flatnonzero(bits[b]):
+                c += ext[k]
+            self.const[..., b] = c
+        self.vol = np.where(ok, vol, -1).astype(np.int32)
         self.ok = ok
 
     def table(self, Z: np.ndarray) -> np.ndarray:

@@ -143,22 +143,35 @@ class Abstraction:
         ok = self.valid[sl][:, inp] & np.all((lo >= 0) & (hi < shape), axis=-1)
         return lo, hi, ok
 
+    def post_box(self, states: np.ndarray, inputs: np.ndarray):
+        """Index boxes of the pairs ``(states[k], inputs[k])``: ``lo, hi`` ``(k, n)`` and ``ok`` ``(k,)``."""
+        states = np.asarray(states, np.int64)
+        inputs = np.asarray(inputs, np.int64)
+        multi = self.states.multi_index(states)
+        sl = self.slice_of(multi)
+        lo = self.lo[sl, inputs].astype(np.int64)
+        hi = self.hi[sl, inputs].astype(np.int64)
+        rel = self.relative
+        lo[:, rel] += multi[:, rel]
+        hi[:, rel] += multi[:, rel]
+        ok = self.valid[sl, inputs] & np.all((lo >= 0) & (hi < np.array(self.states.shape)), axis=-1)
+        return lo, hi, ok
+
     def reach_radius(self) -> np.ndarray:
-        """Per axis, max over pairs of |post index − source index| (for frontier dilation)."""
+        """Per axis, max over valid pairs of |post index − source index| (for frontier dilation)."""
         D = np.zeros(self.states.dim, np.int64)
+        if not self.valid.any():
+            return D
+        dep = list(np.flatnonzero(~self.relative))
         for k in range(self.states.dim):
-            lo, hi = self.lo[..., k][self.valid], self.hi[..., k][self.valid]
-            if lo.size == 0:
-                continue
+            lo, hi = self.lo[..., k], self.hi[..., k]
             if self.relative[k]:
-                D[k] = max(abs(int(lo.min())), abs(int(hi.max())))
-            else:
-                # absolute axis: the source index along k is part of the slice index
-                dep = np.flatnonzero(~self.relative)
-                pos = list(dep).index(k)
-                src = np.unravel_index(np.arange(self.lo.shape[0]), self.slice_shape)[pos]
-                src = np.broadcast_to(src[:, None], self.valid.shape)[self.valid]
-                D[k] = int(max(np.abs(lo - src).max(), np.abs(hi - src).max()))
+                d = np.maximum(np.abs(lo), np.abs(hi))
+            else:  # absolute axis: the source index along k is part of the slice index
+                src = np.unravel_index(np.arange(self.lo.shape[0]), self.slice_shape)[dep.index(k)]
+                src = src.astype(lo.dtype)[:, None]
+                d = np.maximum(np.abs(lo - src), np.abs(hi - src))
+            D[k] = int(np.max(np.where(self.valid, d, 0)))
         return D
 
     def transition_count(self, state_mask: np.ndarray | None = None, chunk: int = 1 << 13) -> int:

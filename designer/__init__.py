@@ -13,6 +13,7 @@ from .lyapunov import (Certificate, CertificateNotFound, JacobianEnclosure, Lyap
 from .model import Box, ControlSystem, ModelError, Network
 from .smallgain import SmallGain, small_gain
 from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Union
+from .tuning import Design, DesignInfeasible, TuningOptions, tune
 
 __all__ = [
     "Bound", "BoundOptions", "enclose", "interval_eval", "sample_range", "sup_abs",
@@ -21,4 +22,5 @@ __all__ = [
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Union",
+    "Design", "DesignInfeasible", "TuningOptions", "tune",
 ]

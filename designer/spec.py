@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union", "ReachAvoid"]
+__all__ = ["max_inradius", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union", "ReachAvoid"]
 
 
 def _pts(x) -> np.ndarray:
@@ -227,6 +227,33 @@ class Union(Set):
         return " ∪ ".join(repr(p) for p in self.parts)
 
 
+def max_inradius(s: Set, lower, upper, *, resolution: int = 64, iters: int = 40) -> tuple[float, np.ndarray]:
+    """A certified inner radius of ``s`` in the box [lower, upper]: the largest r (and a centre c) found
+    with ``contains_ball(c, r)`` over a grid of candidate centres (vectorized bisection).
+
+    Because ``contains_ball`` never says yes wrongly, the returned ball really lies in ``s``; the
+    true inradius may be slightly larger (grid resolution).
+    """
+    lo_b, hi_b = np.asarray(lower, float), np.asarray(upper, float)
+    d = lo_b.size
+    k = max(2, min(resolution, int(round(65536 ** (1 / d)))))
+    axes = [np.linspace(a, b, k) for a, b in zip(lo_b, hi_b)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+    inside = s.contains_ball(pts, 0.0)
+    if not inside.any():
+        return 0.0, pts[0]
+    pts = pts[inside]
+    lo = np.zeros(pts.shape[0])
+    hi = np.full(pts.shape[0], float(np.max(hi_b - lo_b)))
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        ok = s.contains_ball(pts, mid[:, None] * np.ones(d))
+        lo = np.where(ok, mid, lo)
+        hi = np.where(ok, hi, mid)
+    j = int(np.argmax(lo))
+    return float(lo[j]), pts[j]
+
+
 @dataclass(frozen=True, eq=False)
 class ReachAvoid:
     """``◇ target ∧ □ safe`` for one component (eq. (26)); ``safe`` is intersected with X'."""
@@ -234,6 +261,10 @@ class ReachAvoid:
     target: Set
     safe: Set
     name: str = "reach-avoid"
+
+    def room(self, lower, upper) -> float:
+        """Certified ∞-inradius of ``target ∩ safe ∩ [lower, upper]``: how far the spec can be deflated."""
+        return max_inradius(self.target & self.safe & BoxSet(lower, upper), lower, upper)[0]
 
     def target_inradius(self, hint=None) -> float:
         """∞-inradius of the target (at ``hint``, or the target's own centre where it has one)."""

@@ -1,0 +1,349 @@
+r"""Automatic choice of τ, ε_i, ω_i, η_i (Cor. 1 for all subsystems at once) — cvxpy.
+
+For a fixed τ every condition is linear in (ε, ω, η) — the η bound of Cor. 1 with ``‖ε̃_i‖∞ =
+max_{j∈N(i)} ε_j`` (an epigraph variable per subsystem), surjectivity ``η ≤ αε/ᾱ``, the target
+staying non-empty after deflation (``ε_i + η_i ≤ frac·inradius∞(R_i ∩ B_i ∩ X'_i)``: the
+ε-deflated reach-avoid target keeps an ∞-ball of radius η, so it contains a grid point), the user's input cap (``ω`` large enough
+that ``|U'|/2ω + 1 ≤ max_inputs``) and an optional ε cap.  The objective is the predicted number of
+transitions summed over *distinct* subsystems: per pair the post is the set of grid points within η
+of a box of radius ``r = |Γ_w| w_r`` (the coupling's spread over τ), about ``∏_k (r_k/η_k + 2)``
+points, so
+
+    transitions ≈ Π_k |X'_k|/(2η) · Π_l |U'_l|/(2ω) · Π_k (r_k/η + 2),
+
+a posynomial in 1/η, 1/ω.  Every constraint is a posynomial ≤ monomial, so for fixed τ this is a
+geometric program (convex in log variables; ``cvxpy`` with ``gp=True``).  Subsystems with
+the same structural key (model, X', U', W') share one variable set (Cor. 1 imposed for every
+member), so the program has as many blocks as there are distinct subsystems, whatever N.  τ is scanned on a
+log grid and refined by golden-section search on the optimal value.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+from .certify import Certification
+from .conditions import eta_bound, intersample_factor
+
+__all__ = ["TuningOptions", "Design", "DesignInfeasible", "tune"]
+
+
+class DesignInfeasible(ValueError):
+    """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term."""
+
+
+@dataclass(frozen=True)
+class TuningOptions:
+    """Options of :func:`tune`.
+
+    ``tau_range``: scanned interval (log grid of ``tau_points``, then ``golden_steps`` refinements);
+    ``max_inputs``: cap on input grid points per input axis; ``target_fraction``: ε + η may use this
+    fraction of the target's ∞-inradius; ``epsilon_max``: optional absolute cap on every ε (e.g. to
+    keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound);
+    ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond).
+    """
+
+    tau_range: tuple[float, float] = (0.02, 0.5)
+    tau_points: int = 13
+    golden_steps: int = 8
+    max_inputs: int = 101
+    target_fraction: float = 0.9
+    epsilon_max: float | None = None
+    eta_max: float | None = None
+    intersample: str = "integrated"
+    psi: str = "psi_cw"
+    memory_budget: int = 12 << 30
+    solver: str = "CLARABEL"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.tau_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"TuningOptions.tau_range must satisfy 0 < lo <= hi, got {self.tau_range}")
+        if self.tau_points < 1 or self.golden_steps < 0:
+            raise ValueError("TuningOptions.tau_points must be >= 1 and golden_steps >= 0")
+        if self.max_inputs < 2:
+            raise ValueError(f"TuningOptions.max_inputs must be >= 2, got {self.max_inputs}")
+        if not 0 < self.target_fraction <= 1:
+            raise ValueError(f"TuningOptions.target_fraction must be in (0, 1], got {self.target_fraction}")
+        if self.intersample not in ("integrated", "paper") or self.psi not in ("psi", "psi_cw"):
+            raise ValueError("TuningOptions.intersample must be 'integrated'|'paper' and psi 'psi'|'psi_cw'")
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """A complete, checked parameter set: τ and per-subsystem ε, ω, η (arrays of shape ``(N,)``).
+
+    ``eta_bound``: the Cor. 1 bound at the chosen (τ, ε, ω) — every ``eta ≤ eta_bound``;
+    ``binding``: per distinct subsystem, the active constraint; ``sizes``: predicted states, inputs,
+    pairs, transitions and bytes per distinct subsystem; ``scan``: (τ, objective) pairs tried.
+    """
+
+    names: tuple[str, ...]
+    tau: float
+    epsilon: np.ndarray
+    omega: np.ndarray
+    eta: np.ndarray
+    eta_bound: np.ndarray
+    groups: np.ndarray
+    certification: Certification
+    binding: dict
+    sizes: dict
+    scan: list
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def status(self) -> str:
+        rows = [self.sizes[self.names[i]] for i in self.distinct_rows()]
+        tot = sum(v["pairs"] for v in rows)
+        return (f"design: τ = {self.tau:.4g}, {len(rows)} distinct abstractions, {tot:.3g} (state, input) "
+                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted")
+
+    def distinct_rows(self) -> list[int]:
+        seen: dict[int, int] = {}
+        for i, g in enumerate(self.groups):
+            seen.setdefault(int(g), i)
+        return list(seen.values())
+
+    def to_dict(self) -> dict:
+        rows = self.distinct_rows()
+        return {"tau": self.tau, "status": self.status,
+                "subsystems": {self.names[i]: {"epsilon": float(self.epsilon[i]), "omega": float(self.omega[i]),
+                                               "eta": float(self.eta[i]), "eta_bound": float(self.eta_bound[i]),
+                                               "binding": self.binding[self.names[i]], **self.sizes[self.names[i]]}
+                               for i in rows},
+                "smallgain": self.certification.smallgain.to_dict(), "scan": self.scan, "stats": self.stats}
+
+    def table(self) -> str:
+        hdr = (f"{'subsystem':>10} {'ε':>8} {'ω':>8} {'η':>9} {'η bound':>9} {'states':>9} {'inputs':>7} "
+               f"{'pairs':>10} {'transitions':>12}  binding")
+        out = [hdr, "-" * len(hdr)]
+        for i in self.distinct_rows():
+            n = self.names[i]
+            z = self.sizes[n]
+            out.append(f"{n:>10} {self.epsilon[i]:8.4f} {self.omega[i]:8.4f} {self.eta[i]:9.5f} "
+                       f"{self.eta_bound[i]:9.5f} {z['states']:9d} {z['inputs']:7d} {z['pairs']:10.3g} "
+                       f"{z['transitions']:12.3g}  {self.binding[n]}")
+        return "\n".join(out)
+
+    def __repr__(self) -> str:
+        return f"Design(τ={self.tau:.4g})\n{self.table()}\n{self.status}"
+
+
+# ---------------------------------------------------------------------------------------------------
+def _groups(cert: Certification) -> np.ndarray:
+    """Subsystems with the same structural key (model, X', U', W') share one parameter block.
+
+    Each block must satisfy Cor. 1 for *every* member, with ε̃ taken over all members' neighbour
+    blocks, so one abstraction and one controller serve all copies.
+    """
+    uniq: dict = {}
+    return np.array([uniq.setdefault(s.key, len(uniq)) for s in cert.subsystems])
+
+
+def _spread(cert: Certification, i: int, tau: float) -> np.ndarray:
+    """r = |Γ_w| w_r: half-width of the successor box over the coupling range (affine), else 0."""
+    net = cert.network
+    s = net.systems[i]
+    if not s.p or not s.is_affine:
+        return np.zeros(s.n)
+    A, _, E, _ = s.affine_matrices
+    n, p = s.n, s.p
+    M = np.zeros((n + p, n + p))
+    M[:n, :n], M[:n, n:] = A, E
+    Gw = expm(M * tau)[:n, n:]
+    return np.abs(Gw) @ net.W(s.name).radius
+
+
+def _target_room(net, name) -> float:
+    """∞-inradius of target ∩ safe ∩ X' (the reach-avoid target must survive the ε-deflation)."""
+    spec = net.specs.get(name)
+    if spec is None:
+        return math.inf
+    X = net[name].X
+    return float(spec.room(X.lower, X.upper))
+
+
+def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays):
+    import cvxpy as cp
+
+    net = cert.network
+    G = int(groups.max()) + 1
+    eps = cp.Variable(G, pos=True)
+    om = cp.Variable(G, pos=True)
+    eta = cp.Variable(G, pos=True)
+    t = cp.Variable(G, pos=True)
+    cons = []
+    lam = arrays["lam"][rows]
+    g = -np.expm1(-lam * tau) / lam
+    I = intersample_factor(lam, tau, opts.intersample)
+    edges = net.edges()
+    nb_pairs = {(int(groups[i]), int(groups[j])) for i, j in edges}
+    for a, b in nb_pairs:
+        cons.append(t[a] >= eps[b])
+    terms = {}
+    obj = 0
+    for gi, i in enumerate(rows):
+        s = net.systems[i]
+        c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
+        # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint)
+        lhs = c["gamma"] * eta[gi] + g[gi] * c["sigma_u"] * om[gi] + c[opts.psi] * I[gi]
+        if c["sigma_d"] > 0 and any(a == gi for a, _ in nb_pairs):
+            lhs = lhs + g[gi] * c["sigma_d"] * t[gi]
+        terms[gi] = [lhs <= g[gi] * lam[gi] * c["alpha_lo"] * eps[gi],
+                     c["alpha_hi"] * eta[gi] <= c["alpha_lo"] * eps[gi]]
+        cons += terms[gi]
+        if math.isfinite(room[gi]):
+            cons.append(eps[gi] + eta[gi] <= opts.target_fraction * room[gi])
+        wU = 2 * s.U.radius
+        cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
+        if opts.epsilon_max is not None:
+            cons.append(eps[gi] <= opts.epsilon_max)
+        if opts.eta_max is not None:
+            cons.append(eta[gi] <= opts.eta_max)
+        # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
+        r = _spread(cert, i, tau)
+        coef = float(np.prod(s.X.radius) * np.prod(s.U.radius))
+        poly = np.array([1.0])  # coefficients of η^{-j}: Π_k (2 + r_k η^{-1})
+        for rk in r:
+            poly = np.convolve(poly, [2.0, rk])
+        n, m = s.n, s.m
+        for j, pj in enumerate(poly):
+            if pj > 0:
+                obj = obj + (coef * pj) * eta[gi] ** (-(n + j)) * om[gi] ** (-m)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(gp=True, solver=opts.solver)
+    except (cp.error.SolverError, cp.error.DGPError):
+        return None
+    if prob.status not in ("optimal", "optimal_inaccurate") or eps.value is None:
+        return None
+    binding = {}
+    for gi in range(G):
+        rel, sur = terms[gi]
+        slack_rel = float(rel.dual_value or 0)
+        slack_sur = float(sur.dual_value or 0)
+        binding[gi] = "η condition (Cor. 1)" if slack_rel >= slack_sur else "surjectivity η ≤ αε/ᾱ"
+        if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
+            binding[gi] += " + target room"
+    return float(prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
+
+
+def _diagnose(cert, groups, rows, opts, room, arrays) -> str:
+    """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner."""
+    net = cert.network
+    worst = None
+    tau = opts.tau_range[0]
+    for gi, i in enumerate(rows):
+        s = net.systems[i]
+        lam = arrays["lam"][i]
+        eps_max = min(opts.target_fraction * room[gi] if math.isfinite(room[gi]) else np.inf,
+                      opts.epsilon_max or np.inf)
+        if not math.isfinite(eps_max):
+            eps_max = float(2 * s.X.radius.max())
+        om = float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1))
+        nb = [net.index(j) for j in net.neighbours(s.name)]
+        et = max([eps_max] + [0.0]) if nb else 0.0
+        g = -np.expm1(-lam * tau) / lam
+        terms = {"σ_u·ω": arrays["sigma_u"][i] * om, "σ_d·‖ε̃‖": arrays["sigma_d"][i] * et,
+                 "ψ·τ": arrays[opts.psi][i] * intersample_factor(lam, tau, opts.intersample) / g}
+        margin = lam * arrays["alpha_lo"][i] * eps_max - sum(terms.values())
+        if worst is None or margin < worst[0]:
+            worst = (margin, s.name, max(terms, key=terms.get), terms, lam * arrays["alpha_lo"][i] * eps_max)
+    margin, name, term, terms, lae = worst
+    shown = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
+    return (f"no τ in {opts.tau_range} admits η > 0: subsystem {name!r} has λαε = {lae:.3g} at its largest ε, "
+            f"but {shown} — the term {term} kills it (weaken the coupling, shrink X'/U', or allow a larger ε)")
+
+
+def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> Design:
+    """Choose τ, ε, ω, η for every subsystem; raise :class:`DesignInfeasible` naming the cause."""
+    import cvxpy as cp  # noqa: F401 - fail early with a clear ImportError
+
+    t0 = time.perf_counter()
+    net = cert.network
+    if not cert.smallgain.ok:
+        raise DesignInfeasible(cert.smallgain.status)
+    groups = _groups(cert)
+    G = int(groups.max()) + 1
+    rows = [int(np.flatnonzero(groups == g)[0]) for g in range(G)]
+    arrays = cert.arrays()
+    room = [_target_room(net, net.names[i]) for i in rows]
+    for gi, i in enumerate(rows):
+        if room[gi] <= 0:
+            raise DesignInfeasible(f"subsystem {net.names[i]!r}: the target has no interior (∞-inradius 0) — "
+                                   "no ε > 0 leaves it non-empty after deflation")
+    lo, hi = options.tau_range
+    taus = np.geomspace(lo, hi, options.tau_points) if hi > lo else np.array([lo])
+    scan, best = [], None
+    cache = {}
+
+    def evaluate(tau):
+        if tau not in cache:
+            cache[tau] = _solve_fixed_tau(cert, groups, float(tau), options, rows, room, arrays)
+            scan.append((float(tau), cache[tau][0] if cache[tau] else float("inf")))
+        return cache[tau]
+
+    for tau in taus:
+        r = evaluate(tau)
+        if r is not None and (best is None or r[0] < best[1][0]):
+            best = (tau, r)
+    if best is None:
+        raise DesignInfeasible(_diagnose(cert, groups, rows, options, room, arrays))
+    # golden-section refinement on log τ around the best grid point
+    k = int(np.argmin(np.abs(taus - best[0])))
+    a = math.log(taus[max(k - 1, 0)])
+    b = math.log(taus[min(k + 1, len(taus) - 1)])
+    phi = (math.sqrt(5) - 1) / 2
+
+    def val(lt):
+        r = evaluate(math.exp(lt))
+        return math.inf if r is None else r[0]
+
+    c, d = b - phi * (b - a), a + phi * (b - a)
+    for _ in range(options.golden_steps if b > a else 0):
+        if val(c) < val(d):
+            b, d = d, c
+            c = b - phi * (b - a)
+        else:
+            a, c = c, d
+            d = a + phi * (b - a)
+    for tau, r in cache.items():
+        if r is not None and r[0] < best[1][0]:
+            best = (tau, r)
+    tau, (objv, eps_g, om_g, eta_g, binding_g) = best
+    tau = float(tau)
+    eps, om = eps_g[groups], om_g[groups]
+    # η: a hair below the bound so rounding cannot cross it, then re-checked by the same formula
+    eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
+                   intersample=options.intersample, psi_key=options.psi)
+    eta = np.minimum(eta_g[groups], eb.eta) * (1 - 1e-9)
+    if np.any(eta <= 0) or np.any(eta > eb.eta):
+        raise DesignInfeasible("tuning produced η outside the Cor. 1 bound (numerical failure); "
+                               "narrow TuningOptions.tau_range")
+    sizes, binding = {}, {}
+    for gi, i in enumerate(rows):
+        s = net.systems[i]
+        n_states = int(np.prod(np.floor(2 * s.X.radius / (2 * eta[i]) + 1e-9) + 1))
+        n_inputs = int(np.prod(np.floor(2 * s.U.radius / (2 * om[i]) + 1e-9) + 1))
+        r = _spread(cert, i, tau)
+        post = float(np.prod(r / eta[i] + 2))
+        pairs = n_states * n_inputs
+        corners = 2 ** s.n
+        bytes_ = pairs * (2 * s.n * 2 + 1 + corners * 4 + 4 + 1)
+        for j in np.flatnonzero(groups == gi):
+            sizes[net.names[j]] = {"states": n_states, "inputs": n_inputs, "pairs": pairs,
+                                   "transitions": pairs * post, "bytes": bytes_}
+            binding[net.names[j]] = binding_g[gi]
+        if bytes_ > options.memory_budget:
+            raise DesignInfeasible(
+                f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
+                f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — allow fewer inputs "
+                "(max_inputs), a larger ε (epsilon_max) or more memory")
+    stats = {"seconds": time.perf_counter() - t0, "objective_transitions": objv, "distinct": G,
+             "programs": len(cache)}
+    return Design(tuple(net.names), tau, eps, om, eta, eb.eta, groups, cert, binding, sizes, scan, stats)
