@@ -7,10 +7,12 @@ from .grid import Grid, SizeError
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, EmptySpecError, abstract_spec, cell_mask
 from .synthesis import Controller, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
-from .transitions import Abstraction, AbstractionOptions, abstract, flow_operators, predict_size
+from designer.linear import flow_operators, robust_input_gain
+
+from .transitions import Abstraction, AbstractionOptions, abstract, predict_size
 
 __all__ = [
     "Grid", "SizeError", "intersample_allowed", "AbstractSpec", "EmptySpecError", "abstract_spec", "cell_mask", "Controller",
     "HashMismatch", "load_controller", "solve_reach", "solve_reach_avoid", "solve_safety", "Abstraction",
-    "AbstractionOptions", "abstract", "flow_operators", "predict_size",
+    "AbstractionOptions", "abstract", "flow_operators", "robust_input_gain", "predict_size",
 ]

@@ -21,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 
+from designer.linear import flow_operators
 from designer.model import Network
 from designer.spec import ReachAvoid
 from designer.tuning import Design
@@ -29,7 +30,7 @@ from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
 from .synthesis import Controller, solve_reach_avoid
-from .transitions import Abstraction, AbstractionOptions, abstract, flow_operators
+from .transitions import Abstraction, AbstractionOptions, abstract
 
 __all__ = ["LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
 
@@ -279,10 +280,19 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
     safe_viol += check_safe(x)
     check_reach(x, 0)
     h = tau / substeps
+    # one bit of controller memory per subsystem: has the abstract state reached the target?
+    phase = np.zeros((runs, N), bool)
+
+    def update_phase():
+        for g, m in enumerate(members):
+            phase[:, m] |= loc[g].abstract_spec.target[qh[:, m]] & loc[g].controller.invariant[qh[:, m]]
+
+    update_phase()
     for k in range(T):
         if progress:
             progress("simulation", k, T)
-        uidx = [loc[g].controller.choice[qh[:, m]] for g, m in enumerate(members)]
+        uidx = [np.where(phase[:, m], loc[g].controller.safe_choice[qh[:, m]], loc[g].controller.choice[qh[:, m]])
+                for g, m in enumerate(members)]
         if any(np.any(ui < 0) for ui in uidx):
             raise RuntimeError("refinement reached an abstract state outside the controller domain — "
                                "a soundness bug; please report")
@@ -329,6 +339,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
             rel_viol += int(np.sum(ratio > 1 + 1e-9))
             new_qh[:, m] = grid.flat_index(best_i).reshape(runs, m.size)
         qh = new_qh
+        update_phase()
         samples[:, k + 1] = x[:, rec_cols]
         abstract_tr[:, k + 1] = abstract_coords(qh)[:, rec_cols]
         check_reach(x, k + 1)

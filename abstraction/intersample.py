@@ -20,19 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from designer.linear import flow_operators, metzler
 from designer.model import ControlSystem
 from designer.spec import BoxSet, Set
 
 from .grid import Grid
-from .transitions import flow_operators
 
 __all__ = ["intersample_allowed"]
-
-
-def _metzler(A: np.ndarray) -> np.ndarray:
-    M = np.abs(A)
-    np.fill_diagonal(M, np.diag(A))
-    return M
 
 
 def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, epsilon,
@@ -59,7 +53,7 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
     fc = U @ B.T + (system.X.center @ A.T + E @ wc + c0)[None]
     chi = np.abs(fc) + (np.abs(A) @ system.X.radius + np.abs(E) @ wr)[None]     # (M, n)
     margin = chi * tau / substeps
-    Mz = _metzler(A)
+    Mz = metzler(A)
     ops = []
     for j in range(substeps + 1):
         t = tau * j / substeps

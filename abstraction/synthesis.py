@@ -49,6 +49,10 @@ class Controller:
     the domain; for safety 0 on the whole domain); ``choice (S,)`` int32 input index (−1 outside);
     ``admissible`` bit-packed ``(S, ceil(M/8))``: inputs that keep the guarantee (for reach: lead
     strictly closer, for safety / in the target: keep invariance).
+
+    Reach-avoid controllers have one bit of memory: until the target is reached they use ``choice``
+    on ``winning``; from then on the safety controller ``safe_choice`` on ``invariant`` (⊇ winning)
+    keeps □B forever.  ``invariant``/``safe_choice`` are None for the other kinds.
     """
 
     kind: Kind
@@ -61,6 +65,8 @@ class Controller:
     key: str
     params: dict
     stats: dict = field(default_factory=dict)
+    invariant: np.ndarray | None = None
+    safe_choice: np.ndarray | None = None
 
     @property
     def domain_size(self) -> int:
@@ -81,8 +87,9 @@ class Controller:
         path = Path(path)
         meta = {"kind": self.kind, "name": self.name, "n_inputs": self.n_inputs, "key": self.key,
                 "params": self.params, **extra}
+        extra_arrays = {} if self.invariant is None else {"invariant": self.invariant, "safe_choice": self.safe_choice}
         np.savez_compressed(path, winning=self.winning, steps=self.steps, choice=self.choice,
-                            admissible=self.admissible, meta=np.array(json.dumps(meta)))
+                            admissible=self.admissible, meta=np.array(json.dumps(meta)), **extra_arrays)
         return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 
     def __repr__(self) -> str:
@@ -97,8 +104,10 @@ def load_controller(path: str | Path, *, expect_key: str | None = None) -> Contr
         if expect_key is not None and meta["key"] != expect_key:
             raise HashMismatch(f"{path}: controller was built for key {meta['key']}, this model/parameters "
                                f"hash to {expect_key} — rebuild it (dbsynth run) instead of reusing it")
+        inv = z["invariant"] if "invariant" in z else None
+        sc = z["safe_choice"] if "safe_choice" in z else None
         return Controller(meta["kind"], meta["name"], z["winning"], z["steps"], z["choice"], z["admissible"],
-                          int(meta["n_inputs"]), meta["key"], meta["params"])
+                          int(meta["n_inputs"]), meta["key"], meta["params"], {}, inv, sc)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -311,13 +320,16 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *
     S, M = abs_.n_states, abs_.n_inputs
     inv, iters = _safety_core(abs_, safe, tester)
     Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, tester, S, M)
-    # in R ∩ Safe: the safety controller's inputs
-    tgt = np.flatnonzero(target & inv)
-    if tgt.size:
-        ins = tester.inside(tester.table(inv), tgt)
-        choice[tgt] = np.argmax(ins, axis=1)
-        _pack(ins, tgt, S, M, into=adm)
+    # in R ∩ Safe: the safety controller's inputs; after the target, the safety controller on Safe
+    dom = np.flatnonzero(inv)
+    safe_choice = np.full(S, -1, np.int32)
+    if dom.size:
+        ins = tester.inside(tester.table(inv), dom)
+        safe_choice[dom] = np.argmax(ins, axis=1)
+        tgt = np.flatnonzero(target[dom])
+        choice[dom[tgt]] = safe_choice[dom[tgt]]
+        _pack(ins[tgt], dom[tgt], S, M, into=adm)
     key = _key(abs_, "reach-avoid", target, safe, allowed)
     return Controller("reach-avoid", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers, "safety_iterations": iters,
-                       "invariant": int(inv.sum())})
+                       "invariant": int(inv.sum())}, inv, safe_choice)

@@ -36,14 +36,14 @@ from typing import Callable, Literal
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import expm
 
 from designer.bounds import BoundOptions, enclose, interval_eval
+from designer.linear import flow_operators, robust_input_gain
 from designer.model import ControlSystem
 
 from .grid import Grid, SizeError
 
-__all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size", "flow_operators"]
+__all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size"]
 
 _TOL = 1e-9
 Relation = Literal["bisimulation", "growth"]
@@ -54,6 +54,10 @@ GrowthBound = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 class AbstractionOptions:
     """Options of :func:`abstract`.
 
+    ``coupling``: ``'grid'`` (the paper: ŵ ranges over the neighbours' grid values, constant over
+    the period; pass their hull as ``w_lower/w_upper``) or ``'robust'`` (any measurable w(·) in the
+    box ``w_lower/w_upper`` — pass the neighbours' X' — so the post needs no ŵ and the η condition
+    loses its σ_d‖ε̃‖ and ψ terms, see :mod:`designer.conditions`).
     ``growth_bound(r, u, tau) -> r'`` (arrays ``(k, n)``, ``(k, m)``): a user-given growth bound for
     ``relation='growth'`` on nonlinear systems, used with ``integrator='rk4'`` centres (the SCOTS
     reference; *its* soundness is the user's claim).  Without it the derived enclosure above is used
@@ -61,6 +65,7 @@ class AbstractionOptions:
     """
 
     relation: Relation = "bisimulation"
+    coupling: Literal["grid", "robust"] = "grid"
     substeps: int = 10
     integrator: Literal["euler-enclosure", "rk4"] = "euler-enclosure"
     growth_bound: GrowthBound | None = None
@@ -78,6 +83,8 @@ class AbstractionOptions:
                              "no error bound); use 'euler-enclosure' for the derived sound enclosure")
         if self.growth_bound is not None and self.relation != "growth":
             raise ValueError("AbstractionOptions: growth_bound is only used with relation='growth'")
+        if self.coupling not in ("grid", "robust"):
+            raise ValueError(f"AbstractionOptions.coupling must be 'grid' or 'robust', got {self.coupling!r}")
         if self.memory_budget <= 0:
             raise ValueError(f"AbstractionOptions.memory_budget must be > 0, got {self.memory_budget}")
 
@@ -190,16 +197,6 @@ class Abstraction:
 
 
 # ---------------------------------------------------------------------------------------------------
-def flow_operators(A: np.ndarray, B: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """``Φ = e^{Aτ}`` and ``Γ = ∫₀^τ e^{As} ds · B`` from one matrix exponential."""
-    n, q = A.shape[0], B.shape[1]
-    M = np.zeros((n + q, n + q))
-    M[:n, :n] = A
-    M[:n, n:] = B
-    F = expm(M * tau)
-    return F[:n, :n], F[:n, n:]
-
-
 def predict_size(states: Grid, inputs: Grid, relative: np.ndarray | None = None) -> dict:
     """Predicted pairs and bytes of the post arrays before anything is built."""
     n = states.dim
@@ -283,7 +280,8 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
         A, B, E, c0 = system.affine_matrices
         Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
         Gu, Gw, gc = G[:, :system.m], G[:, system.m:system.m + system.p], G[:, -1]
-        r_const = np.abs(Gw) @ wr + (np.abs(Phi) @ states.eta if growth else 0.0)
+        w_gain = np.abs(Gw) if options.coupling == "grid" else robust_input_gain(A, E, tau)
+        r_const = w_gain @ wr + (np.abs(Phi) @ states.eta if growth else 0.0)
         uterm = U @ Gu.T + Gw @ wc + gc  # (M, n)
         step = max(1, options.chunk_pairs // max(M, 1))
         for s in range(0, n_slices, step):
@@ -308,8 +306,9 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
         hi_arr[:] = np.clip(np.where(ok[..., None], hi, big), np.iinfo(itype).min, big)
         valid &= ok
     key = _content_key(system, states, inputs, tau, options.relation, (wl, wu),
-                       f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}")
+                       f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}|{options.coupling}")
     params = {"tau": tau, "eta": states.eta.tolist(), "omega": inputs.eta.tolist(), "relation": options.relation,
+              "coupling": options.coupling,
               "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method}
     stats = {"seconds": time.perf_counter() - t0, **size}
     return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,

@@ -22,6 +22,25 @@ Hence
 
 with ``I = τ(1−e^{−λτ})/λ`` (paper) or ``τ/λ − (1−e^{−λτ})/λ²`` (integrated).  ``‖ε̃_i‖`` is the
 ∞-norm ``max_{j∈N(i)} ε_j`` in the ∞ convention and the Euclidean norm of (ε_j) in the paper's.
+
+*Robust coupling (a sharper alternative, ``coupling='robust'``).*  The paper's abstraction takes,
+for synthesis, the union of its posts over all ŵ anyway (ŵ is adversarial).  If instead each post
+encloses the successors of the cell centre under *every* measurable w(·) with values in W' (the
+neighbours' X'; for affine f the extra width is ``∫₀^τ|e^{As}E|ds · w_r`` instead of
+``|Γ_w| w_r``, nearly equal for small τ), then let z be the abstract centre's successor under the
+*real* w(·).  Both trajectories see the same disturbance, so ``Δw ≡ 0`` in the Lyapunov inequality:
+
+    V(q', z) ≤ e^{−λτ} αε + (1 − e^{−λτ})/λ · σ_u ω,
+
+and some stored x̂' within η of z gives V(q', x̂') ≤ V(q', z) + γη.  Hence the condition
+
+    γ_i η_i ≤ (1−e^{−λ_iτ})/λ_i · [λ_i α_i ε_i − σ_u,i ω_i],   η_i ≤ α_i ε_i/ᾱ_i,
+
+with no coupling term at all: every subsystem is tuned on its own, no small-gain condition is
+needed, and Def. 3 holds for every ε̃ (the posts ignore ŵ).  The price is posts sized for W' rather
+than for the neighbours' grid hull — the same boxes up to O(τ²).  The compositional argument is an
+assume–guarantee induction: each controller keeps its state in B_i ⊆ X'_i as long as its
+neighbours stay in theirs, so at the first exit time nobody has left.
 """
 
 from __future__ import annotations
@@ -93,8 +112,13 @@ class EtaBound:
 
 
 def eta_bound(constants: dict, names, edges, *, tau: float, epsilon, omega,
-              intersample: Intersample = "integrated", psi_key: str = "psi_cw", norm: str = "inf") -> EtaBound:
+              intersample: Intersample = "integrated", psi_key: str = "psi_cw", norm: str = "inf",
+              coupling: str = "grid") -> EtaBound:
     """Cor. 1 upper bound on η_i for all subsystems at once.
+
+    ``coupling='robust'``: the abstraction's post already covers every measurable coupling signal in
+    W' (``AbstractionOptions(coupling='robust')``), so compare the real successor with the abstract
+    flow under the *same* w(·): the σ_d‖ε̃‖ and ψ terms vanish (see the module docstring).
 
     ``constants``: arrays of shape ``(N,)`` keyed 'lam', 'alpha_lo', 'alpha_hi', 'gamma', 'sigma_u',
     'sigma_d' and ``psi_key`` (e.g. :meth:`designer.certify.Certification.arrays`, or hand-given);
@@ -114,11 +138,14 @@ def eta_bound(constants: dict, names, edges, *, tau: float, epsilon, omega,
     lam = c["lam"]
     g = -np.expm1(-lam * tau) / lam
     et = neighbour_norm(eps, np.asarray(edges).reshape(-1, 2), N, norm)
+    if coupling not in ("grid", "robust"):
+        raise ValueError(f"coupling must be 'grid' or 'robust', got {coupling!r}")
+    live = 1.0 if coupling == "grid" else 0.0
     terms = {
         "lam_alpha_eps": lam * c["alpha_lo"] * eps,
         "sigma_u_omega": c["sigma_u"] * om,
-        "sigma_d_eps": c["sigma_d"] * et,
-        "psi_tau": c[psi_key] * intersample_factor(lam, tau, intersample) / g,
+        "sigma_d_eps": live * c["sigma_d"] * et,
+        "psi_tau": live * c[psi_key] * intersample_factor(lam, tau, intersample) / g,
     }
     bracket = terms["lam_alpha_eps"] - terms["sigma_u_omega"] - terms["sigma_d_eps"] - terms["psi_tau"]
     eta_rel = g * bracket / c["gamma"]

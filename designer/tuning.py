@@ -25,10 +25,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
 
 from .certify import Certification
 from .conditions import eta_bound, intersample_factor
+from .linear import flow_operators, robust_input_gain
 
 __all__ = ["TuningOptions", "Design", "DesignInfeasible", "tune"]
 
@@ -44,7 +44,9 @@ class TuningOptions:
     ``tau_range``: scanned interval (log grid of ``tau_points``, then ``golden_steps`` refinements);
     ``max_inputs``: cap on input grid points per input axis; ``target_fraction``: ε + η may use this
     fraction of the target's ∞-inradius; ``epsilon_max``: optional absolute cap on every ε (e.g. to
-    keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound);
+    keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound); ``coupling``: ``'grid'`` (the
+    paper's Cor. 1), ``'robust'`` (posts for every coupling signal in W', no coupling term) or
+    ``'auto'`` (both, keep the smaller);
     ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond).
     """
 
@@ -52,11 +54,12 @@ class TuningOptions:
     tau_points: int = 13
     golden_steps: int = 8
     max_inputs: int = 101
-    target_fraction: float = 0.9
+    target_fraction: float = 0.5
     epsilon_max: float | None = None
     eta_max: float | None = None
     intersample: str = "integrated"
     psi: str = "psi_cw"
+    coupling: str = "auto"
     memory_budget: int = 12 << 30
     solver: str = "CLARABEL"
 
@@ -70,6 +73,8 @@ class TuningOptions:
             raise ValueError(f"TuningOptions.max_inputs must be >= 2, got {self.max_inputs}")
         if not 0 < self.target_fraction <= 1:
             raise ValueError(f"TuningOptions.target_fraction must be in (0, 1], got {self.target_fraction}")
+        if self.coupling not in ("auto", "grid", "robust"):
+            raise ValueError(f"TuningOptions.coupling must be 'auto', 'grid' or 'robust', got {self.coupling!r}")
         if self.intersample not in ("integrated", "paper") or self.psi not in ("psi", "psi_cw"):
             raise ValueError("TuningOptions.intersample must be 'integrated'|'paper' and psi 'psi'|'psi_cw'")
 
@@ -94,13 +99,14 @@ class Design:
     binding: dict
     sizes: dict
     scan: list
+    coupling: str = "grid"
     stats: dict = field(default_factory=dict)
 
     @property
     def status(self) -> str:
         rows = [self.sizes[self.names[i]] for i in self.distinct_rows()]
         tot = sum(v["pairs"] for v in rows)
-        return (f"design: τ = {self.tau:.4g}, {len(rows)} distinct abstractions, {tot:.3g} (state, input) "
+        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g}, {len(rows)} distinct abstractions, {tot:.3g} (state, input) "
                 f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted")
 
     def distinct_rows(self) -> list[int]:
@@ -111,7 +117,7 @@ class Design:
 
     def to_dict(self) -> dict:
         rows = self.distinct_rows()
-        return {"tau": self.tau, "status": self.status,
+        return {"tau": self.tau, "coupling": self.coupling, "status": self.status,
                 "subsystems": {self.names[i]: {"epsilon": float(self.epsilon[i]), "omega": float(self.omega[i]),
                                                "eta": float(self.eta[i]), "eta_bound": float(self.eta_bound[i]),
                                                "binding": self.binding[self.names[i]], **self.sizes[self.names[i]]}
@@ -145,17 +151,17 @@ def _groups(cert: Certification) -> np.ndarray:
     return np.array([uniq.setdefault(s.key, len(uniq)) for s in cert.subsystems])
 
 
-def _spread(cert: Certification, i: int, tau: float) -> np.ndarray:
-    """r = |Γ_w| w_r: half-width of the successor box over the coupling range (affine), else 0."""
+def _spread(cert: Certification, i: int, tau: float, coupling: str) -> np.ndarray:
+    """Half-width of the successor box over the coupling range (affine f; 0 otherwise):
+    ``|Γ_w| w_r`` (grid coupling) or ``∫₀^τ|e^{As}E|ds · w_r`` (robust coupling)."""
     net = cert.network
     s = net.systems[i]
     if not s.p or not s.is_affine:
         return np.zeros(s.n)
     A, _, E, _ = s.affine_matrices
-    n, p = s.n, s.p
-    M = np.zeros((n + p, n + p))
-    M[:n, :n], M[:n, n:] = A, E
-    Gw = expm(M * tau)[:n, n:]
+    if coupling == "robust":
+        return robust_input_gain(A, E, tau) @ net.W(s.name).radius
+    _, Gw = flow_operators(A, E, tau)
     return np.abs(Gw) @ net.W(s.name).radius
 
 
@@ -168,7 +174,7 @@ def _target_room(net, name) -> float:
     return float(spec.room(X.lower, X.upper))
 
 
-def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays):
+def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling):
     import cvxpy as cp
 
     net = cert.network
@@ -183,16 +189,19 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays):
     I = intersample_factor(lam, tau, opts.intersample)
     edges = net.edges()
     nb_pairs = {(int(groups[i]), int(groups[j])) for i, j in edges}
-    for a, b in nb_pairs:
-        cons.append(t[a] >= eps[b])
+    if coupling == "grid":
+        for a, b in nb_pairs:
+            cons.append(t[a] >= eps[b])
     terms = {}
     obj = 0
     for gi, i in enumerate(rows):
         s = net.systems[i]
         c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
         # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint)
-        lhs = c["gamma"] * eta[gi] + g[gi] * c["sigma_u"] * om[gi] + c[opts.psi] * I[gi]
-        if c["sigma_d"] > 0 and any(a == gi for a, _ in nb_pairs):
+        lhs = c["gamma"] * eta[gi] + g[gi] * c["sigma_u"] * om[gi]
+        if coupling == "grid" and c[opts.psi] > 0:
+            lhs = lhs + c[opts.psi] * I[gi]
+        if coupling == "grid" and c["sigma_d"] > 0 and any(a == gi for a, _ in nb_pairs):
             lhs = lhs + g[gi] * c["sigma_d"] * t[gi]
         terms[gi] = [lhs <= g[gi] * lam[gi] * c["alpha_lo"] * eps[gi],
                      c["alpha_hi"] * eta[gi] <= c["alpha_lo"] * eps[gi]]
@@ -206,7 +215,7 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays):
         if opts.eta_max is not None:
             cons.append(eta[gi] <= opts.eta_max)
         # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
-        r = _spread(cert, i, tau)
+        r = _spread(cert, i, tau, coupling)
         coef = float(np.prod(s.X.radius) * np.prod(s.U.radius))
         poly = np.array([1.0])  # coefficients of η^{-j}: Π_k (2 + r_k η^{-1})
         for rk in r:
@@ -233,7 +242,7 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays):
     return float(prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
 
 
-def _diagnose(cert, groups, rows, opts, room, arrays) -> str:
+def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner."""
     net = cert.network
     worst = None
@@ -249,8 +258,9 @@ def _diagnose(cert, groups, rows, opts, room, arrays) -> str:
         nb = [net.index(j) for j in net.neighbours(s.name)]
         et = max([eps_max] + [0.0]) if nb else 0.0
         g = -np.expm1(-lam * tau) / lam
-        terms = {"σ_u·ω": arrays["sigma_u"][i] * om, "σ_d·‖ε̃‖": arrays["sigma_d"][i] * et,
-                 "ψ·τ": arrays[opts.psi][i] * intersample_factor(lam, tau, opts.intersample) / g}
+        live = 1.0 if coupling == "grid" else 0.0
+        terms = {"σ_u·ω": arrays["sigma_u"][i] * om, "σ_d·‖ε̃‖": live * arrays["sigma_d"][i] * et,
+                 "ψ·τ": live * arrays[opts.psi][i] * intersample_factor(lam, tau, opts.intersample) / g}
         margin = lam * arrays["alpha_lo"][i] * eps_max - sum(terms.values())
         if worst is None or margin < worst[0]:
             worst = (margin, s.name, max(terms, key=terms.get), terms, lam * arrays["alpha_lo"][i] * eps_max)
@@ -260,41 +270,25 @@ def _diagnose(cert, groups, rows, opts, room, arrays) -> str:
             f"but {shown} — the term {term} kills it (weaken the coupling, shrink X'/U', or allow a larger ε)")
 
 
-def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> Design:
-    """Choose τ, ε, ω, η for every subsystem; raise :class:`DesignInfeasible` naming the cause."""
-    import cvxpy as cp  # noqa: F401 - fail early with a clear ImportError
-
-    t0 = time.perf_counter()
-    net = cert.network
-    if not cert.smallgain.ok:
-        raise DesignInfeasible(cert.smallgain.status)
-    groups = _groups(cert)
-    G = int(groups.max()) + 1
-    rows = [int(np.flatnonzero(groups == g)[0]) for g in range(G)]
-    arrays = cert.arrays()
-    room = [_target_room(net, net.names[i]) for i in rows]
-    for gi, i in enumerate(rows):
-        if room[gi] <= 0:
-            raise DesignInfeasible(f"subsystem {net.names[i]!r}: the target has no interior (∞-inradius 0) — "
-                                   "no ε > 0 leaves it non-empty after deflation")
+def _search_tau(cert, groups, rows, options, room, arrays, coupling):
+    """Log-grid scan of τ, then golden-section refinement; returns (best (τ, result) or None, scan)."""
     lo, hi = options.tau_range
     taus = np.geomspace(lo, hi, options.tau_points) if hi > lo else np.array([lo])
-    scan, best = [], None
-    cache = {}
+    scan, cache = [], {}
 
     def evaluate(tau):
         if tau not in cache:
-            cache[tau] = _solve_fixed_tau(cert, groups, float(tau), options, rows, room, arrays)
+            cache[tau] = _solve_fixed_tau(cert, groups, float(tau), options, rows, room, arrays, coupling)
             scan.append((float(tau), cache[tau][0] if cache[tau] else float("inf")))
         return cache[tau]
 
+    best = None
     for tau in taus:
         r = evaluate(tau)
         if r is not None and (best is None or r[0] < best[1][0]):
             best = (tau, r)
     if best is None:
-        raise DesignInfeasible(_diagnose(cert, groups, rows, options, room, arrays))
-    # golden-section refinement on log τ around the best grid point
+        return None, scan
     k = int(np.argmin(np.abs(taus - best[0])))
     a = math.log(taus[max(k - 1, 0)])
     b = math.log(taus[min(k + 1, len(taus) - 1)])
@@ -315,12 +309,47 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     for tau, r in cache.items():
         if r is not None and r[0] < best[1][0]:
             best = (tau, r)
-    tau, (objv, eps_g, om_g, eta_g, binding_g) = best
+    return best, scan
+
+
+def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> Design:
+    """Choose τ, ε, ω, η for every subsystem; raise :class:`DesignInfeasible` naming the cause.
+
+    ``options.coupling='auto'`` tunes both the paper's grid coupling (Cor. 1 with ε̃ and ψ, small-gain
+    required) and the robust coupling (no coupling term), and keeps the smaller predicted abstraction;
+    the other's objective is reported in ``stats['alternatives']``.
+    """
+    t0 = time.perf_counter()
+    net = cert.network
+    groups = _groups(cert)
+    G = int(groups.max()) + 1
+    rows = [int(np.flatnonzero(groups == g)[0]) for g in range(G)]
+    arrays = cert.arrays()
+    room = [_target_room(net, net.names[i]) for i in rows]
+    for gi, i in enumerate(rows):
+        if room[gi] <= 0:
+            raise DesignInfeasible(f"subsystem {net.names[i]!r}: the target has no interior inside the safe set "
+                                   "(∞-inradius 0) — no ε > 0 leaves it non-empty after deflation")
+    modes = ("grid", "robust") if options.coupling == "auto" else (options.coupling,)
+    results, reasons = {}, {}
+    for mode in modes:
+        if mode == "grid" and not cert.smallgain.ok:
+            reasons[mode] = cert.smallgain.status
+            continue
+        best, scan = _search_tau(cert, groups, rows, options, room, arrays, mode)
+        if best is None:
+            reasons[mode] = _diagnose(cert, groups, rows, options, room, arrays, mode)
+        else:
+            results[mode] = (best, scan)
+    if not results:
+        raise DesignInfeasible("; ".join(f"[{m}] {r}" for m, r in reasons.items()))
+    coupling = min(results, key=lambda m: results[m][0][1][0])
+    (tau, (objv, eps_g, om_g, eta_g, binding_g)), scan = results[coupling]
     tau = float(tau)
     eps, om = eps_g[groups], om_g[groups]
     # η: a hair below the bound so rounding cannot cross it, then re-checked by the same formula
     eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
-                   intersample=options.intersample, psi_key=options.psi)
+                   intersample=options.intersample, psi_key=options.psi, coupling=coupling)
     eta = np.minimum(eta_g[groups], eb.eta) * (1 - 1e-9)
     if np.any(eta <= 0) or np.any(eta > eb.eta):
         raise DesignInfeasible("tuning produced η outside the Cor. 1 bound (numerical failure); "
@@ -330,11 +359,10 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         s = net.systems[i]
         n_states = int(np.prod(np.floor(2 * s.X.radius / (2 * eta[i]) + 1e-9) + 1))
         n_inputs = int(np.prod(np.floor(2 * s.U.radius / (2 * om[i]) + 1e-9) + 1))
-        r = _spread(cert, i, tau)
+        r = _spread(cert, i, tau, coupling)
         post = float(np.prod(r / eta[i] + 2))
         pairs = n_states * n_inputs
-        corners = 2 ** s.n
-        bytes_ = pairs * (2 * s.n * 2 + 1 + corners * 4 + 4 + 1)
+        bytes_ = pairs * (2 * s.n * 2 + 1 + 2 ** s.n * 4 + 4 + 1)
         for j in np.flatnonzero(groups == gi):
             sizes[net.names[j]] = {"states": n_states, "inputs": n_inputs, "pairs": pairs,
                                    "transitions": pairs * post, "bytes": bytes_}
@@ -344,6 +372,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
                 f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
                 f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — allow fewer inputs "
                 "(max_inputs), a larger ε (epsilon_max) or more memory")
+    alternatives = {m: results[m][0][1][0] for m in results}
+    alternatives.update({m: reasons[m] for m in reasons})
     stats = {"seconds": time.perf_counter() - t0, "objective_transitions": objv, "distinct": G,
-             "programs": len(cache)}
-    return Design(tuple(net.names), tau, eps, om, eta, eb.eta, groups, cert, binding, sizes, scan, stats)
+             "programs": sum(len(results[m][1]) for m in results), "alternatives": alternatives}
+    return Design(tuple(net.names), tau, eps, om, eta, eb.eta, groups, cert, binding, sizes, scan, coupling, stats)
