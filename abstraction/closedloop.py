@@ -29,7 +29,7 @@ from designer.tuning import Design
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
-from .synthesis import Controller, solve_reach_avoid
+from .synthesis import Controller, HashMismatch, _key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
 
 __all__ = ["LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
@@ -87,54 +87,74 @@ def _coupling_hull(net: Network, design: Design, members) -> tuple[np.ndarray, n
     return lo, hi
 
 
+def _build_local(network: Network, design: Design, i: int, memory_budget: int):
+    """Grids, abstraction, inter-sample mask and abstract spec of the distinct subsystem of row i."""
+    name = network.names[i]
+    sysm = network.systems[i]
+    spec = network.specs.get(name)
+    if not isinstance(spec, ReachAvoid):
+        raise ValueError(f"subsystem {name!r}: no ReachAvoid spec in network.specs")
+    members = np.flatnonzero(design.groups == design.groups[i])
+    states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
+    inputs = Grid.from_box(sysm.U.lower, sysm.U.upper, design.omega[i])
+    W = network.W(name) if sysm.p else None
+    if W is None:
+        wl = wu = None
+    elif design.coupling == "robust":   # posts for every coupling signal in the neighbours' X'
+        wl, wu = W.lower, W.upper
+    else:                               # the paper: ŵ over the neighbours' grid values
+        wl, wu = _coupling_hull(network, design, members)
+    ts = time.perf_counter()
+    ab = abstract(sysm, states, inputs, tau=design.tau, w_lower=wl, w_upper=wu,
+                  options=AbstractionOptions(memory_budget=memory_budget, coupling=design.coupling))
+    ta = time.perf_counter()
+    eps = float(design.epsilon[i])
+    if sysm.is_affine:
+        allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
+                                      w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
+        asp = abstract_spec(states, spec, epsilon=eps, name=name)
+    else:  # the paper's envelope: deflate the safe set by χτ/2
+        chi = design.certification[name].chi.upper
+        allowed = np.ones((states.size, inputs.size), bool)
+        asp = abstract_spec(states, spec, epsilon=eps, chi_tau_half=chi * design.tau / 2, name=name)
+    tb = time.perf_counter()
+    return states, inputs, ab, allowed, spec, asp, eps, {"abstraction_s": ta - ts, "intersample_s": tb - ta}
+
+
 def synthesize_network(network: Network, design: Design, *, progress: Progress | None = None,
-                       memory_budget: int = 12 << 30) -> NetworkControllers:
-    """One abstraction (disturbance bisimulation) + reach-avoid controller per distinct subsystem."""
+                       memory_budget: int = 12 << 30, controllers: dict | None = None) -> NetworkControllers:
+    """One abstraction + reach-avoid controller per distinct subsystem.
+
+    ``controllers``: optional ``{name: Controller}`` loaded from disk (``dbsynth verify``); each must
+    carry the content hash of the rebuilt abstraction and spec, else :class:`HashMismatch` is raised.
+    """
     t0 = time.perf_counter()
     rows = design.distinct_rows()
     by_group: dict[int, LocalSolution] = {}
     for k, i in enumerate(rows):
         name = network.names[i]
-        sysm = network.systems[i]
-        spec = network.specs.get(name)
-        if not isinstance(spec, ReachAvoid):
-            raise ValueError(f"subsystem {name!r}: no ReachAvoid spec in network.specs")
-        members = np.flatnonzero(design.groups == design.groups[i])
         if progress:
             progress(f"abstraction {name} ({design.sizes[name]['pairs']:.3g} pairs)", k, len(rows))
-        ts = time.perf_counter()
-        states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
-        inputs = Grid.from_box(sysm.U.lower, sysm.U.upper, design.omega[i])
-        if sysm.p:
-            wl, wu = _coupling_hull(network, design, members)
-            W = network.W(name)
-        else:
-            wl = wu = None
-            W = None
-        ab = abstract(sysm, states, inputs, tau=design.tau, w_lower=wl, w_upper=wu,
-                      options=AbstractionOptions(memory_budget=memory_budget))
-        ta = time.perf_counter()
-        eps = float(design.epsilon[i])
-        if sysm.is_affine:
-            allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
-                                          w_lower=None if W is None else W.lower,
-                                          w_upper=None if W is None else W.upper)
-            asp = abstract_spec(states, spec, epsilon=eps, name=name)
-        else:  # the paper's envelope: deflate the safe set by χτ/2
-            chi = design.certification[name].chi.upper
-            allowed = np.ones((states.size, inputs.size), bool)
-            asp = abstract_spec(states, spec, epsilon=eps, chi_tau_half=chi * design.tau / 2, name=name)
+        states, inputs, ab, allowed, spec, asp, eps, st = _build_local(network, design, i, memory_budget)
         tb = time.perf_counter()
         if progress:
             progress(f"synthesis {name}", k, len(rows))
-        ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
+        if controllers is not None:
+            ctrl = controllers[name]
+            expect = _key(ab, "reach-avoid", asp.target, asp.safe, allowed)
+            if ctrl.key != expect:
+                raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
+                                   f"now hash to {expect} — rerun `dbsynth run`")
+        else:
+            ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
         if ctrl.domain_size == 0:
             raise ValueError(ctrl.status)
         te = time.perf_counter()
         by_group[int(design.groups[i])] = LocalSolution(
             name, states, inputs, ab, allowed, spec, asp, ctrl, eps,
-            {"abstraction_s": ta - ts, "intersample_s": tb - ta, "synthesis_s": te - tb,
-             "pairs": ab.stats["pairs"], "domain": ctrl.domain_size, "states": states.size})
+            {**st, "synthesis_s": te - tb, "pairs": ab.stats["pairs"], "domain": ctrl.domain_size,
+             "states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
+             "invariant": int(ctrl.invariant.sum()), "allowed_fraction": float(allowed.mean())})
     locs = tuple(by_group[int(g)] for g in design.groups)
     return NetworkControllers(network, design, locs, {"seconds": time.perf_counter() - t0})
 

@@ -110,8 +110,13 @@ class Certification:
         }
 
     def to_dict(self) -> dict:
-        return {"subsystems": [s.to_dict() for s in self.subsystems], "smallgain": self.smallgain.to_dict(),
-                "stats": self.stats}
+        """Distinct subsystems in full, the others by reference (``same_as``)."""
+        first: dict[str, str] = {}
+        for s in self.subsystems:
+            first.setdefault(s.key, s.name)
+        return {"subsystems": [s.to_dict() for s in self.subsystems if first[s.key] == s.name],
+                "same_as": {s.name: first[s.key] for s in self.subsystems},
+                "smallgain": self.smallgain.to_dict(), "stats": self.stats}
 
     def table(self, names: list[str] | None = None) -> str:
         """A fixed-width table of certificates and bounds (one row per distinct subsystem by default)."""

@@ -1,0 +1,150 @@
+"""The whole job: certify → tune → abstract + synthesize → simulate and verify (what ``dbsynth run`` does).
+
+Tuning sees the paper's conditions but not the dynamics of the spec (whether the deflated target can
+be reached and the safe set kept at that τ); so the pipeline closes the loop: when a distinct
+subsystem's winning domain covers less than ``min_domain_fraction`` of its abstract safe set, τ's
+upper limit is lowered (×``tau_shrink``) and the design is tuned again; when a deflated set comes out
+empty, the share of the target's inradius that ε may use is lowered.  Every retry is logged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from designer.certify import Certification, CertifyOptions, certify
+from designer.conditions import eta_bound
+from designer.model import Network
+from designer.tuning import Design, TuningOptions, tune
+
+from .closedloop import ClosedLoopResult, NetworkControllers, simulate, synthesize_network
+from .spec import EmptySpecError
+
+__all__ = ["RunOptions", "RunResult", "design_network", "run", "paper_hand_choice"]
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options of :func:`run`; ``tuning`` is passed to :func:`designer.tune`."""
+
+    certify: CertifyOptions = field(default_factory=CertifyOptions)
+    tuning: TuningOptions = field(default_factory=lambda: TuningOptions(tau_range=(0.02, 0.25)))
+    runs: int = 5
+    seed: int = 0
+    substeps: int = 20
+    min_domain_fraction: float = 0.2
+    retries: int = 5
+    tau_shrink: float = 0.6
+    memory_budget: int = 12 << 30
+
+    def __post_init__(self) -> None:
+        if self.runs < 1:
+            raise ValueError(f"RunOptions.runs must be >= 1, got {self.runs}")
+        if not 0 <= self.min_domain_fraction < 1:
+            raise ValueError(f"RunOptions.min_domain_fraction must be in [0, 1), got {self.min_domain_fraction}")
+        if not 0 < self.tau_shrink < 1:
+            raise ValueError(f"RunOptions.tau_shrink must be in (0, 1), got {self.tau_shrink}")
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    certification: Certification
+    design: Design
+    controllers: NetworkControllers
+    closed_loop: ClosedLoopResult | None
+    log: list[str]
+    times: dict
+
+
+def design_network(network: Network, *, options: RunOptions = RunOptions(),
+                   progress: Progress | None = None) -> tuple[Certification, Design, NetworkControllers, list[str]]:
+    """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small."""
+    log: list[str] = []
+    if progress:
+        progress("certify", 0, 1)
+    cert = certify(network, options=options.certify)
+    log.append(f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct) in "
+               f"{cert.stats['seconds']:.2f} s; {cert.smallgain.status}")
+    topt = options.tuning
+    last_error: Exception | None = None
+    for attempt in range(options.retries + 1):
+        if progress:
+            progress("tune", attempt, options.retries + 1)
+        design = tune(cert, options=topt)
+        log.append(f"tuned: {design.status}")
+        try:
+            ctrls = synthesize_network(network, design, progress=progress, memory_budget=options.memory_budget)
+        except EmptySpecError as exc:
+            last_error = exc
+            topt = replace(topt, target_fraction=topt.target_fraction * 0.7)
+            log.append(f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
+            continue
+        small = []
+        for loc in ctrls.distinct:
+            frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
+            if frac < options.min_domain_fraction:
+                small.append(f"{loc.name} ({frac:.1%})")
+        if not small:
+            return cert, design, ctrls, log
+        new_hi = max(topt.tau_range[0], design.tau * options.tau_shrink)
+        log.append(f"retry: winning domain below {options.min_domain_fraction:.0%} of the safe set for "
+                   f"{', '.join(small)} at τ = {design.tau:.4g}; lowering τ's upper limit to {new_hi:.4g}")
+        if new_hi <= topt.tau_range[0] * (1 + 1e-12) and design.tau <= topt.tau_range[0] * (1 + 1e-12):
+            break
+        topt = replace(topt, tau_range=(min(topt.tau_range[0], new_hi), new_hi))
+        last_error = ValueError(f"winning domains too small: {', '.join(small)}")
+    raise ValueError(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
+                     f"after {options.retries} retries ({last_error}) — relax the spec or the fraction")
+
+
+def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,
+        verify: bool = True) -> RunResult:
+    """The whole pipeline; ``verify=False`` stops after synthesis."""
+    t0 = time.perf_counter()
+    cert, design, ctrls, log = design_network(network, options=options, progress=progress)
+    t1 = time.perf_counter()
+    cl = None
+    if verify:
+        cl = simulate(ctrls, runs=options.runs, seed=options.seed, substeps=options.substeps, progress=progress)
+        log.append(cl.status)
+    t2 = time.perf_counter()
+    return RunResult(cert, design, ctrls, cl, log, {"design_s": t1 - t0, "simulate_s": t2 - t1, "total_s": t2 - t0})
+
+
+def paper_hand_choice(cert: Certification, design: Design, *, tau: float = 0.1, omega: float = 0.1,
+                      epsilon: float = 0.7) -> dict:
+    """States the paper's hand choice (τ, ω, ε) would need under the same sound bounds, beside the tuned design.
+
+    η comes from Cor. 1 (grid coupling, sound ∞-norm constants) and, for comparison, from the robust
+    coupling; the deflated-target check uses the same room as the tuner.
+    """
+    net = cert.network
+    ar = cert.arrays()
+    out = {"tau": tau, "omega": omega, "epsilon": epsilon}
+    rows = design.distinct_rows()
+    tuned_states = sum(design.sizes[net.names[i]]["states"] for i in rows)
+    out["tuned_states"] = tuned_states
+    for coupling in ("grid", "robust"):
+        eb = eta_bound(ar, net.names, net.edges(), tau=tau, epsilon=epsilon, omega=omega, coupling=coupling)
+        per, total, feasible = {}, 0, True
+        for i in rows:
+            s = net.systems[i]
+            e = eb.eta[i]
+            if e <= 0:
+                feasible = False
+                per[net.names[i]] = None
+                continue
+            st = int(np.prod(np.floor(2 * s.X.radius / (2 * e) + 1e-9) + 1))
+            per[net.names[i]] = {"eta": float(e), "states": st}
+            total += st
+        rooms = {net.names[i]: float(net.specs[net.names[i]].room(net.systems[i].X.lower, net.systems[i].X.upper))
+                 for i in rows if net.names[i] in net.specs}
+        out[coupling] = {"per_subsystem": per, "total_states": total if feasible else None, "feasible_eta": feasible,
+                         "target_survives": all(epsilon < r for r in rooms.values()),
+                         "ratio_vs_tuned": (total / tuned_states) if feasible and tuned_states else None}
+    return out

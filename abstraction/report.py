@@ -1,0 +1,101 @@
+"""Write a run's outputs into a directory: report.md, report.json, controllers (.npz), figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .pipeline import RunResult, paper_hand_choice
+
+__all__ = ["write_outputs", "design_markdown"]
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return str(o)
+    return o
+
+
+def design_markdown(res: RunResult) -> str:
+    cert, design = res.certification, res.design
+    lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
+             f"Small gain: {cert.smallgain.status}", "",
+             "## Design (automatic tuning)", "", "```", design.table(), "```", "", design.status, ""]
+    alt = design.stats.get("alternatives", {})
+    if alt:
+        lines.append("Predicted total transitions per coupling mode: " + ", ".join(
+            f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: infeasible ({v})" for k, v in alt.items()))
+        lines.append("")
+    hc = paper_hand_choice(cert, design)
+    lines += ["## The paper's hand choice under the same sound bounds", "",
+              f"τ = {hc['tau']}, ω = {hc['omega']}, ε = {hc['epsilon']} (Sec. VIII):", ""]
+    for mode in ("grid", "robust"):
+        h = hc[mode]
+        if not h["feasible_eta"]:
+            lines.append(f"- {mode} coupling: Cor. 1 gives η ≤ 0 for some subsystem — infeasible.")
+        else:
+            lines.append(f"- {mode} coupling: {h['total_states']} states over the distinct subsystems "
+                         f"({h['ratio_vs_tuned']:.2f}× the tuned design's {hc['tuned_states']}); "
+                         f"the ε-deflated targets are {'non-empty' if h['target_survives'] else 'EMPTY'}.")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
+    """Everything goes to ``out`` (the caller makes it atomic by writing into a fresh directory)."""
+    from . import plotting  # matplotlib only here, never in the algorithm modules
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "controllers").mkdir(exist_ok=True)
+    ctrls = res.controllers
+    rows = []
+    for loc in ctrls.distinct:
+        i = ctrls.network.index(loc.name)
+        loc.controller.save(out / "controllers" / f"{loc.name}.npz", system=loc.name,
+                            tau=res.design.tau, eta=float(res.design.eta[i]), omega=float(res.design.omega[i]),
+                            epsilon=loc.epsilon, coupling=res.design.coupling)
+        st = loc.stats
+        rows.append(f"| {loc.name} | {st['states']} | {st['inputs']} | {st['pairs']:.3g} | {st['transitions']:.3g} | "
+                    f"{st['allowed_fraction']:.2f} | {st['domain']} | {st['invariant']} | {st['abstraction_s']:.2f} | "
+                    f"{st['intersample_s']:.2f} | {st['synthesis_s']:.2f} |")
+    md = [f"# dbsynth report — {meta.get('model', 'model')}", "",
+          f"{len(ctrls.network)} subsystems, {sum(s.n for s in ctrls.network.systems)} states.", "",
+          design_markdown(res),
+          "## Abstractions and controllers (one per distinct subsystem)", "",
+          "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | abstraction s | "
+          "tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
+    cl = res.closed_loop
+    figs = []
+    if cl is not None:
+        md += ["## Closed-loop verification", "", cl.status, ""]
+        rs = cl.reach_step
+        if (rs >= 0).any():
+            md.append(f"Reach times: mean {rs[rs >= 0].mean() * res.design.tau:.2f} s, max {rs.max() * res.design.tau:.2f} s "
+                      f"(τ = {res.design.tau:.4g}).")
+            md.append("")
+        show = cl.names[: min(len(cl.names), 6)]
+        plotting.closed_loop(cl, names=show, path=out / "fig4_closed_loop.png")
+        figs.append(("fig4_closed_loop.png", "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and "
+                     "abstract (blue) trajectories"))
+        plotting.all_trajectories(cl, path=out / "fig5_all_trajectories.png")
+        figs.append(("fig5_all_trajectories.png", f"Fig. 5: all recorded trajectories ({len(cl.names)} subsystems)"))
+    plotting.design_sizes(res.design, path=out / "design.png")
+    figs.append(("design.png", "Tuned parameters and the τ scan of predicted abstraction size"))
+    md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs] + ["", "## Log", ""]
+    md += [f"- {line}" for line in res.log] + ["", f"Times: " + ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())]
+    (out / "report.md").write_text("\n".join(md) + "\n")
+    report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),
+              "paper_hand_choice": paper_hand_choice(res.certification, res.design),
+              "abstractions": {loc.name: loc.stats for loc in ctrls.distinct},
+              "closed_loop": None if cl is None else cl.to_dict(), "log": res.log, "times": res.times}
+    (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))
