@@ -54,8 +54,10 @@ def load_model(spec: str | None, pairs: int | None):
 def _progress():
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    from rich.console import Console
+
     p = Progress(TextColumn("{task.description:<42}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                 TimeRemainingColumn(), transient=False, console=None)
+                 TimeRemainingColumn(), transient=True, console=Console(stderr=True))
     tasks: dict[str, int] = {}
 
     def cb(stage: str, k: int, n: int) -> None:
@@ -97,14 +99,15 @@ def _commit(tmp: Path, out: Path) -> None:
     tmp.rename(out)
 
 
-def _run(model, pairs, out, runs, seed, max_inputs, verify: bool):
+def _run(model, pairs, out, runs, seed, max_inputs, verify: bool, retries: int = 5):
     from abstraction.pipeline import RunOptions, run
     from abstraction.report import write_outputs
     from designer.tuning import TuningOptions
 
     t0 = time.perf_counter()
     net = load_model(model, pairs)
-    opts = RunOptions(runs=runs, seed=seed, tuning=TuningOptions(tau_range=(0.02, 0.25), max_inputs=max_inputs))
+    opts = RunOptions(runs=runs, seed=seed, retries=retries,
+                      tuning=TuningOptions(tau_range=(0.02, 0.25), max_inputs=max_inputs))
     tmp, final = _atomic_out(out)
     try:
         prog, cb = _progress()
@@ -127,10 +130,11 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
             out: Path = typer.Option(Path("dbsynth_out"), "--out", "-o", help="output directory"),
             runs: int = typer.Option(5, help="random initial states per subsystem"),
             seed: int = typer.Option(0, help="random seed of the initial states"),
-            max_inputs: int = typer.Option(101, help="cap on input grid points per input axis")) -> None:
+            max_inputs: int = typer.Option(101, help="cap on input grid points per input axis"),
+            retries: int = typer.Option(5, help="re-tunings with a smaller τ when a winning domain is too small")) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     try:
-        res, final = _run(model, pairs, out, runs, seed, max_inputs, verify=True)
+        res, final = _run(model, pairs, out, runs, seed, max_inputs, verify=True, retries=retries)
     except _known_errors() as exc:
         _fail(exc)
     cl = res.closed_loop

@@ -32,9 +32,17 @@ from .spec import AbstractSpec, abstract_spec
 from .synthesis import Controller, HashMismatch, _key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
 
-__all__ = ["LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
+__all__ = ["EmptyDomain", "LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
 
 Progress = Callable[[str, int, int], None]
+
+
+class EmptyDomain(ValueError):
+    """A distinct subsystem's controller has an empty winning domain."""
+
+    def __init__(self, name: str, message: str):
+        self.name = name
+        super().__init__(message)
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +156,7 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
         else:
             ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
         if ctrl.domain_size == 0:
-            raise ValueError(ctrl.status)
+            raise EmptyDomain(name, ctrl.status)
         te = time.perf_counter()
         by_group[int(design.groups[i])] = LocalSolution(
             name, states, inputs, ab, allowed, spec, asp, ctrl, eps,

@@ -20,7 +20,7 @@ from designer.conditions import eta_bound
 from designer.model import Network
 from designer.tuning import Design, TuningOptions, tune
 
-from .closedloop import ClosedLoopResult, NetworkControllers, simulate, synthesize_network
+from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, simulate, synthesize_network
 from .spec import EmptySpecError
 
 __all__ = ["RunOptions", "RunResult", "design_network", "run", "paper_hand_choice"]
@@ -84,11 +84,14 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             topt = replace(topt, target_fraction=topt.target_fraction * 0.7)
             log.append(f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
             continue
-        small = []
-        for loc in ctrls.distinct:
-            frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
-            if frac < options.min_domain_fraction:
-                small.append(f"{loc.name} ({frac:.1%})")
+        except EmptyDomain as exc:
+            small = [f"{exc.name} (empty)"]
+        else:
+            small = []
+            for loc in ctrls.distinct:
+                frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
+                if frac < options.min_domain_fraction:
+                    small.append(f"{loc.name} ({frac:.1%})")
         if not small:
             return cert, design, ctrls, log
         new_hi = max(topt.tau_range[0], design.tau * options.tau_shrink)
@@ -98,8 +101,12 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             break
         topt = replace(topt, tau_range=(min(topt.tau_range[0], new_hi), new_hi))
         last_error = ValueError(f"winning domains too small: {', '.join(small)}")
+    why = ""
+    grid_reason = design.stats.get("alternatives", {}).get("grid")
+    if isinstance(grid_reason, str):
+        why = f"; the paper's coupling mode is out too: {grid_reason}"
     raise ValueError(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
-                     f"after {options.retries} retries ({last_error}) — relax the spec or the fraction")
+                     f"after {attempt} retries ({last_error}){why}")
 
 
 def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,

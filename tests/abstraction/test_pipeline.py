@@ -1,0 +1,113 @@
+"""End to end on the cascade: tuned design, decentralized refinement, closed-loop verification, CLI."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import abstraction.closedloop as cl_mod
+from abstraction.cli import app
+from abstraction.closedloop import simulate, synthesize_network
+from abstraction.pipeline import RunOptions, paper_hand_choice, run
+from designer import cascade
+
+
+@pytest.fixture(scope="module")
+def result():
+    return run(cascade(1), options=RunOptions(runs=5, seed=3))
+
+
+def test_closed_loop_satisfies_every_spec(result):
+    cl = result.closed_loop
+    assert cl.ok, cl.status
+    assert cl.reach_step.shape == (5, 2) and np.all(cl.reach_step >= 0)
+    assert cl.max_relation_ratio <= 1.0
+    # dense-time check really looked at the trajectory: every recorded dense point is in its safe set
+    for i, name in enumerate(cl.names):
+        pts = cl.dense[:, :, cl.offsets[i]:cl.offsets[i] + 2].reshape(-1, 2)
+        assert np.all(cl.locals[i].spec.safe.contains(pts))
+
+
+def test_design_respects_cor1_and_beats_hand_choice(result):
+    d = result.design
+    assert np.all(d.eta <= d.eta_bound) and np.all(d.eta > 0)
+    hc = paper_hand_choice(result.certification, d)
+    # under sound bounds the paper's ε = 0.7 leaves an empty deflated target, and its grid-coupling
+    # η needs more states than the tuned design
+    assert not hc["grid"]["target_survives"]
+    assert hc["grid"]["total_states"] >= hc["tuned_states"]
+
+
+def test_closed_loop_check_has_teeth(result, monkeypatch):
+    """Posts that ignore the neighbours' motion (zero-width coupling hull) must be caught as violations."""
+    d = replace(result.design, coupling="grid")
+
+    def narrow(net, design, members):
+        lo, hi = cl_mod.__dict__["_orig_hull"](net, design, members)
+        c = 0.5 * (lo + hi)
+        return c, c
+
+    monkeypatch.setitem(cl_mod.__dict__, "_orig_hull", cl_mod._coupling_hull)
+    monkeypatch.setattr(cl_mod, "_coupling_hull", narrow)
+    ctrls = synthesize_network(result.controllers.network, d)
+    bad = simulate(ctrls, runs=5, seed=1)
+    assert bad.relation_violations > 0 and not bad.ok
+
+
+def test_cli_run_verify_and_refuse(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "o"
+    r = runner.invoke(app, ["run", "--pairs", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert (out / "report.md").exists() and (out / "fig4_closed_loop.png").exists()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["closed_loop"]["ok"] and rep["closed_loop"]["relation_violations"] == 0
+    r = runner.invoke(app, ["verify", str(out), "--runs", "3"])
+    assert r.exit_code == 0 and "all specs hold" in r.output
+    # a changed design no longer matches the saved controllers' content hash
+    name = next(iter(rep["design"]["subsystems"]))
+    rep["design"]["subsystems"][name]["eta"] *= 0.999
+    (out / "report.json").write_text(json.dumps(rep))
+    r = runner.invoke(app, ["verify", str(out)])
+    assert r.exit_code == 2 and "rerun `dbsynth run`" in r.output
+
+
+@pytest.mark.parametrize("model,needle", [
+    ("nosuch.module:fn", "cannot import module 'nosuch.module'"),
+    ("badmodels:unstable", "'pump_3': no quadratic δ-ISS certificate, best λ = -0.21"),
+    ("badmodels:tiny_target", "'s1_1': the target has no interior"),
+    ("badmodels:strong", "small-gain fails"),
+])
+def test_cli_bad_inputs_one_line_and_nothing_written(model, needle, tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "badmodels.py").write_text(BAD_MODELS)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["run", model, "--out", str(out), "--retries", "0"])
+    assert r.exit_code == 2
+    lines = [ln for ln in r.output.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and needle in lines[0], r.output
+    assert not out.exists() and not any(p.name.startswith(".out.tmp") for p in tmp_path.iterdir())
+
+
+BAD_MODELS = '''
+import casadi as ca
+from designer import cascade, Network, ControlSystem
+from designer.spec import ReachAvoid, BoxSet, Ellipsoid
+
+def strong():
+    return cascade(1, coupling=12.0)
+
+def unstable():
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    s = ControlSystem("pump_3", x, u, ca.SX(0, 1), ca.vertcat(0.21 * x[0] + x[1], -x[1] + u),
+                      ([-1, -1], [1, 1]), ([-1], [1]))
+    return Network((s,), {}, {"pump_3": ReachAvoid(Ellipsoid.ball([0, 0], 0.3), BoxSet([-1, -1], [1, 1]))})
+
+def tiny_target():
+    net = cascade(1)
+    specs = dict(net.specs)
+    specs["s1_1"] = ReachAvoid(Ellipsoid.ball([1.5, 0], 1e-6), specs["s1_1"].safe)
+    return Network(net.systems, net.couplings, specs)
+'''
