@@ -266,8 +266,11 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
             worst = (margin, s.name, max(terms, key=terms.get), terms, lam * arrays["alpha_lo"][i] * eps_max)
     margin, name, term, terms, lae = worst
     shown = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
+    hint = {"σ_u·ω": "allow more input grid points (max_inputs) or a smaller U'",
+            "σ_d·‖ε̃‖": "weaken the coupling, or use the robust coupling mode",
+            "ψ·τ": "lower τ's range, weaken the coupling, or use the robust coupling mode"}[term]
     return (f"no τ in {opts.tau_range} admits η > 0: subsystem {name!r} has λαε = {lae:.3g} at its largest ε, "
-            f"but {shown} — the term {term} kills it (weaken the coupling, shrink X'/U', or allow a larger ε)")
+            f"but {shown} — the term {term} kills it ({hint})")
 
 
 def _search_tau(cert, groups, rows, options, room, arrays, coupling):
@@ -350,7 +353,9 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     # η: a hair below the bound so rounding cannot cross it, then re-checked by the same formula
     eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
                    intersample=options.intersample, psi_key=options.psi, coupling=coupling)
-    eta = np.minimum(eta_g[groups], eb.eta) * (1 - 1e-9)
+    # one η per group (the copies share one grid): the smallest of its members' bounds
+    eta_grp = np.minimum(eta_g, [eb.eta[groups == g].min() for g in range(G)]) * (1 - 1e-9)
+    eta = eta_grp[groups]
     if np.any(eta <= 0) or np.any(eta > eb.eta):
         raise DesignInfeasible("tuning produced η outside the Cor. 1 bound (numerical failure); "
                                "narrow TuningOptions.tau_range")

@@ -1,0 +1,66 @@
+"""Automatic tuning: conditions hold at the tuned point, infeasibility names the cause."""
+
+import numpy as np
+import pytest
+
+from designer import DesignInfeasible, TuningOptions, cascade, certify, eta_bound, tune
+
+
+@pytest.fixture(scope="module")
+def cert3():
+    return certify(cascade(3))
+
+
+@pytest.mark.parametrize("coupling", ["grid", "robust"])
+def test_tuned_point_satisfies_cor1(cert3, coupling):
+    # grid coupling at the paper's sound bounds needs ~10⁸–10⁹ pairs: predicted only, never built here
+    d = tune(cert3, options=TuningOptions(coupling=coupling, tau_range=(0.02, 0.25), tau_points=7, golden_steps=3,
+                                          target_fraction=0.5, memory_budget=1 << 40))
+    net = cert3.network
+    eb = eta_bound(cert3.arrays(), net.names, net.edges(), tau=d.tau, epsilon=d.epsilon, omega=d.omega,
+                   coupling=coupling)
+    assert np.all(d.eta > 0) and np.all(d.eta <= eb.eta)
+    # identical subsystems share one parameter set; the target room is respected
+    for i, j in [(2, 4), (3, 5)]:
+        assert d.epsilon[i] == d.epsilon[j] and d.eta[i] == d.eta[j]
+    for n in (net.names[i] for i in d.distinct_rows()):
+        room = net.specs[n].room(net[n].X.lower, net[n].X.upper)
+        k = net.index(n)
+        assert d.epsilon[k] + d.eta[k] <= 0.5 * room * (1 + 1e-6)
+    assert d.coupling == coupling and len(d.distinct_rows()) == 3
+
+
+def test_auto_keeps_the_smaller_abstraction(cert3):
+    d = tune(cert3, options=TuningOptions(tau_range=(0.02, 0.25), tau_points=7, golden_steps=3))
+    alt = d.stats["alternatives"]
+    assert d.coupling == min(alt, key=alt.get)
+
+
+def test_input_cap_is_respected(cert3):
+    d = tune(cert3, options=TuningOptions(max_inputs=41, coupling="robust", tau_range=(0.05, 0.2), tau_points=4,
+                                          memory_budget=1 << 40))
+    for i in d.distinct_rows():
+        assert d.sizes[d.names[i]]["inputs"] <= 41
+
+
+def test_infeasible_names_subsystem_and_term():
+    cert = certify(cascade(1, coupling=2.5))
+    with pytest.raises(DesignInfeasible, match=r"subsystem 's2_1'.*the term σ_d·‖ε̃‖ kills it"):
+        tune(cert, options=TuningOptions(coupling="grid", tau_points=5, golden_steps=0))
+
+
+def test_too_few_inputs_names_the_input_term(cert3):
+    with pytest.raises(DesignInfeasible, match=r"σ_u·ω kills it \(allow more input grid points"):
+        tune(cert3, options=TuningOptions(max_inputs=11, coupling="robust", tau_points=4, golden_steps=0))
+
+
+def test_memory_refusal_before_building(cert3):
+    with pytest.raises(DesignInfeasible, match=r"GiB .* memory_budget"):
+        tune(cert3, options=TuningOptions(memory_budget=1 << 20, tau_points=4, golden_steps=0))
+
+
+def test_options_validate():
+    with pytest.raises(ValueError, match="coupling must be"):
+        TuningOptions(coupling="tight")
+    with pytest.raises(ValueError, match="tau_range"):
+        TuningOptions(tau_range=(0.3, 0.1))
