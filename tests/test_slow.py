@@ -1,0 +1,42 @@
+"""Slow benchmarks with their budgets (``make test-slow``; not run in CI)."""
+
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_million_state_abstraction_within_budget():
+    r = _load("large_abstraction").main(1000, 50)
+    assert r["states"] >= 10**6 and r["inputs"] >= 50
+    assert r["seconds"] < 300 and r["rss_gib"] < 24 and r["winning"] > 0
+
+
+@pytest.mark.slow
+def test_cascade_10000_pairs_completes():
+    from abstraction.pipeline import RunOptions, run
+    from designer import cascade
+
+    t0 = time.perf_counter()
+    res = run(cascade(10000), options=RunOptions(runs=5))
+    assert res.closed_loop.ok, res.closed_loop.status
+    print(f"N = 10000: {time.perf_counter() - t0:.1f} s, {res.closed_loop.status}")
+
+
+@pytest.mark.slow
+def test_vehicle_benchmark_figures():
+    r = _load("vehicle").run()
+    assert r["states"] == 91035 and r["inputs"] == 49 and r["winning"] > 40000
