@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=False, help=__doc__)
@@ -138,7 +139,11 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
     except _known_errors() as exc:
         _fail(exc)
     cl = res.closed_loop
+    typer.echo(res.certification.table())
+    sg = res.certification.smallgain
+    typer.echo(f"{sg.status}; s = {np.round(sg.s, 4).tolist() if sg.s is not None and sg.s.size <= 12 else '…'}")
     typer.echo(res.design.table())
+    typer.echo(res.design.status)
     typer.echo(cl.status)
     typer.echo(f"report: {final / 'report.md'}  ({res.times['total_s']:.1f} s)")
     if not cl.ok:

@@ -54,6 +54,14 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "") -> None
         ax.set_title(title, fontsize=9)
 
 
+def _finish(fig, path):
+    fig.tight_layout()
+    if path:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
 def closed_loop(result, *, names=None, path=None):
     """Paper Fig. 4: per-subsystem panels, domain grey, continuous (red) and abstract (blue) trajectories."""
     names = list(result.names if names is None else names)
@@ -72,11 +80,7 @@ def closed_loop(result, *, names=None, path=None):
             ax.plot(*xs[0], "o", color="#2ca02c", ms=4)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
-    fig.tight_layout()
-    if path:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _finish(fig, path)
 
 
 def all_trajectories(result, *, path=None, max_lines: int = 4000):
@@ -95,11 +99,7 @@ def all_trajectories(result, *, path=None, max_lines: int = 4000):
                 xs = result.dense[r, :, result.offsets[i]:result.offsets[i] + 2]
                 ax.plot(xs[:, 0], xs[:, 1], "-", lw=0.4, alpha=0.6)
                 count += 1
-    fig.tight_layout()
-    if path:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _finish(fig, path)
 
 
 def design_sizes(design, *, path=None):
@@ -122,8 +122,4 @@ def design_sizes(design, *, path=None):
         ax.axvline(design.tau, color="k", ls=":")
     ax.set_xlabel("τ")
     ax.set_ylabel("predicted (state, input) pairs")
-    fig.tight_layout()
-    if path:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _finish(fig, path)

@@ -195,7 +195,7 @@ def _dilate(mask: np.ndarray, shape, D) -> np.ndarray:
     window = int(np.prod(2 * np.asarray(D) + 1))
     if idx.size == 0:
         return mask
-    if idx.size * window < mask.size // 8:  # small frontier: enumerate the window offsets directly
+    if idx.size * window < mask.size:  # small frontier: enumerate the window offsets directly
         multi = np.stack(np.unravel_index(idx, shape), -1)
         offs = np.stack(np.meshgrid(*[np.arange(-d, d + 1) for d in D], indexing="ij"), -1).reshape(-1, len(shape))
         cand = (multi[:, None, :] + offs[None]).reshape(-1, len(shape))

@@ -182,8 +182,43 @@ class Abstraction:
         return D
 
     def transition_count(self, state_mask: np.ndarray | None = None, chunk: int = 1 << 13) -> int:
-        """Σ post sizes over allowed pairs (of states in ``state_mask``, default all)."""
-        idx = np.arange(self.n_states) if state_mask is None else np.flatnonzero(state_mask)
+        """Σ post sizes over allowed pairs (of states in ``state_mask``, default all).
+
+        With translation-invariant axes a (slice, input) pair has one post volume and is allowed on a
+        rectangle of source positions, so the count is a rectangle sum of the mask per slice (a
+        summed-area table over the relative axes) — no per-state work.
+        """
+        shape = np.array(self.states.shape)
+        mask = np.ones(self.n_states, bool) if state_mask is None else np.asarray(state_mask, bool).ravel()
+        rel = self.relative
+        if rel.any():
+            m = mask.reshape(self.states.shape)
+            # move relative axes last, slices first: (slices, *relative shape)
+            order = list(np.flatnonzero(~rel)) + list(np.flatnonzero(rel))
+            m = np.transpose(m, order).reshape((self.lo.shape[0],) + tuple(shape[rel]))
+            C = m.astype(np.int64)
+            for ax in range(1, C.ndim):
+                C = np.cumsum(C, axis=ax)
+            C = np.pad(C, [(0, 0)] + [(1, 0)] * int(rel.sum()))
+            lo = self.lo.astype(np.int64)
+            hi = self.hi.astype(np.int64)
+            ok = self.valid.copy()
+            for k in np.flatnonzero(~rel):
+                ok &= (lo[..., k] >= 0) & (hi[..., k] <= shape[k] - 1)
+            smin = np.maximum(-lo[..., rel], 0)                       # (S, M, r) first allowed source
+            smax = np.minimum(shape[rel] - 1 - hi[..., rel], shape[rel] - 1)
+            ok &= np.all(smax >= smin, axis=-1)
+            r = int(rel.sum())
+            cnt = np.zeros(ok.shape, np.int64)
+            sl = np.arange(ok.shape[0])[:, None]
+            for b in range(2**r):
+                bits = [(b >> j) & 1 for j in range(r)]
+                idx = tuple(np.where(bits[j], smax[..., j] + 1, smin[..., j]).clip(0, shape[rel][j]) for j in range(r))
+                sign = (-1) ** (r - sum(bits))
+                cnt += sign * C[(np.broadcast_to(sl, ok.shape),) + idx]
+            vol = np.prod(hi - lo + 1, axis=-1)
+            return int(np.sum(np.where(ok, cnt * vol, 0)))
+        idx = np.flatnonzero(mask)
         total = 0
         for s in range(0, idx.size, chunk):
             lo, hi, ok = self.boxes(idx[s:s + chunk])
@@ -309,6 +344,10 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
                        f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}|{options.coupling}")
     params = {"tau": tau, "eta": states.eta.tolist(), "omega": inputs.eta.tolist(), "relation": options.relation,
               "coupling": options.coupling,
+              "states_grid": {"lower": states.lower.tolist(), "upper": states.upper.tolist(),
+                              "first": states.first.tolist(), "shape": list(states.shape)},
+              "inputs_grid": {"lower": inputs.lower.tolist(), "upper": inputs.upper.tolist(),
+                              "first": inputs.first.tolist(), "shape": list(inputs.shape)},
               "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method}
     stats = {"seconds": time.perf_counter() - t0, **size}
     return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,

@@ -174,8 +174,6 @@ def _rates(system: ControlSystem, W, options: BoundOptions) -> tuple[Bound, ...]
 def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> Certification:
     """Certificates for every subsystem, χ/ψ bounds and the small-gain test (paper Sec. IV–V)."""
     t0 = time.perf_counter()
-    if options.validate:
-        network.validate()
     cache: dict[str, tuple] = {}
     keys = []
     for s in network.systems:
@@ -185,6 +183,8 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
         keys.append(key)
         if key in cache:
             continue
+        if options.validate:  # identical subsystems (same key) are checked once
+            s.check_finite(W)
         enc = jacobian_enclosure(s, W, options=options.bounds)
         if s.name in options.P:
             cert = certificate_from_P(s.name, np.asarray(options.P[s.name], float), enc, norm=options.norm,

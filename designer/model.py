@@ -302,12 +302,19 @@ class Network:
     def __len__(self) -> int:
         return len(self.systems)
 
-    @property
-    def names(self) -> list[str]:
-        return [s.name for s in self.systems]
+    @cached_property
+    def names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.systems)
+
+    @cached_property
+    def _index(self) -> dict[str, int]:
+        return {n: k for k, n in enumerate(self.names)}
 
     def index(self, name: str) -> int:
-        return self.names.index(name)
+        try:
+            return self._index[name]
+        except KeyError:
+            raise ModelError(f"network: unknown system {name!r}") from None
 
     def neighbours(self, name: str) -> list[str]:
         """N(i): distinct neighbour names in order of first appearance in w_i."""

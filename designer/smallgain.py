@@ -26,12 +26,13 @@ class SmallGain:
     """Result of the small-gain test.
 
     ``rho``: ρ(A⁻¹B); ``s``: a positive vector with ``(−A+B)s < 0`` (None on failure);
-    ``margin``: ``min_i ((A−B)s)_i / (As)_i`` ∈ (0, 1] on success; ``failing``: names of the rows in
+    ``a``: the diagonal of A, ``λ_i c_α,i``; ``margin``: ``min_i ((A−B)s)_i / (As)_i`` ∈ (0, 1] on
+    success; ``failing``: names of the rows in
     strongly connected components with ρ ≥ 1; ``status``: text that says what to do.
     """
 
     names: tuple[str, ...]
-    A: np.ndarray
+    a: np.ndarray
     B: sp.csr_matrix
     rho: float
     s: np.ndarray | None
@@ -91,10 +92,10 @@ def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
         s = res.x
         margin = float(np.min((M @ s) / (a * s)))
         status = f"small-gain holds: ρ(A⁻¹B) = {rho:.4f} < 1, margin {margin:.3g}"
-        return SmallGain(names, np.diag(a), B, rho, s, margin, (), status)
+        return SmallGain(names, a, B, rho, s, margin, (), status)
     if not failing:  # LP failed for numerical reasons though ρ < 1: Perron-based fallback
         failing = tuple(names[i] for i in np.argsort(-(B @ np.ones(N)) / a)[:3])
     shown = ", ".join(failing[:8]) + (" …" if len(failing) > 8 else "")
     status = (f"small-gain fails: ρ(A⁻¹B) = {rho:.4f} ≥ 1; the coupling dominates in rows {shown} — "
               "weaken the coupling (smaller σ_d), or increase their decay rate λ")
-    return SmallGain(names, np.diag(a), B, rho, None, float(1 - rho), failing, status)
+    return SmallGain(names, a, B, rho, None, float(1 - rho), failing, status)
