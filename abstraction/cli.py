@@ -53,9 +53,15 @@ def load_model(spec: str | None, pairs: int | None):
 
 
 def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     p = Progress(TextColumn("{task.description:<42}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                  TimeRemainingColumn(), transient=True, console=Console(stderr=True))
@@ -127,12 +133,14 @@ def _run(model, pairs, out, runs, seed, max_inputs, verify: bool, retries: int =
 @app.command("run")
 def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:function returning a Network "
                                                    "with specs (default: the paper's cascade)"),
-            pairs: Optional[int] = typer.Option(None, "--pairs", "-N", help="number of pairs for the cascade (default 3)"),
+            pairs: Optional[int] = typer.Option(None, "--pairs", "-N",
+                                                help="number of pairs for the cascade (default 3)"),
             out: Path = typer.Option(Path("dbsynth_out"), "--out", "-o", help="output directory"),
             runs: int = typer.Option(5, help="random initial states per subsystem"),
             seed: int = typer.Option(0, help="random seed of the initial states"),
             max_inputs: int = typer.Option(101, help="cap on input grid points per input axis"),
-            retries: int = typer.Option(5, help="re-tunings with a smaller τ when a winning domain is too small")) -> None:
+            retries: int = typer.Option(5, help="re-tunings with a smaller τ when a winning domain is too small"),
+            ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     try:
         res, final = _run(model, pairs, out, runs, seed, max_inputs, verify=True, retries=retries)

@@ -29,7 +29,7 @@ from designer.tuning import Design
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
-from .synthesis import Controller, HashMismatch, _key, solve_reach_avoid
+from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
 
 __all__ = ["EmptyDomain", "LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
@@ -149,7 +149,7 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
             progress(f"synthesis {name}", k, len(rows))
         if controllers is not None:
             ctrl = controllers[name]
-            expect = _key(ab, "reach-avoid", asp.target, asp.safe, allowed)
+            expect = controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed)
             if ctrl.key != expect:
                 raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
                                    f"now hash to {expect} — rerun `dbsynth run`")
@@ -289,7 +289,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
 
     def check_safe(xv):
         bad = 0
-        for g, m in enumerate(members):
+        for g in range(G):
             pts = xv[:, xcols[g]].reshape(-1, sysg[g].n)
             bad += int(np.sum(~loc[g].spec.safe.contains(pts)))
         return bad

@@ -73,7 +73,8 @@ class Grid:
 
     def covers(self) -> bool:
         """Every point of [lower, upper] is within η of a grid point."""
-        return bool(np.all(self.first - self.eta <= self.lower + _TOL) and np.all(self.last + self.eta >= self.upper - _TOL))
+        lo_ok = np.all(self.first - self.eta <= self.lower + _TOL)
+        return bool(lo_ok and np.all(self.last + self.eta >= self.upper - _TOL))
 
     # -- maps --------------------------------------------------------------------------------------
     def points(self, flat=None) -> np.ndarray:

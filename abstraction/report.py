@@ -80,19 +80,22 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
         md += ["## Closed-loop verification", "", cl.status, ""]
         rs = cl.reach_step
         if (rs >= 0).any():
-            md.append(f"Reach times: mean {rs[rs >= 0].mean() * res.design.tau:.2f} s, max {rs.max() * res.design.tau:.2f} s "
+            tau = res.design.tau
+            md.append(f"Reach times: mean {rs[rs >= 0].mean() * tau:.2f} s, max {rs.max() * tau:.2f} s "
                       f"(τ = {res.design.tau:.4g}).")
             md.append("")
         show = cl.names[: min(len(cl.names), 6)]
         plotting.closed_loop(cl, names=show, path=out / "fig4_closed_loop.png")
-        figs.append(("fig4_closed_loop.png", "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and "
+        figs.append(("fig4_closed_loop.png",
+                     "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and "
                      "abstract (blue) trajectories"))
         plotting.all_trajectories(cl, path=out / "fig5_all_trajectories.png")
         figs.append(("fig5_all_trajectories.png", f"Fig. 5: all recorded trajectories ({len(cl.names)} subsystems)"))
     plotting.design_sizes(res.design, path=out / "design.png")
     figs.append(("design.png", "Tuned parameters and the τ scan of predicted abstraction size"))
     md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs] + ["", "## Log", ""]
-    md += [f"- {line}" for line in res.log] + ["", f"Times: " + ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())]
+    times = ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())
+    md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
     (out / "report.md").write_text("\n".join(md) + "\n")
     report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),
               "paper_hand_choice": paper_hand_choice(res.certification, res.design),

@@ -32,7 +32,7 @@ from scipy.ndimage import maximum_filter
 
 from .transitions import Abstraction
 
-__all__ = ["Controller", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller", "HashMismatch"]
+__all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller", "HashMismatch"]
 
 Kind = Literal["reach", "safety", "reach-avoid"]
 
@@ -214,7 +214,7 @@ def _pack(adm: np.ndarray, states: np.ndarray, S: int, M: int, into: np.ndarray 
     return out
 
 
-def _key(abs_: Abstraction, kind: str, *masks: np.ndarray | None) -> str:
+def controller_key(abs_: Abstraction, kind: str, *masks: np.ndarray | None) -> str:
     """Content hash of the abstraction's key, the spec masks and the allowed-pair mask."""
     h = hashlib.sha256(abs_.key.encode() + kind.encode())
     for m in masks:
@@ -260,7 +260,8 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
     choice = np.full(S, -1, np.int32)
     choice[dom] = np.argmax(adm, axis=1)
     steps = np.where(Z, 0, -1).astype(np.int32)
-    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, _key(abs_, "safety", safe, allowed),
+    key = controller_key(abs_, "safety", safe, allowed)
+    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, key,
                       dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
 
 
@@ -305,7 +306,7 @@ def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | No
     tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
     Z, steps, choice, adm, layers = _reach_core(abs_, target, within, tester, S, M)
-    key = _key(abs_, "reach", target, within, allowed)
+    key = controller_key(abs_, "reach", target, within, allowed)
     return Controller("reach", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers})
 
@@ -329,7 +330,7 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *
         tgt = np.flatnonzero(target[dom])
         choice[dom[tgt]] = safe_choice[dom[tgt]]
         _pack(ins[tgt], dom[tgt], S, M, into=adm)
-    key = _key(abs_, "reach-avoid", target, safe, allowed)
+    key = controller_key(abs_, "reach-avoid", target, safe, allowed)
     return Controller("reach-avoid", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers, "safety_iterations": iters,
                        "invariant": int(inv.sum())}, inv, safe_choice)

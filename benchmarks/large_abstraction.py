@@ -10,7 +10,15 @@ import resource
 import sys
 import time
 
-from abstraction import AbstractionOptions, Grid, abstract, abstract_spec, intersample_allowed, predict_size, solve_reach_avoid
+from abstraction import (
+    AbstractionOptions,
+    Grid,
+    abstract,
+    abstract_spec,
+    intersample_allowed,
+    predict_size,
+    solve_reach_avoid,
+)
 from designer import cascade
 
 
@@ -42,7 +50,8 @@ def main(k: int = 1000, m: int = 50) -> dict:
     print(f"transitions   {trans:.4g}")
     print(f"abstraction s {t1 - t0:.1f}")
     print(f"tube check s  {t2 - t1:.1f}  (allowed {allowed.mean():.2%})")
-    print(f"synthesis s   {t3 - t2:.1f}  ({ctrl.stats['layers']} layers, {ctrl.stats['safety_iterations']} safety iterations)")
+    st = ctrl.stats
+    print(f"synthesis s   {t3 - t2:.1f}  ({st['layers']} layers, {st['safety_iterations']} safety iterations)")
     print(f"winning       {ctrl.domain_size} of {states.size}")
     print(f"total s       {t3 - t0:.1f}")
     print(f"peak RSS GiB  {rss:.2f}")

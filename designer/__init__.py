@@ -8,8 +8,14 @@ from .bounds import Bound, BoundOptions, enclose, interval_eval, sample_range, s
 from .certify import Certification, CertifyOptions, SubsystemCertificate, certify, jacobian_enclosure
 from .conditions import EtaBound, eta_bound, intersample_factor, neighbour_norm
 from .examples import cascade
-from .lyapunov import (Certificate, CertificateNotFound, JacobianEnclosure, LyapunovOptions,
-                       certificate_from_P, certify_quadratic)
+from .lyapunov import (
+                       Certificate,
+                       CertificateNotFound,
+                       JacobianEnclosure,
+                       LyapunovOptions,
+                       certificate_from_P,
+                       certify_quadratic,
+)
 from .model import Box, ControlSystem, ModelError, Network
 from .smallgain import SmallGain, small_gain
 from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Union

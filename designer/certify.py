@@ -29,8 +29,14 @@ import casadi as ca
 import numpy as np
 
 from .bounds import Bound, BoundOptions, enclose, sup_abs
-from .lyapunov import (Certificate, JacobianEnclosure, LyapunovOptions, certificate_from_P,
-                       certify_quadratic, inf_to_2_norm)
+from .lyapunov import (
+    Certificate,
+    JacobianEnclosure,
+    LyapunovOptions,
+    certificate_from_P,
+    certify_quadratic,
+    inf_to_2_norm,
+)
 from .model import ControlSystem, Network, _fname
 from .smallgain import SmallGain, small_gain
 

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["max_inradius", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union", "ReachAvoid"]
+__all__ = ["max_inradius", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union",
+           "ReachAvoid"]
 
 
 def _pts(x) -> np.ndarray:
@@ -265,11 +266,3 @@ class ReachAvoid:
     def room(self, lower, upper) -> float:
         """Certified ∞-inradius of ``target ∩ safe ∩ [lower, upper]``: how far the spec can be deflated."""
         return max_inradius(self.target & self.safe & BoxSet(lower, upper), lower, upper)[0]
-
-    def target_inradius(self, hint=None) -> float:
-        """∞-inradius of the target (at ``hint``, or the target's own centre where it has one)."""
-        if hint is None and isinstance(self.target, (BoxSet, Ellipsoid)):
-            return self.target.inradius()
-        if hint is None:
-            raise ValueError("target_inradius: give a hint point for this kind of target set")
-        return self.target.inradius(hint)

@@ -1,21 +1,21 @@
 r"""Automatic choice of τ, ε_i, ω_i, η_i (Cor. 1 for all subsystems at once) — cvxpy.
 
-For a fixed τ every condition is linear in (ε, ω, η) — the η bound of Cor. 1 with ``‖ε̃_i‖∞ =
-max_{j∈N(i)} ε_j`` (an epigraph variable per subsystem), surjectivity ``η ≤ αε/ᾱ``, the target
-staying non-empty after deflation (``ε_i + η_i ≤ frac·inradius∞(R_i ∩ B_i ∩ X'_i)``: the
-ε-deflated reach-avoid target keeps an ∞-ball of radius η, so it contains a grid point), the user's input cap (``ω`` large enough
-that ``|U'|/2ω + 1 ≤ max_inputs``) and an optional ε cap.  The objective is the predicted number of
-transitions summed over *distinct* subsystems: per pair the post is the set of grid points within η
-of a box of radius ``r = |Γ_w| w_r`` (the coupling's spread over τ), about ``∏_k (r_k/η_k + 2)``
-points, so
+For a fixed τ the conditions are: the η bound of Cor. 1 with ``‖ε̃_i‖∞ = max_{j∈N(i)} ε_j`` (an
+epigraph variable per subsystem); surjectivity ``η ≤ αε/ᾱ``; the reach-avoid target surviving the
+deflation, ``ε_i + η_i ≤ frac·inradius∞(R_i ∩ B_i ∩ X'_i)`` (the ε-deflated target keeps an ∞-ball
+of radius η, so it contains a grid point); the user's input cap (``|U'|/2ω + 1 ≤ max_inputs``); an
+optional ε cap.  The objective is the predicted number of transitions summed over *distinct*
+subsystems.  Per pair the post holds the grid points within η of a box of radius r (the coupling's
+spread over τ: ``|Γ_w| w_r``, or ``∫₀^τ|e^{As}E|ds · w_r`` for the robust coupling), about
+``∏_k (r_k/η_k + 2)`` points, so
 
     transitions ≈ Π_k |X'_k|/(2η) · Π_l |U'_l|/(2ω) · Π_k (r_k/η + 2),
 
-a posynomial in 1/η, 1/ω.  Every constraint is a posynomial ≤ monomial, so for fixed τ this is a
-geometric program (convex in log variables; ``cvxpy`` with ``gp=True``).  Subsystems with
-the same structural key (model, X', U', W') share one variable set (Cor. 1 imposed for every
-member), so the program has as many blocks as there are distinct subsystems, whatever N.  τ is scanned on a
-log grid and refined by golden-section search on the optimal value.
+a posynomial in 1/η and 1/ω.  Every constraint is a posynomial ≤ a monomial, so for fixed τ the
+problem is a geometric program (convex in log variables; cvxpy with ``gp=True``).  Subsystems with
+the same structural key (model, X', U', W') share one variable set, with Cor. 1 imposed for every
+member, so the program has as many blocks as there are distinct subsystems, whatever N.  τ is
+scanned on a log grid and refined by golden-section search on the optimal value.
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ class TuningOptions:
     ``tau_range``: scanned interval (log grid of ``tau_points``, then ``golden_steps`` refinements);
     ``max_inputs``: cap on input grid points per input axis; ``target_fraction``: ε + η may use this
     fraction of the target's ∞-inradius; ``epsilon_max``: optional absolute cap on every ε (e.g. to
-    keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound); ``coupling``: ``'grid'`` (the
+    keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound);
+    ``coupling``: ``'grid'`` (the
     paper's Cor. 1), ``'robust'`` (posts for every coupling signal in W', no coupling term) or
     ``'auto'`` (both, keep the smaller);
     ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond).
@@ -106,7 +107,8 @@ class Design:
     def status(self) -> str:
         rows = [self.sizes[self.names[i]] for i in self.distinct_rows()]
         tot = sum(v["pairs"] for v in rows)
-        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g}, {len(rows)} distinct abstractions, {tot:.3g} (state, input) "
+        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g}, {len(rows)} distinct abstractions, "
+                f"{tot:.3g} (state, input) "
                 f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted")
 
     def distinct_rows(self) -> list[int]:

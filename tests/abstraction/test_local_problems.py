@@ -27,8 +27,9 @@ def test_paper_local_problem(name, tmp_path):
     assert np.all(ctrl.steps[asp.target & ctrl.winning] == 0)
     assert np.all(ctrl.steps[~asp.target & ctrl.winning] > 0)
     assert np.all(ctrl.choice[ctrl.winning] >= 0)
-    from abstraction import plotting
     import matplotlib.pyplot as plt
+
+    from abstraction import plotting
 
     fig, ax = plt.subplots()
     plotting.domain(ax, states, ctrl.winning, spec, title=name)

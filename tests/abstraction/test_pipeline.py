@@ -25,7 +25,7 @@ def test_closed_loop_satisfies_every_spec(result):
     assert cl.reach_step.shape == (5, 2) and np.all(cl.reach_step >= 0)
     assert cl.max_relation_ratio <= 1.0
     # dense-time check really looked at the trajectory: every recorded dense point is in its safe set
-    for i, name in enumerate(cl.names):
+    for i in range(len(cl.names)):
         pts = cl.dense[:, :, cl.offsets[i]:cl.offsets[i] + 2].reshape(-1, 2)
         assert np.all(cl.locals[i].spec.safe.contains(pts))
 

@@ -5,7 +5,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from abstraction import Abstraction, Grid, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
+from abstraction import (
+    Abstraction,
+    Grid,
+    HashMismatch,
+    load_controller,
+    solve_reach,
+    solve_reach_avoid,
+    solve_safety,
+)
 
 
 @st.composite
@@ -111,6 +119,10 @@ def test_fixed_points_match_naive(case):
     assert set(np.flatnonzero(cra.winning).tolist()) == Zra
     assert all(cra.steps[s] == steps_ra[s] for s in Zra)
     _check_controller(cra, posts, cra.steps, inv)
+    # after the target: the safety controller on the whole invariant keeps it invariant
+    assert set(np.flatnonzero(cra.invariant).tolist()) == inv
+    for s in inv:
+        assert posts[(s, int(cra.safe_choice[s]))] <= inv
 
 
 def test_translation_invariant_storage_matches_explicit():

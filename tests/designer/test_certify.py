@@ -3,11 +3,18 @@
 import casadi as ca
 import numpy as np
 import pytest
-
 from models import pendulum_network
 
-from designer import (Box, CertificateNotFound, CertifyOptions, ControlSystem, Network, cascade, certify,
-                      eta_bound)
+from designer import (
+    Box,
+    CertificateNotFound,
+    CertifyOptions,
+    ControlSystem,
+    Network,
+    cascade,
+    certify,
+    eta_bound,
+)
 
 PAPER_PSI = {"s1": 4.7405, "s2": 3.3541}
 
