@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from scipy.ndimage import maximum_filter
 
+from ._kernels import HAVE_NUMBA, reach_fixed_point
 from .transitions import Abstraction
 
 __all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller", "HashMismatch"]
@@ -265,8 +266,27 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
                       dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
 
 
-def _reach_core(abs_, target, within, tester, S, M):
-    """Layered backward BFS: returns steps (−1 unreached), choice, admissible (packed), layers."""
+def _use_numba(engine: str) -> bool:
+    if engine not in ("auto", "numba", "numpy"):
+        raise ValueError(f"engine must be 'auto', 'numba' or 'numpy', got {engine!r}")
+    return engine == "numba" or (engine == "auto" and HAVE_NUMBA)
+
+
+def _reach_core(abs_, target, within, allowed, tester, S, M, engine="auto"):
+    """Backward BFS: returns winning, steps (−1 unreached), choice, admissible (packed), layers.
+
+    ``engine='numba'`` (default when available): the compiled watched-cell worklist of
+    :mod:`abstraction._kernels`, linear in the transitions; ``'numpy'``: the vectorized layered BFS.
+    """
+    if _use_numba(engine):
+        a = abs_
+        dep = np.flatnonzero(~a.relative).astype(np.int64)
+        sl_shape = np.array(a.slice_shape, np.int64)
+        sl_strides = np.array([int(np.prod(sl_shape[j + 1:])) for j in range(dep.size)], np.int64)
+        steps, choice, adm = reach_fixed_point(
+            np.array(a.states.shape, np.int64), a.relative.copy(), dep, sl_strides, a.lo, a.hi, a.valid,
+            None if allowed is None else np.asarray(allowed, bool).reshape(S, M), target & within, within, M)
+        return steps >= 0, steps, choice, adm, int(steps.max(initial=0))
     shape, D = abs_.states.shape, abs_.reach_radius()
     Z = target & within
     steps = np.where(Z, 0, -1).astype(np.int32)
@@ -294,25 +314,26 @@ def _reach_core(abs_, target, within, tester, S, M):
 
 
 def solve_reach(abs_: Abstraction, target: np.ndarray, *, avoid: np.ndarray | None = None,
-                allowed: np.ndarray | None = None) -> Controller:
+                allowed: np.ndarray | None = None, engine: str = "auto") -> Controller:
     """Least fixed point: states that reach ``target`` for sure, with worst-case steps.
 
     ``avoid``: states that get no transitions (e.g. cells touching obstacles); they are never entered
-    because no post containing them is ⊆ the winning set.
+    because no post containing them is ⊆ the winning set.  ``engine``: ``'numba'`` (the compiled
+    worklist, linear in the transitions), ``'numpy'`` (vectorized layers) or ``'auto'``.
     """
     t0 = time.perf_counter()
     target = np.asarray(target, bool).ravel()
     within = np.ones_like(target) if avoid is None else ~np.asarray(avoid, bool).ravel()
-    tester = _BoxTester(abs_, allowed)
+    tester = None if _use_numba(engine) else _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
-    Z, steps, choice, adm, layers = _reach_core(abs_, target, within, tester, S, M)
+    Z, steps, choice, adm, layers = _reach_core(abs_, target, within, allowed, tester, S, M, engine)
     key = controller_key(abs_, "reach", target, within, allowed)
     return Controller("reach", abs_.name, Z, steps, choice, adm, M, key, dict(abs_.params),
                       {"seconds": time.perf_counter() - t0, "layers": layers})
 
 
 def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *,
-                      allowed: np.ndarray | None = None) -> Controller:
+                      allowed: np.ndarray | None = None, engine: str = "auto") -> Controller:
     """◇R ∧ □B: reach ``target`` inside the maximal invariant of ``safe``, then stay in it forever."""
     t0 = time.perf_counter()
     target = np.asarray(target, bool).ravel()
@@ -320,7 +341,7 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *
     tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
     inv, iters = _safety_core(abs_, safe, tester)
-    Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, tester, S, M)
+    Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, allowed, tester, S, M, engine)
     # in R ∩ Safe: the safety controller's inputs; after the target, the safety controller on Safe
     dom = np.flatnonzero(inv)
     safe_choice = np.full(S, -1, np.int32)

@@ -95,14 +95,14 @@ def _check_controller(ctrl, posts, steps_ref, inv=None):
 
 
 @settings(max_examples=150, deadline=None)
-@given(tiny_abstractions())
-def test_fixed_points_match_naive(case):
+@given(tiny_abstractions(), st.sampled_from(["numba", "numpy"]))
+def test_fixed_points_match_naive(case, engine):
     ab, target, safe, allowed = case
     posts = _posts(ab, allowed)
     S = ab.n_states
     # reachability (avoid = ~safe)
     Z, steps = _naive_reach(posts, target, set(np.flatnonzero(safe).tolist()))
-    c = solve_reach(ab, target, avoid=~safe, allowed=allowed)
+    c = solve_reach(ab, target, avoid=~safe, allowed=allowed, engine=engine)
     assert set(np.flatnonzero(c.winning).tolist()) == Z
     assert all(c.steps[s] == steps[s] for s in Z) and np.all(c.steps[~c.winning] == -1)
     _check_controller(c, posts, c.steps)
@@ -115,7 +115,7 @@ def test_fixed_points_match_naive(case):
         assert {u for (t, u) in posts if t == s and posts[(t, u)] <= inv} == set(cs.admissible_inputs(s).tolist())
     # reach-avoid: reach target ∩ inv inside inv
     Zra, steps_ra = _naive_reach(posts, target & np.isin(np.arange(S), list(inv)), inv)
-    cra = solve_reach_avoid(ab, target, safe, allowed=allowed)
+    cra = solve_reach_avoid(ab, target, safe, allowed=allowed, engine=engine)
     assert set(np.flatnonzero(cra.winning).tolist()) == Zra
     assert all(cra.steps[s] == steps_ra[s] for s in Zra)
     _check_controller(cra, posts, cra.steps, inv)
@@ -149,6 +149,9 @@ def test_translation_invariant_storage_matches_explicit():
     a, b = solve_reach(rel, target), solve_reach(exp, target)
     np.testing.assert_array_equal(a.winning, b.winning)
     np.testing.assert_array_equal(a.steps, b.steps)
+    c = solve_reach(rel, target, engine="numpy")
+    np.testing.assert_array_equal(a.steps, c.steps)
+    np.testing.assert_array_equal(a.admissible, c.admissible)
     assert rel.transition_count() == exp.transition_count()
 
 

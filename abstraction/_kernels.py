@@ -1,0 +1,148 @@
+r"""Compiled kernel for the reachability fixed point (numba), linear in the number of transitions.
+
+The vectorized layered BFS of :mod:`abstraction.synthesis` pays O(grid) per layer (a summed-area
+table and a frontier dilation), which dominates for problems with hundreds of layers (the vehicle
+benchmark: 474).  A worklist cannot be vectorized, so this kernel runs it compiled:
+
+*Watched cells.*  Every pair (s, u) scans its post box in a fixed raster order and waits on the
+first cell that is not yet *processed* (a cell is processed when the BFS pops it; cells are popped
+in nondecreasing steps).  When that cell is popped, the pair resumes the scan.  Reaching the end of
+the box means every successor has steps ≤ k, the current layer, so the pair is ready with worst-case
+value k + 1 — and since pairs become ready in nondecreasing k, the first ready pair of a state gives
+its minimal worst-case steps (the same value as the layered BFS).  Each pair's scan position only
+moves forward, so the total work is Σ post sizes = the number of transitions, plus O(pairs).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - numba is a dependency; the numpy engine remains usable
+    HAVE_NUMBA = False
+
+__all__ = ["HAVE_NUMBA", "reach_watch", "reach_fixed_point"]
+
+
+def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, has_allowed,
+                    target, within, M, nxt, wid, off):
+    n = shape.size
+    S = target.size
+    strides = np.ones(n, np.int64)
+    for k in range(n - 2, -1, -1):
+        strides[k] = strides[k + 1] * shape[k + 1]
+    steps = np.full(S, -1, np.int32)
+    choice = np.full(S, -1, np.int32)
+    adm = np.zeros((S, (M + 7) // 8), np.uint8)
+    head = np.full(S, -1, np.int64)          # watch list of each cell (pair ids)
+    # per pair (arrays from the caller, in the smallest dtypes that fit): the watch-list link, the
+    # box's widths and the odometer of its raster scan (the cell index itself is tracked incrementally)
+    processed = np.zeros(S, np.bool_)
+    multi = np.zeros(n, np.int64)
+    # attach every usable pair of a candidate state to the first cell of its box
+    for s in range(S):
+        if not within[s] or target[s]:
+            continue
+        r = s
+        for k in range(n - 1, -1, -1):
+            multi[k] = r % shape[k]
+            r //= shape[k]
+        sl = 0
+        for j in range(dep_axes.size):
+            sl += multi[dep_axes[j]] * slice_strides[j]
+        for u in range(M):
+            if not valid[sl, u] or (has_allowed and not allowed[s, u]):
+                continue
+            p = s * M + u
+            first = 0
+            ok = True
+            for k in range(n):
+                lo = lo_arr[sl, u, k]
+                hi = hi_arr[sl, u, k]
+                if relative[k]:
+                    lo += multi[k]
+                    hi += multi[k]
+                if lo < 0 or hi >= shape[k]:
+                    ok = False
+                    break
+                first += lo * strides[k]
+                wid[p, k] = hi - lo + 1
+            if not ok:
+                continue
+            nxt[p] = head[first]
+            head[first] = p
+    # BFS over cells in nondecreasing steps (FIFO)
+    queue = np.empty(S, np.int64)
+    qh = 0
+    qt = 0
+    for s in range(S):
+        if target[s] and within[s]:
+            steps[s] = 0
+            queue[qt] = s
+            qt += 1
+    while qh < qt:
+        t = queue[qh]
+        qh += 1
+        processed[t] = True
+        k_t = steps[t]
+        p = head[t]
+        head[t] = -1
+        while p != -1:
+            p_next = nxt[p]
+            # the odometer points at cell t (just processed): advance it until an unprocessed cell
+            cell = t
+            blocked = -1
+            while True:
+                k = n - 1
+                while k >= 0:
+                    off[p, k] += 1
+                    cell += strides[k]
+                    if off[p, k] < wid[p, k]:
+                        break
+                    cell -= wid[p, k] * strides[k]
+                    off[p, k] = 0
+                    k -= 1
+                if k < 0:
+                    break                 # wrapped around: the whole box is processed
+                if not processed[cell]:
+                    blocked = cell
+                    break
+            if blocked >= 0:
+                nxt[p] = head[blocked]
+                head[blocked] = p
+            else:
+                s = p // M
+                u = p - s * M
+                if steps[s] < 0:
+                    steps[s] = k_t + 1
+                    choice[s] = u
+                    queue[qt] = s
+                    qt += 1
+                if steps[s] == k_t + 1:
+                    adm[s, u >> 3] |= np.uint8(128 >> (u & 7))
+            p = p_next
+    return steps, choice, adm
+
+
+if HAVE_NUMBA:
+    reach_watch = numba.njit(cache=True, nogil=True)(_reach_watch_py)
+else:  # pragma: no cover
+    reach_watch = _reach_watch_py
+
+
+def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, target, within, M):
+    """Allocate the per-pair work arrays in the narrowest dtypes and run :func:`reach_watch`."""
+    S = int(np.prod(shape))
+    P = S * M
+    n = len(shape)
+    nxt = np.full(P, -1, np.int32 if P < 2**31 - 1 else np.int64)
+    widest = int(np.max(hi_arr.astype(np.int64) - lo_arr.astype(np.int64), initial=0)) + 1
+    wdt = np.uint8 if widest < 255 else (np.int16 if widest < 2**15 - 1 else np.int32)
+    wid = np.zeros((P, n), wdt)
+    off = np.zeros((P, n), wdt)
+    return reach_watch(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid,
+                       allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
+                       target, within, M, nxt, wid, off)
