@@ -8,8 +8,10 @@ The fixed points are computed layer by layer (a vectorized backward BFS):
 
 * reachability μZ. T ∪ Pre(Z): layer k adds the states with an input whose post lies in Z_{k−1};
   only states within the posts' reach radius D (per axis, from :meth:`Abstraction.reach_radius`) of
-  the previous layer's new states can change, so each layer tests only those (frontier dilation) —
-  the total work is proportional to Σ_pairs (how often a pair is near the frontier), not layers×pairs;
+  the previous layer's new states can change, so each layer tests only those (frontier dilation).
+  This vectorized engine pays O(grid) per layer; the default engine is the compiled worklist of
+  :mod:`abstraction._kernels` (watched cells), linear in the number of transitions, which gives the
+  same domain, steps and admissible inputs (checked against each other and a naive implementation);
 * safety νZ. S ∩ Pre(Z): states near the last removed ones are re-tested until nothing is removed;
 * reach-avoid ◇R ∧ □B: Safe = νZ.B ∩ Pre(Z), then reachability of R ∩ Safe inside Safe; once in
   R ∩ Safe the safety controller keeps the state in Safe ⊆ B forever.
@@ -33,7 +35,8 @@ from scipy.ndimage import maximum_filter
 from ._kernels import HAVE_NUMBA, reach_fixed_point
 from .transitions import Abstraction
 
-__all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller", "HashMismatch"]
+__all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller",
+           "HashMismatch"]
 
 Kind = Literal["reach", "safety", "reach-avoid"]
 
