@@ -11,16 +11,19 @@ K = 100_000
 
 
 def _sample_pairs(ab, rng, k, interior=0.0):
-    S = ab.n_states
-    s = rng.integers(0, S, k)
-    u = rng.integers(0, ab.n_inputs, k)
-    lo, hi, ok = ab.boxes(s, None)
-    sel = np.arange(k)
-    lo, hi, ok = lo[sel, u], hi[sel, u], ok[sel, u]
-    xh = ab.states.points(s)
-    inner = np.all((xh - interior >= ab.states.lower) & (xh + interior <= ab.states.upper), axis=1)
-    keep = ok & inner
-    return s[keep], u[keep], lo[keep], hi[keep]
+    """Exactly ``k`` random allowed (state, input) pairs (states ``interior`` away from X''s boundary)."""
+    out = []
+    got = 0
+    while got < k:
+        s = rng.integers(0, ab.n_states, 2 * k)
+        u = rng.integers(0, ab.n_inputs, 2 * k)
+        lo, hi, ok = ab.post_box(s, u)
+        xh = ab.states.points(s)
+        ok &= np.all((xh - interior >= ab.states.lower) & (xh + interior <= ab.states.upper), axis=1)
+        out.append((s[ok], u[ok], lo[ok], hi[ok]))
+        got += int(ok.sum())
+    s, u, lo, hi = (np.concatenate(a)[:k] for a in zip(*out))
+    return s, u, lo, hi
 
 
 @pytest.mark.parametrize("which", ["linear", "nonlinear"])
@@ -39,7 +42,7 @@ def test_growth_bound_posts_contain_real_successors(which, rng):
     ab = abstract(sysm, states, inputs, tau=tau, w_lower=W.lower, w_upper=W.upper,
                   options=AbstractionOptions(relation="growth", substeps=20))
     s, u, lo, hi = _sample_pairs(ab, rng, K)
-    assert s.size > K // 4
+    assert s.size == K
     x0 = ab.states.points(s) + rng.uniform(-1, 1, (s.size, sysm.n)) * states.eta  # any point of the cell
     U = ab.inputs.points(u)
     wconst = W.lower + rng.random((s.size, sysm.p)) * (W.upper - W.lower)   # any constant coupling value
@@ -47,7 +50,7 @@ def test_growth_bound_posts_contain_real_successors(which, rng):
     assert np.all(in_post(states, lo, hi, x1))
 
 
-def _db_setup(which):
+def _db_setup(which, coupling="grid"):
     if which == "linear":
         net = cascade(2)
         name, nb = "s2_2", "s1_2"
@@ -57,16 +60,22 @@ def _db_setup(which):
         name, nb = "pend", "drv"
         tau, eps, omega = 0.05, np.array([0.5, 0.1]), 0.05
     cert = certify(net)
-    eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=tau, epsilon=eps, omega=omega)
+    eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=tau, epsilon=eps, omega=omega, coupling=coupling)
     eta = float(eb.eta[net.index(name)])
     assert eta > 0
     return net, cert, name, nb, tau, float(eps[net.index(name)]), float(eps[net.index(nb)]), omega, eta
 
 
-@pytest.mark.parametrize("which", ["linear", "nonlinear"])
-def test_disturbance_bisimulation_step_is_sound(which, rng):
-    """Def. 3 (b)/(c), Thm. 2: the real successor of a related pair is related to a stored successor."""
-    net, cert, name, nb, tau, eps, eps_nb, omega, eta = _db_setup(which)
+@pytest.mark.parametrize("which,coupling", [("linear", "grid"), ("nonlinear", "grid"),
+                                            ("linear", "robust"), ("nonlinear", "robust")])
+def test_disturbance_bisimulation_step_is_sound(which, coupling, rng):
+    """Def. 3 (b)/(c), Thm. 2: the real successor of a related pair is related to a stored successor.
+
+    Grid coupling: the neighbour signal starts within ε̃ of ŵ and moves at most at its rate bound.
+    Robust coupling: any signal in the neighbour's X' — here one that oscillates far faster than
+    any rate bound (the posts and the η condition must not rely on it).
+    """
+    net, cert, name, nb, tau, eps, eps_nb, omega, eta = _db_setup(which, coupling)
     sysm = net[name]
     c = cert[name].certificate
     states = Grid.from_box(sysm.X.lower, sysm.X.upper, eta)
@@ -75,9 +84,15 @@ def test_disturbance_bisimulation_step_is_sound(which, rng):
     (j, comp), = net.couplings[name]
     ngrid = Grid.from_box(net[j].X.lower, net[j].X.upper, 0.05)
     w_vals = ngrid.axis_points(comp)
-    ab = abstract(sysm, states, inputs, tau=tau, w_lower=[w_vals[0]], w_upper=[w_vals[-1]])
+    if coupling == "grid":
+        ab = abstract(sysm, states, inputs, tau=tau, w_lower=[w_vals[0]], w_upper=[w_vals[-1]])
+    else:
+        Wr = net.W(name)
+        ab = abstract(sysm, states, inputs, tau=tau, w_lower=Wr.lower, w_upper=Wr.upper,
+                      options=AbstractionOptions(coupling="robust"))
     s, u, lo, hi = _sample_pairs(ab, rng, K, interior=eps)
     k = s.size
+    assert k == K
     qh = states.points(s)
     d = rng.standard_normal((k, sysm.n))
     d /= c.V(d, np.zeros_like(d))[:, None]
@@ -92,8 +107,15 @@ def test_disturbance_bisimulation_step_is_sound(which, rng):
     omega_t = rng.uniform(5, 40, (k, 1))
     lo_w, hi_w = net[j].X.lower[comp], net[j].X.upper[comp]
 
-    def w_of_t(t):  # continuous, |ẇ| ≤ rate, inside the neighbour's X'
-        return np.clip(w0 + slope * np.sin(omega_t * t) / omega_t, lo_w, hi_w)
+    if coupling == "robust":  # bang-bang-like, 10³ rad/s: no rate bound at all
+        amp = rng.uniform(0, 1, (k, 1)) * (hi_w - lo_w)
+        phase = rng.uniform(0, 2 * np.pi, (k, 1))
+
+        def w_of_t(t):
+            return np.clip(lo_w + amp * (0.5 + 0.5 * np.sign(np.sin(1e3 * t + phase))), lo_w, hi_w)
+    else:
+        def w_of_t(t):  # continuous, |ẇ| ≤ rate, inside the neighbour's X'
+            return np.clip(w0 + slope * np.sin(omega_t * t) / omega_t, lo_w, hi_w)
 
     q1 = rk4(sysm, q, real_u, w_of_t, tau)
     # some stored successor x̂' of (q̂, û) with V(q', x̂') ≤ αε: enumerate the post box
