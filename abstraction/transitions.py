@@ -333,7 +333,7 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
             c, r, ok = _rk4_user_growth(system, X, U, wc, tau, states.eta, options)
             method = f"rk4 ({options.substeps} sub-steps) + user growth bound"
         else:
-            c, r, ok = _euler_enclosure(system, X, U, wl, wu, tau, states, growth, options)
+            c, r, ok = _euler_enclosure(system, X, U, wl, wu, tau, states, growth, options, relative)
             method = f"euler enclosure ({options.substeps} sub-steps, interval bounds)"
         lo, hi = _index_box(states, c, r, relative, sl_multi[:, None, :])
         big = np.iinfo(itype).max
@@ -389,7 +389,7 @@ def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
     return olo, ohi
 
 
-def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, options):
+def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
     n = system.n
     z = ca.vertcat(system.x, system.u, system.w)
     Jx = ca.jacobian(system.f, system.x)
@@ -441,8 +441,11 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
     Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
     ok = np.ones((k, Mi), bool)
-    # Euler centres must stay where a true flow of length h from them remains inside K
-    Kin_lo, Kin_hi = Klo + h * F, Khi - h * F
+    # Euler centres must stay where a true flow of length h from them remains inside K.  Along
+    # translation-invariant axes f does not depend on the coordinate, so K is unbounded there (and
+    # the slice's representative sits at index 0 — a bound there would wrongly depend on it).
+    Kin_lo = np.where(relative, -np.inf, Klo + h * F)
+    Kin_hi = np.where(relative, np.inf, Khi - h * F)
     for _ in range(options.substeps):
         c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
         r = np.einsum("mij,kmj->kmi", EM, r) + add[None]

@@ -153,3 +153,6 @@ def test_translation_invariance_detected():
     ab = abstract(s, Grid.from_box(s.X.lower, s.X.upper, 0.1), Grid.from_box(s.U.lower, s.U.upper, 0.5),
                   tau=0.2, options=AbstractionOptions(relation="growth"))
     assert ab.relative.tolist() == [True, True, False] and ab.lo.shape[0] == ab.states.shape[2]
+    # validity must not depend on the slice's representative (index 0 on the relative axes): only
+    # the x3 extremes may lose pairs
+    assert ab.valid[3:-3].all()
