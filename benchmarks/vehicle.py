@@ -1,7 +1,8 @@
 """SCOTS v0.2 vehicle reach-avoid (../shared/benchmarks/vehicle.md): growth-bound abstraction + reach game.
 
-Prints states, inputs, transitions, winning states, abstraction and synthesis seconds, the synthesis
-time as a ratio to one numpy pass over the transition array, and peak RSS.  Run under
+Prints states, inputs, transitions, winning states, abstraction and synthesis seconds (the first call
+also loads numba's cached kernel; a second, warm call is timed too), the synthesis time as a ratio to
+one numpy pass over the transition array, and peak RSS.  Run under
 ``/usr/bin/time -v python benchmarks/vehicle.py`` for whole-process figures.
 ``--derived`` also builds the model-derived (sound, interval-bound) growth bound and reports its sizes.
 """
@@ -55,6 +56,10 @@ def run(derived: bool = False) -> dict:
     t1 = time.perf_counter()
     ctrl = solve_reach(ab, target, avoid=avoid)
     t2 = time.perf_counter()
+    # once more: the first call also loads numba's cached machine code (≈ 0.2 s, once per process)
+    tw = time.perf_counter()
+    solve_reach(ab, target, avoid=avoid)
+    t_warm = time.perf_counter() - tw
     # transitions: Σ post sizes over allowed pairs of non-avoided states
     transitions = ab.transition_count(~avoid)
     # one numpy pass over a transition array of that length (int32 targets), timed in 4M-entry blocks so the
@@ -67,7 +72,7 @@ def run(derived: bool = False) -> dict:
     t_pass = time.perf_counter() - tp
     out = {"states": states.size, "inputs": inputs.size, "transitions": transitions,
            "winning": ctrl.domain_size, "abstraction_s": t1 - t0, "synthesis_s": t2 - t1,
-           "pass_s": t_pass, "layers": ctrl.stats["layers"]}
+           "pass_s": t_pass, "layers": ctrl.stats["layers"], "synthesis_warm_s": t_warm}
     if derived:
         td = time.perf_counter()
         abd = abstract(sysm, states, inputs, tau=TAU, options=AbstractionOptions(relation="growth", substeps=20))
@@ -85,8 +90,10 @@ def main() -> None:
     print(f"transitions   {r['transitions']}")
     print(f"winning       {r['winning']}")
     print(f"abstraction s {r['abstraction_s']:.3f}")
-    print(f"synthesis s   {r['synthesis_s']:.3f}  ({r['layers']} layers; {r['synthesis_s'] / r['pass_s']:.1f}× one "
-          f"numpy pass over the {r['transitions']}-entry transition array, {r['pass_s'] * 1e3:.1f} ms)")
+    print(f"synthesis s   {r['synthesis_s']:.3f} first call (incl. loading the compiled kernel), "
+          f"{r['synthesis_warm_s']:.3f} warm ({r['layers']} layers)")
+    print(f"ratio         {r['synthesis_warm_s'] / r['pass_s']:.1f}× (warm) / {r['synthesis_s'] / r['pass_s']:.1f}× (first) "
+          f"one numpy pass over the {r['transitions']}-entry transition array ({r['pass_s'] * 1e3:.1f} ms)")
     if "derived" in r:
         d = r["derived"]
         print(f"derived growth bound (interval-sound): transitions {d['transitions']}, winning {d['winning']}, "
