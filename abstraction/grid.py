@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from designer.model import GRID_TOL, grid_index_range
+
 __all__ = ["Grid", "SizeError"]
 
-_TOL = 1e-9
+_TOL = GRID_TOL
 
 
 class SizeError(MemoryError):
@@ -43,8 +45,7 @@ class Grid:
         if np.any(eta <= 0) or not np.all(np.isfinite(eta)):
             raise ValueError(f"grid: eta must be positive and finite on every axis, got {eta}")
         h = 2 * eta
-        k0 = np.ceil(lo / h - _TOL)
-        k1 = np.floor(hi / h + _TOL)
+        k0, k1 = grid_index_range(lo, hi, eta)
         if np.any(k1 < k0):
             ax = int(np.argmax(k1 < k0))
             raise ValueError(

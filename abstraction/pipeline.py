@@ -13,8 +13,6 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
-import numpy as np
-
 from designer.certify import Certification, CertifyOptions, certify
 from designer.conditions import eta_bound
 from designer.model import Network
@@ -136,6 +134,8 @@ def paper_hand_choice(cert: Certification, design: Design, *, tau: float = 0.1, 
     rows = design.distinct_rows()
     tuned_states = sum(design.sizes[net.names[i]]["states"] for i in rows)
     out["tuned_states"] = tuned_states
+    rooms = {net.names[i]: float(net.specs[net.names[i]].room(net.systems[i].X.lower, net.systems[i].X.upper))
+             for i in rows if net.names[i] in net.specs}
     for coupling in ("grid", "robust"):
         eb = eta_bound(ar, net.names, net.edges(), tau=tau, epsilon=epsilon, omega=omega, coupling=coupling)
         per, total, feasible = {}, 0, True
@@ -146,11 +146,9 @@ def paper_hand_choice(cert: Certification, design: Design, *, tau: float = 0.1, 
                 feasible = False
                 per[net.names[i]] = None
                 continue
-            st = int(np.prod(np.floor(2 * s.X.radius / (2 * e) + 1e-9) + 1))
+            st = s.X.grid_size(e)
             per[net.names[i]] = {"eta": float(e), "states": st}
             total += st
-        rooms = {net.names[i]: float(net.specs[net.names[i]].room(net.systems[i].X.lower, net.systems[i].X.upper))
-                 for i in rows if net.names[i] in net.specs}
         out[coupling] = {"per_subsystem": per, "total_states": total if feasible else None, "feasible_eta": feasible,
                          "target_survives": all(epsilon < r for r in rooms.values()),
                          "ratio_vs_tuned": (total / tuned_states) if feasible and tuned_states else None}

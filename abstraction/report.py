@@ -26,7 +26,8 @@ def _jsonable(o):
     return o
 
 
-def design_markdown(res: RunResult) -> str:
+def design_markdown(res: RunResult, hc: dict) -> str:
+    """Certificates, design and the paper's hand choice ``hc`` (from :func:`paper_hand_choice`)."""
     cert, design = res.certification, res.design
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
              f"Small gain: {cert.smallgain.status}", "",
@@ -36,7 +37,6 @@ def design_markdown(res: RunResult) -> str:
         lines.append("Predicted total transitions per coupling mode: " + ", ".join(
             f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: infeasible ({v})" for k, v in alt.items()))
         lines.append("")
-    hc = paper_hand_choice(cert, design)
     lines += ["## The paper's hand choice under the same sound bounds", "",
               f"τ = {hc['tau']}, ω = {hc['omega']}, ε = {hc['epsilon']} (Sec. VIII):", ""]
     for mode in ("grid", "robust"):
@@ -58,6 +58,7 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "controllers").mkdir(exist_ok=True)
     ctrls = res.controllers
+    hc = paper_hand_choice(res.certification, res.design)
     rows = []
     for loc in ctrls.distinct:
         i = ctrls.network.index(loc.name)
@@ -70,7 +71,7 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
                     f"{st['intersample_s']:.2f} | {st['synthesis_s']:.2f} |")
     md = [f"# dbsynth report — {meta.get('model', 'model')}", "",
           f"{len(ctrls.network)} subsystems, {sum(s.n for s in ctrls.network.systems)} states.", "",
-          design_markdown(res),
+          design_markdown(res, hc),
           "## Abstractions and controllers (one per distinct subsystem)", "",
           "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | abstraction s | "
           "tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
@@ -98,7 +99,7 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
     md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
     (out / "report.md").write_text("\n".join(md) + "\n")
     report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),
-              "paper_hand_choice": paper_hand_choice(res.certification, res.design),
+              "paper_hand_choice": hc,
               "abstractions": {loc.name: loc.stats for loc in ctrls.distinct},
               "closed_loop": None if cl is None else cl.to_dict(), "log": res.log, "times": res.times}
     (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))

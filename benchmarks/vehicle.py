@@ -92,8 +92,9 @@ def main() -> None:
     print(f"abstraction s {r['abstraction_s']:.3f}")
     print(f"synthesis s   {r['synthesis_s']:.3f} first call (incl. loading the compiled kernel), "
           f"{r['synthesis_warm_s']:.3f} warm ({r['layers']} layers)")
-    print(f"ratio         {r['synthesis_warm_s'] / r['pass_s']:.1f}× (warm) / {r['synthesis_s'] / r['pass_s']:.1f}× (first) "
-          f"one numpy pass over the {r['transitions']}-entry transition array ({r['pass_s'] * 1e3:.1f} ms)")
+    warm, first = r["synthesis_warm_s"] / r["pass_s"], r["synthesis_s"] / r["pass_s"]
+    print(f"ratio         {warm:.1f}× (warm) / {first:.1f}× (first) one numpy pass over the "
+          f"{r['transitions']}-entry transition array ({r['pass_s'] * 1e3:.1f} ms)")
     if "derived" in r:
         d = r["derived"]
         print(f"derived growth bound (interval-sound): transitions {d['transitions']}, winning {d['winning']}, "

@@ -23,7 +23,7 @@ import numpy as np
 
 from .npfun import NumpyFunction
 
-__all__ = ["Box", "ControlSystem", "Network", "ModelError"]
+__all__ = ["Box", "ControlSystem", "Network", "ModelError", "grid_index_range"]
 
 
 class ModelError(ValueError):
@@ -64,6 +64,11 @@ class Box:
     def radius(self) -> np.ndarray:
         return 0.5 * (self.upper - self.lower)
 
+    def grid_size(self, eta) -> int:
+        """Number of points of the grid ``[self]_{2η}``."""
+        k0, k1 = grid_index_range(self.lower, self.upper, eta)
+        return int(np.prod(np.maximum(k1 - k0 + 1, 0)))
+
     def sample(self, rng: np.random.Generator, k: int) -> np.ndarray:
         """``k`` uniform points, shape ``(k, d)``."""
         return rng.uniform(self.lower, self.upper, size=(k, self.dim))
@@ -80,6 +85,21 @@ class Box:
     def __repr__(self) -> str:
         parts = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(self.lower, self.upper))
         return f"Box({parts})"
+
+
+GRID_TOL = 1e-9
+
+
+def grid_index_range(lower, upper, eta) -> tuple[np.ndarray, np.ndarray]:
+    """Integer range ``k0..k1`` per axis of the grid points ``2kη`` lying in ``[lower, upper]``.
+
+    The one definition of the paper's grid ``[A]_{2η}`` (Sec. IV-B): the designer predicts sizes with
+    it and :class:`abstraction.grid.Grid` builds grids with it.
+    """
+    lo = np.asarray(lower, float).reshape(-1)
+    hi = np.asarray(upper, float).reshape(-1)
+    h = 2 * np.broadcast_to(np.asarray(eta, float), lo.shape)
+    return np.ceil(lo / h - GRID_TOL), np.floor(hi / h + GRID_TOL)
 
 
 def _fname(name: str) -> str:

@@ -364,8 +364,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     sizes, binding = {}, {}
     for gi, i in enumerate(rows):
         s = net.systems[i]
-        n_states = int(np.prod(np.floor(2 * s.X.radius / (2 * eta[i]) + 1e-9) + 1))
-        n_inputs = int(np.prod(np.floor(2 * s.U.radius / (2 * om[i]) + 1e-9) + 1))
+        n_states = s.X.grid_size(eta[i])
+        n_inputs = s.U.grid_size(om[i])
         r = _spread(cert, i, tau, coupling)
         post = float(np.prod(r / eta[i] + 2))
         pairs = n_states * n_inputs
