@@ -446,8 +446,15 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     # the slice's representative sits at index 0 — a bound there would wrongly depend on it).
     Kin_lo = np.where(relative, -np.inf, Klo + h * F)
     Kin_hi = np.where(relative, np.inf, Khi - h * F)
+    # In the bisimulation relation the δ-ISS certificate (computed on X') compares the real and the
+    # abstract trajectory over the whole period, so the abstract centre's enclosure must stay in X'
+    # too (⊕ h·F between sub-steps); pairs that leave it are not allowed.
+    X_lo = np.where(relative, -np.inf, lo0)
+    X_hi = np.where(relative, np.inf, hi0)
     for _ in range(options.substeps):
         c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
         r = np.einsum("mij,kmj->kmi", EM, r) + add[None]
         ok &= np.all((c >= Kin_lo) & (c <= Kin_hi), axis=-1)
+        if not growth:
+            ok &= np.all((c - r - h * F >= X_lo) & (c + r + h * F <= X_hi), axis=-1)
     return c, r, ok
