@@ -115,22 +115,24 @@ class Certification:
             "chi": np.array([s.chi.upper for s in self.subsystems]),
         }
 
-    def to_dict(self) -> dict:
-        """Distinct subsystems in full, the others by reference (``same_as``)."""
+    def representatives(self) -> dict[str, str]:
+        """Structural key → name of the first subsystem with that key (one per distinct subsystem)."""
         first: dict[str, str] = {}
         for s in self.subsystems:
             first.setdefault(s.key, s.name)
-        return {"subsystems": [s.to_dict() for s in self.subsystems if first[s.key] == s.name],
+        return first
+
+    def to_dict(self) -> dict:
+        """Distinct subsystems in full, the others by reference (``same_as``)."""
+        first = self.representatives()
+        return {"subsystems": [self[n].to_dict() for n in first.values()],
                 "same_as": {s.name: first[s.key] for s in self.subsystems},
                 "smallgain": self.smallgain.to_dict(), "stats": self.stats}
 
     def table(self, names: list[str] | None = None) -> str:
         """A fixed-width table of certificates and bounds (one row per distinct subsystem by default)."""
         if names is None:
-            seen: dict[str, str] = {}
-            for s in self.subsystems:
-                seen.setdefault(s.key, s.name)
-            names = list(seen.values())
+            names = list(self.representatives().values())
         hdr = (f"{'system':>10} {'λ':>7} {'α':>7} {'ᾱ=γ':>7} {'σ_u':>7} {'σ_d':>7} "
                f"{'χ (sampled)':>17} {'ψ (sampled)':>17} {'ψ_cw (sampled)':>17}")
         rows = [hdr, "-" * len(hdr)]
