@@ -19,7 +19,8 @@ from typing import Optional
 import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=False, help=__doc__)
+app = typer.Typer(add_completion=False, no_args_is_help=False,
+                  help="Compositional abstraction-based controller synthesis with certificates (dbsynth).")
 
 DEFAULT_MODEL = "designer.examples:cascade"
 
@@ -106,7 +107,7 @@ def _commit(tmp: Path, out: Path) -> None:
     tmp.rename(out)
 
 
-def _run(model, pairs, out, runs, seed, max_inputs, verify: bool, retries: int = 5):
+def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: int = 5):
     from abstraction.pipeline import RunOptions, run
     from abstraction.report import write_outputs
     from designer.tuning import TuningOptions
@@ -119,9 +120,9 @@ def _run(model, pairs, out, runs, seed, max_inputs, verify: bool, retries: int =
     try:
         prog, cb = _progress()
         with prog:
-            res = run(net, options=opts, progress=cb, verify=verify)
+            res = run(net, options=opts, progress=cb, stop_after=stop_after)
         meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": runs, "seed": seed, "max_inputs": max_inputs,
-                "command": "run" if verify else "design", "seconds": time.perf_counter() - t0}
+                "command": "run" if stop_after == "verify" else "design", "seconds": time.perf_counter() - t0}
         write_outputs(res, tmp, meta=meta)
         _commit(tmp, final)
     except BaseException:
@@ -143,7 +144,7 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
             ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     try:
-        res, final = _run(model, pairs, out, runs, seed, max_inputs, verify=True, retries=retries)
+        res, final = _run(model, pairs, out, runs, seed, max_inputs, "verify", retries=retries)
     except _known_errors() as exc:
         _fail(exc)
     cl = res.closed_loop
@@ -162,12 +163,17 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
 def design_cmd(model: Optional[str] = typer.Argument(None), pairs: Optional[int] = typer.Option(None, "--pairs", "-N"),
                out: Path = typer.Option(Path("dbsynth_out"), "--out", "-o"),
                max_inputs: int = typer.Option(101)) -> None:
-    """Certify and tune, build and check the controllers; no closed-loop simulation."""
+    """Certify and tune only: the Design (τ, ε, ω, η, predicted sizes) and its report; nothing is built.
+
+    `run` may still lower τ afterwards, when a winning domain comes out too small.
+    """
     try:
-        res, final = _run(model, pairs, out, 1, 0, max_inputs, verify=False)
+        res, final = _run(model, pairs, out, 1, 0, max_inputs, "tune")
     except _known_errors() as exc:
         _fail(exc)
+    typer.echo(res.certification.table())
     typer.echo(res.design.table())
+    typer.echo(res.design.status)
     typer.echo(f"report: {final / 'report.md'}")
 
 

@@ -51,9 +51,11 @@ class RunOptions:
 
 @dataclass(frozen=True, eq=False)
 class RunResult:
+    """What :func:`run` produced; ``controllers``/``closed_loop`` are None when it stopped earlier."""
+
     certification: Certification
     design: Design
-    controllers: NetworkControllers
+    controllers: NetworkControllers | None
     closed_loop: ClosedLoopResult | None
     log: list[str]
     times: dict
@@ -108,13 +110,26 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
 
 
 def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,
-        verify: bool = True) -> RunResult:
-    """The whole pipeline; ``verify=False`` stops after synthesis."""
+        verify: bool = True, stop_after: str = "verify") -> RunResult:
+    """The whole pipeline; ``stop_after='tune'`` returns the design only (no abstraction is built),
+    ``'synthesize'`` (or ``verify=False``) skips the closed-loop simulation."""
+    if stop_after not in ("tune", "synthesize", "verify"):
+        raise ValueError(f"stop_after must be 'tune', 'synthesize' or 'verify', got {stop_after!r}")
     t0 = time.perf_counter()
+    if stop_after == "tune":
+        if progress:
+            progress("certify", 0, 1)
+        cert = certify(network, options=options.certify)
+        if progress:
+            progress("tune", 0, 1)
+        design = tune(cert, options=options.tuning)
+        log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
+               f"tuned: {design.status}"]
+        return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
     cert, design, ctrls, log = design_network(network, options=options, progress=progress)
     t1 = time.perf_counter()
     cl = None
-    if verify:
+    if verify and stop_after == "verify":
         cl = simulate(ctrls, runs=options.runs, seed=options.seed, substeps=options.substeps, progress=progress)
         log.append(cl.status)
     t2 = time.perf_counter()

@@ -56,11 +56,13 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
     from . import plotting  # matplotlib only here, never in the algorithm modules
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "controllers").mkdir(exist_ok=True)
     ctrls = res.controllers
+    net = res.certification.network
     hc = paper_hand_choice(res.certification, res.design)
     rows = []
-    for loc in ctrls.distinct:
+    if ctrls is not None:
+        (out / "controllers").mkdir(exist_ok=True)
+    for loc in ctrls.distinct if ctrls is not None else ():
         i = ctrls.network.index(loc.name)
         loc.controller.save(out / "controllers" / f"{loc.name}.npz", system=loc.name,
                             tau=res.design.tau, eta=float(res.design.eta[i]), omega=float(res.design.omega[i]),
@@ -70,11 +72,12 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
                     f"{st['allowed_fraction']:.2f} | {st['domain']} | {st['invariant']} | {st['abstraction_s']:.2f} | "
                     f"{st['intersample_s']:.2f} | {st['synthesis_s']:.2f} |")
     md = [f"# dbsynth report — {meta.get('model', 'model')}", "",
-          f"{len(ctrls.network)} subsystems, {sum(s.n for s in ctrls.network.systems)} states.", "",
-          design_markdown(res, hc),
-          "## Abstractions and controllers (one per distinct subsystem)", "",
-          "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | abstraction s | "
-          "tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
+          f"{len(net)} subsystems, {sum(s.n for s in net.systems)} states.", "",
+          design_markdown(res, hc)]
+    if ctrls is not None:
+        md += ["## Abstractions and controllers (one per distinct subsystem)", "",
+               "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
+               "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
     cl = res.closed_loop
     figs = []
     if cl is not None:
@@ -100,6 +103,6 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
     (out / "report.md").write_text("\n".join(md) + "\n")
     report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),
               "paper_hand_choice": hc,
-              "abstractions": {loc.name: loc.stats for loc in ctrls.distinct},
+              "abstractions": None if ctrls is None else {loc.name: loc.stats for loc in ctrls.distinct},
               "closed_loop": None if cl is None else cl.to_dict(), "log": res.log, "times": res.times}
     (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))

@@ -74,6 +74,17 @@ def test_cli_run_verify_and_refuse(tmp_path):
     assert r.exit_code == 2 and "rerun `dbsynth run`" in r.output
 
 
+def test_cli_design_stops_after_tuning(tmp_path):
+    out = tmp_path / "d"
+    r = CliRunner().invoke(app, ["design", "--pairs", "2", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["closed_loop"] is None and rep["abstractions"] is None
+    assert not (out / "controllers").exists()
+    for sub in rep["design"]["subsystems"].values():
+        assert 0 < sub["eta"] <= sub["eta_bound"]
+
+
 @pytest.mark.parametrize("model,needle", [
     ("nosuch.module:fn", "cannot import module 'nosuch.module'"),
     ("badmodels:unstable", "'pump_3': no quadratic δ-ISS certificate, best λ = -0.21"),
