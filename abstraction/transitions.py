@@ -61,7 +61,8 @@ class AbstractionOptions:
     ``growth_bound(r, u, tau) -> r'`` (arrays ``(k, n)``, ``(k, m)``): a user-given growth bound for
     ``relation='growth'`` on nonlinear systems, used with ``integrator='rk4'`` centres (the SCOTS
     reference; *its* soundness is the user's claim).  Without it the derived enclosure above is used
-    (``integrator='euler-enclosure'``, sound).  ``memory_budget``: bytes the post arrays may take.
+    (``integrator='euler-enclosure'``, sound).  ``memory_budget``: bytes the post arrays and the
+    synthesis work arrays may take together (predicted by :func:`predict_size` before anything is built).
     """
 
     relation: Relation = "bisimulation"
@@ -238,9 +239,13 @@ def predict_size(states: Grid, inputs: Grid, relative: np.ndarray | None = None)
     rel = np.zeros(n, bool) if relative is None else relative
     slices = int(np.prod([s for s, r in zip(states.shape, rel) if not r], dtype=np.int64))
     itemsize = 2 if max(states.shape) < 2**15 - 1 else 4
+    pairs = states.size * inputs.size
     post_bytes = 2 * slices * inputs.size * n * itemsize + slices * inputs.size
-    return {"states": states.size, "inputs": inputs.size, "pairs": states.size * inputs.size,
-            "slices": slices, "post_bytes": post_bytes, "itemsize": itemsize}
+    # synthesis: summed-area corners (2ⁿ int32), volumes and masks per slice pair, and per pair the
+    # inter-sample mask and the worklist arrays (link, widths, odometer)
+    synthesis_bytes = slices * inputs.size * (4 * 2**n + 4 + 1) + pairs * (1 + 4 + 2 * n * 2)
+    return {"states": states.size, "inputs": inputs.size, "pairs": pairs, "slices": slices,
+            "post_bytes": post_bytes, "synthesis_bytes": synthesis_bytes, "itemsize": itemsize}
 
 
 def _index_box(grid: Grid, c: np.ndarray, r: np.ndarray, relative: np.ndarray, src: np.ndarray):
@@ -291,9 +296,10 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
     wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
     relative = ~system.depends_on_state()
     size = predict_size(states, inputs, relative)
-    if size["post_bytes"] > options.memory_budget:
+    need = size["post_bytes"] + size["synthesis_bytes"]
+    if need > options.memory_budget:
         raise SizeError(
-            f"system {system.name!r}: the abstraction needs {size['post_bytes'] / 2**30:.2f} GiB for "
+            f"system {system.name!r}: the abstraction and its synthesis need {need / 2**30:.2f} GiB for "
             f"{size['pairs']:.3g} (state, input) pairs > memory_budget {options.memory_budget / 2**30:.2f} GiB — "
             "coarsen eta/omega or raise the budget"
         )

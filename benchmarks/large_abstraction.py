@@ -34,7 +34,8 @@ def main(k: int = 1000, m: int = 50) -> dict:
     tau, eps = 0.05, 0.2
     pred = predict_size(states, inputs)
     print(f"grid {states.shape} = {states.size} states × {inputs.size} inputs = {pred['pairs']:.3g} pairs; "
-          f"post arrays predicted {pred['post_bytes'] / 2**20:.0f} MiB")
+          f"predicted: post arrays {pred['post_bytes'] / 2**20:.0f} MiB, synthesis work arrays "
+          f"{pred['synthesis_bytes'] / 2**20:.0f} MiB")
     t0 = time.perf_counter()
     ab = abstract(s, states, inputs, tau=tau, w_lower=W.lower, w_upper=W.upper,
                   options=AbstractionOptions(coupling="robust"))
