@@ -369,7 +369,10 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         r = _spread(cert, i, tau, coupling)
         post = float(np.prod(r / eta[i] + 2))
         pairs = n_states * n_inputs
-        bytes_ = pairs * (2 * s.n * 2 + 1 + 2 ** s.n * 4 + 4 + 1)
+        # the memory model of abstraction.predict_size for per-state posts (affine f): int16 post boxes
+        # and a validity mask, summed-area corners/volumes/mask, and per pair the inter-sample mask and
+        # the worklist arrays
+        bytes_ = pairs * ((2 * s.n * 2 + 1) + (4 * 2 ** s.n + 4 + 1) + (1 + 4 + 2 * s.n * 2))
         for j in np.flatnonzero(groups == gi):
             sizes[net.names[j]] = {"states": n_states, "inputs": n_inputs, "pairs": pairs,
                                    "transitions": pairs * post, "bytes": bytes_}
