@@ -283,7 +283,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
         dx = np.empty_like(xv)
         for g, m in enumerate(members):
             X = xv[:, xcols[g]].reshape(-1, sysg[g].n)
-            W = xv[:, wcols[g]].reshape(-1, sysg[g].p)
+            W = xv[:, wcols[g]].reshape(X.shape[0], sysg[g].p)
             dx[:, xcols[g]] = sysg[g].fn_batch(X, u[g].reshape(-1, sysg[g].m), W).reshape(runs, m.size, -1)
         return dx
 

@@ -40,3 +40,18 @@ def test_cascade_10000_pairs_completes():
 def test_vehicle_benchmark_figures():
     r = _load("vehicle").run()
     assert r["states"] == 91035 and r["inputs"] == 49 and r["winning"] > 40000
+
+
+@pytest.mark.slow
+def test_nonlinear_network_end_to_end():
+    """The damped pendulum driven by a nonlinear neighbour: Euler-enclosure posts, χτ/2 deflation."""
+    from models import pendulum_network
+
+    from abstraction.pipeline import RunOptions, run
+    from designer import BoxSet, Network, ReachAvoid
+
+    net0 = pendulum_network(coupling=0.05)
+    specs = {"pend": ReachAvoid(BoxSet([0.2, -0.5], [0.8, 0.5]), BoxSet([-1, -1.5], [1, 1.5])),
+             "drv": ReachAvoid(BoxSet([-0.5, -0.5], [0.5, 0.5]), BoxSet([-1, -1], [1, 1]))}
+    res = run(Network(net0.systems, net0.couplings, specs), options=RunOptions(runs=3))
+    assert res.closed_loop.ok, res.closed_loop.status
