@@ -122,3 +122,18 @@ def tiny_target():
     specs["s1_1"] = ReachAvoid(Ellipsoid.ball([1.5, 0], 1e-6), specs["s1_1"].safe)
     return Network(net.systems, net.couplings, specs)
 '''
+
+
+def test_nonlinear_subsystem_end_to_end():
+    """A nonlinear system without coupling: interval-bound certificate, Euler-enclosure posts, χτ/2
+    deflation of the safe set, and the closed loop on the real ODE (the full nonlinear network is a
+    slow test)."""
+    from models import pendulum_network
+
+    from designer import BoxSet, Network, ReachAvoid
+
+    drv = pendulum_network()["drv"]
+    net = Network((drv,), {}, {"drv": ReachAvoid(BoxSet([-0.4, -0.4], [0.4, 0.4]), BoxSet([-1, -1], [1, 1]))})
+    res = run(net, options=RunOptions(runs=5, seed=2))
+    assert not drv.is_affine and res.closed_loop.ok, res.closed_loop.status
+    assert res.controllers.distinct[0].abstraction.params["method"].startswith("euler enclosure")
