@@ -133,16 +133,10 @@ class _BoxTester:
         self.sign = np.where((n - bits.sum(1)) % 2 == 0, 1, -1).astype(np.int32)
         pshape = shp + 1
         self.pstrides = np.array([int(np.prod(pshape[k + 1:])) for k in range(n)], np.int64)
-        rel = self.rel = a.relative
+        self.rel = a.relative
         lo = a.lo.astype(np.int32)
         hi = a.hi.astype(np.int32)
-        ok = a.valid.copy()
-        dep = ~rel
-        for k in np.flatnonzero(dep):  # absolute axes: the post must lie inside the grid
-            ok &= (lo[..., k] >= 0) & (hi[..., k] <= shp[k] - 1)
-        # relative axes: allowed source positions so that the shifted post stays inside the grid
-        self.smin = -lo[..., rel]
-        self.smax = (shp[rel] - 1 - hi[..., rel]).astype(np.int32)
+        ok, self.smin, self.smax = a.slice_admissibility()
         # corner b of the padded table sits at lo_flat + Σ_{k∈b} (hi_k + 1 − lo_k)·stride_k
         ps = self.pstrides.astype(np.int32)
         lo = np.where(ok[..., None], lo, 0)

@@ -151,6 +151,19 @@ class Abstraction:
         ok = self.valid[sl][:, inp] & np.all((lo >= 0) & (hi < shape), axis=-1)
         return lo, hi, ok
 
+    def slice_admissibility(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where each (slice, input) post may be used: ``ok (S, M)`` — valid, and inside the grid on the
+        absolute axes — and ``smin, smax (S, M, r)``: the source indices along the r translation-invariant
+        axes for which the shifted post stays inside the grid (unclamped)."""
+        shp = np.array(self.states.shape)
+        rel = self.relative
+        lo = self.lo.astype(np.int32)
+        hi = self.hi.astype(np.int32)
+        ok = self.valid.copy()
+        for k in np.flatnonzero(~rel):
+            ok &= (lo[..., k] >= 0) & (hi[..., k] <= shp[k] - 1)
+        return ok, -lo[..., rel], (shp[rel] - 1 - hi[..., rel]).astype(np.int32)
+
     def post_box(self, states: np.ndarray, inputs: np.ndarray):
         """Index boxes of the pairs ``(states[k], inputs[k])``: ``lo, hi`` ``(k, n)`` and ``ok`` ``(k,)``."""
         states = np.asarray(states, np.int64)
@@ -203,11 +216,9 @@ class Abstraction:
             C = np.pad(C, [(0, 0)] + [(1, 0)] * int(rel.sum()))
             lo = self.lo.astype(np.int64)
             hi = self.hi.astype(np.int64)
-            ok = self.valid.copy()
-            for k in np.flatnonzero(~rel):
-                ok &= (lo[..., k] >= 0) & (hi[..., k] <= shape[k] - 1)
-            smin = np.maximum(-lo[..., rel], 0)                       # (S, M, r) first allowed source
-            smax = np.minimum(shape[rel] - 1 - hi[..., rel], shape[rel] - 1)
+            ok, smin, smax = self.slice_admissibility()
+            smin = np.maximum(smin, 0)                                # (S, M, r) first allowed source
+            smax = np.minimum(smax, shape[rel] - 1)
             ok &= np.all(smax >= smin, axis=-1)
             r = int(rel.sum())
             cnt = np.zeros(ok.shape, np.int64)
