@@ -245,34 +245,33 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling):
 
 
 def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
-    """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner."""
+    """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner.
+
+    The corner: the smallest τ of the range, every ε at its cap, every ω at the input cap's minimum;
+    the terms are :func:`designer.conditions.eta_bound`'s own.
+    """
     net = cert.network
-    worst = None
     tau = opts.tau_range[0]
+    eps_g, om_g = [], []
     for gi, i in enumerate(rows):
         s = net.systems[i]
-        lam = arrays["lam"][i]
-        eps_max = min(opts.target_fraction * room[gi] if math.isfinite(room[gi]) else np.inf,
-                      opts.epsilon_max or np.inf)
-        if not math.isfinite(eps_max):
-            eps_max = float(2 * s.X.radius.max())
-        om = float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1))
-        nb = [net.index(j) for j in net.neighbours(s.name)]
-        et = max([eps_max] + [0.0]) if nb else 0.0
-        g = -np.expm1(-lam * tau) / lam
-        live = 1.0 if coupling == "grid" else 0.0
-        terms = {"σ_u·ω": arrays["sigma_u"][i] * om, "σ_d·‖ε̃‖": live * arrays["sigma_d"][i] * et,
-                 "ψ·τ": live * arrays[opts.psi][i] * intersample_factor(lam, tau, opts.intersample) / g}
-        margin = lam * arrays["alpha_lo"][i] * eps_max - sum(terms.values())
-        if worst is None or margin < worst[0]:
-            worst = (margin, s.name, max(terms, key=terms.get), terms, lam * arrays["alpha_lo"][i] * eps_max)
-    margin, name, term, terms, lae = worst
+        cap = min(opts.target_fraction * room[gi] if math.isfinite(room[gi]) else np.inf, opts.epsilon_max or np.inf)
+        eps_g.append(cap if math.isfinite(cap) else float(2 * s.X.radius.max()))
+        om_g.append(float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1)))
+    eps, om = np.array(eps_g)[groups], np.array(om_g)[groups]
+    eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
+                   intersample=opts.intersample, psi_key=opts.psi, coupling=coupling)
+    labels = {"sigma_u_omega": "σ_u·ω", "sigma_d_eps": "σ_d·‖ε̃‖", "psi_tau": "ψ·τ"}
+    margin = eb.terms["lam_alpha_eps"] - sum(eb.terms[k] for k in labels)
+    i = min(rows, key=lambda r: margin[r])
+    terms = {labels[k]: float(eb.terms[k][i]) for k in labels}
+    term = labels[eb.binding_term(i)]
     shown = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
     hint = {"σ_u·ω": "allow more input grid points (max_inputs) or a smaller U'",
             "σ_d·‖ε̃‖": "weaken the coupling, or use the robust coupling mode",
             "ψ·τ": "lower τ's range, weaken the coupling, or use the robust coupling mode"}[term]
-    return (f"no τ in {opts.tau_range} admits η > 0: subsystem {name!r} has λαε = {lae:.3g} at its largest ε, "
-            f"but {shown} — the term {term} kills it ({hint})")
+    return (f"no τ in {opts.tau_range} admits η > 0: subsystem {net.names[i]!r} has λαε = "
+            f"{eb.terms['lam_alpha_eps'][i]:.3g} at its largest ε, but {shown} — the term {term} kills it ({hint})")
 
 
 def _search_tau(cert, groups, rows, options, room, arrays, coupling):
