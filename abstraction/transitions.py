@@ -138,18 +138,10 @@ class Abstraction:
         valid and lies inside the grid (a pair whose post leaves X' is not allowed).
         """
         states = np.asarray(states, np.int64)
-        multi = self.states.multi_index(states)
-        sl = self.slice_of(multi)
-        inp = slice(None) if inputs is None else np.asarray(inputs, np.int64)
-        lo = self.lo[sl][:, inp].astype(np.int64)
-        hi = self.hi[sl][:, inp].astype(np.int64)
-        rel = self.relative
-        if rel.any():
-            lo[..., rel] += multi[:, None, rel]
-            hi[..., rel] += multi[:, None, rel]
-        shape = np.array(self.states.shape)
-        ok = self.valid[sl][:, inp] & np.all((lo >= 0) & (hi < shape), axis=-1)
-        return lo, hi, ok
+        inputs = np.arange(self.n_inputs) if inputs is None else np.asarray(inputs, np.int64)
+        k, M = states.size, inputs.size
+        lo, hi, ok = self.post_box(np.repeat(states, M), np.tile(inputs, k))
+        return lo.reshape(k, M, -1), hi.reshape(k, M, -1), ok.reshape(k, M)
 
     def slice_admissibility(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where each (slice, input) post may be used: ``ok (S, M)`` — valid, and inside the grid on the
