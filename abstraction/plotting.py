@@ -1,11 +1,36 @@
 """All figures (the only module that imports matplotlib; algorithm modules never do).
 
-``domain`` draws a 2-D controller domain (grey), obstacles and targets; ``closed_loop`` draws the
-paper's Fig. 4 (one panel per subsystem, continuous and abstract trajectories); ``all_trajectories``
-its Fig. 5; ``design_sizes`` the parameter/abstraction-size figure.
+``domain`` draws one controller domain (grey) with the spec's obstacles and target; ``closed_loop``
+the paper's Fig. 4 (one panel per subsystem, continuous and abstract trajectories); ``all_trajectories``
+its Fig. 5; ``design_sizes`` the parameter/abstraction-size figure; ``draw_set`` one set.
+
+Every public function takes ``axes: tuple[int, int] | None = None``.  A subsystem with n states is
+drawn in one of two ways:
+
+* **projection** (n ≥ 2): state components ``axes = (i, j)`` (default ``(0, 1)``) on the horizontal
+  and vertical axis, with the X' bounds of those components as limits.  For n > 2 the domain is
+  projected by a max over the other axes — a pixel is grey when some cell of its column is winning,
+  darker the larger the winning share of the column — and every set by its exact projection (boxes:
+  their (i, j) faces; ellipsoids: their shadows; polytopes: the hull of their projected vertices).
+* **timeline** (n = 1): time on the horizontal axis, the state on the vertical one; target and
+  obstacles are horizontal bands, a safe set smaller than X' dashed lines, the controller domain a
+  grey bar along the state axis (and a light shade across the panel).
+
+In the network figures the axes apply to every drawn subsystem with n ≥ 2 and must be valid for each
+of them (pass ``names=`` to plot subsystems of different dimension separately); 1-D subsystems are
+always timelines.  A bad ``axes`` raises :class:`ValueError` naming the parameter before anything is
+drawn.  Colours: domain grey, target cyan, obstacle purple, safe-set boundary green (dashed),
+continuous trajectories red, abstract states blue, initial states green.
+
+Set semantics (sound for display, not for proofs): a complement swaps safe ↔ obstacle (the complement
+of a target is not drawn); parts of intersections/unions are drawn one by one, except that an
+intersection of boxes is drawn as the box it is.
 """
 
 from __future__ import annotations
+
+import itertools
+import math
 
 import matplotlib
 
@@ -13,47 +38,294 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
+from matplotlib.patches import Ellipse, Polygon, Rectangle  # noqa: E402
 
-from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Union  # noqa: E402
+from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, Union  # noqa: E402
 
 __all__ = ["domain", "closed_loop", "all_trajectories", "design_sizes", "draw_set"]
 
+Axes = tuple[int, int]
 
-def draw_set(ax, s, *, role: str, X=None) -> None:
-    """Draw ``s`` on ``ax``: ``role`` 'target' (cyan) or 'obstacle' (purple); complements are obstacles."""
-    if isinstance(s, Intersection) or isinstance(s, Union):
+_COLOR = {"target": "#00bcd4", "obstacle": "#7b3294", "safe": "#1a9850"}
+_ALPHA = {"target": 0.8, "obstacle": 0.7}
+_BAND_ALPHA = {"target": 0.45, "obstacle": 0.5}
+_FLIP = {"safe": "obstacle", "obstacle": "safe", "target": None}
+_ROLES = ("safe", "target", "obstacle")
+_MAX_VERTEX_SYSTEMS = 20000  # polytopes needing more n-subsets of their facets are not drawn
+
+
+# --- the axes keyword ---------------------------------------------------------------------------------
+def _pair(axes) -> Axes | None:
+    """Check the form of ``axes``: None or two different non-negative state indices."""
+    if axes is None:
+        return None
+    try:
+        a = tuple(axes)
+    except TypeError:
+        a = ()
+    if len(a) != 2 or not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in a):
+        raise ValueError(f"axes must be None or a pair (i, j) of state indices, got {axes!r}")
+    a = (int(a[0]), int(a[1]))
+    if a[0] == a[1]:
+        raise ValueError(f"axes={a}: the two state indices must differ")
+    return a
+
+
+def _components(axes, n: int, who: str) -> tuple[int, ...]:
+    """State components drawn for a subsystem with ``n`` states: ``(i, j)``, or ``(0,)`` for a timeline.
+
+    1-D subsystems are always timelines (callers decide whether a given ``axes`` is an error there).
+    """
+    a = _pair(axes)
+    if n < 2:
+        return (0,)
+    if a is None:
+        return (0, 1)
+    bad = [k for k in a if not 0 <= k < n]
+    if bad:
+        raise ValueError(f"axes={a}: state index {bad[0]} is out of range for {who} with {n} states "
+                         f"(valid indices 0..{n - 1}); pass names= to plot subsystems of different "
+                         "dimension separately")
+    return a
+
+
+def _no_timeline_axes(axes, who: str) -> None:
+    if axes is not None:
+        _pair(axes)
+        raise ValueError(f"axes={tuple(axes)}: {who} has 1 state and is drawn as a timeline (state vs "
+                         "time) — pass axes=None")
+
+
+def _check_network_axes(axes, dims, names) -> None:
+    """Validate ``axes`` against every drawn subsystem before any figure is made."""
+    _pair(axes)
+    if axes is not None and dims and all(d < 2 for d in dims):
+        _no_timeline_axes(axes, "every subsystem drawn")
+    for d, nm in zip(dims, names):
+        _components(axes, d, f"subsystem {nm!r}")
+
+
+def _view(X):
+    """``(lower, upper)`` of a view box given as a Box/BoxSet/Grid, a pair, or None."""
+    if X is None:
+        return None
+    if hasattr(X, "lower") and hasattr(X, "upper"):
+        return np.asarray(X.lower, float).reshape(-1), np.asarray(X.upper, float).reshape(-1)
+    lo, hi = X
+    return np.asarray(lo, float).reshape(-1), np.asarray(hi, float).reshape(-1)
+
+
+# --- sets: projected shapes -----------------------------------------------------------------------------
+def _polytope_vertices(p: Polytope, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """Vertices of ``{A x ≤ b} ∩ [lo, hi]`` by enumerating n-subsets of the facets (n ≤ 4 is cheap)."""
+    n = p.dim
+    A = np.vstack([p.A, np.eye(n), -np.eye(n)])
+    b = np.concatenate([p.b, hi, -lo])
+    if not np.all(np.isfinite(b)) or math.comb(A.shape[0], n) > _MAX_VERTEX_SYSTEMS:
+        return None
+    idx = np.array(list(itertools.combinations(range(A.shape[0]), n)))
+    M, rhs = A[idx], b[idx]
+    keep = np.abs(np.linalg.det(M)) > 1e-12
+    if not keep.any():
+        return None
+    x = np.linalg.solve(M[keep], rhs[keep][..., None])[..., 0]
+    feas = np.all(x @ A.T <= b + 1e-9 * (1.0 + np.abs(b)), axis=1)
+    return x[feas] if feas.any() else None
+
+
+def _hull(P: np.ndarray) -> np.ndarray:
+    """Convex hull (counter-clockwise) of 2-D points, Andrew's monotone chain."""
+    pts = sorted({(float(a), float(b)) for a, b in np.round(P, 12)})
+    if len(pts) < 3:
+        return np.array(pts, float).reshape(-1, 2)
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list = []
+    upper: list = []
+    for seq, out in ((pts, lower), (pts[::-1], upper)):
+        for q in seq:
+            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 0:
+                out.pop()
+            out.append(q)
+    return np.array(lower[:-1] + upper[:-1], float)
+
+
+def _shapes(s, role, comps, view):
+    """Yield ``(role, kind, data)`` for the parts of ``s`` projected onto ``comps``.
+
+    kinds: ``'box' (lo, hi)``, ``'ellipse' (centre, S)`` with S the projected inverse shape matrix
+    (the shadow is ``{y : (y − c)ᵀ S⁻¹ (y − c) ≤ 1}``), ``'points' P`` (projected polytope vertices).
+    """
+    if s is None or role is None:
+        return
+    c = list(comps)
+    if isinstance(s, (Intersection, Union)):
+        if isinstance(s, Intersection) and role != "safe" and all(isinstance(p, BoxSet) for p in s.parts):
+            lo = np.max([p.lower for p in s.parts], axis=0)
+            hi = np.min([p.upper for p in s.parts], axis=0)
+            if np.all(lo <= hi):
+                yield from _shapes(BoxSet(lo, hi), role, comps, view)
+            return
         for p in s.parts:
-            draw_set(ax, p, role=role, X=X)
+            yield from _shapes(p, role, comps, view)
     elif isinstance(s, Complement):
-        draw_set(ax, s.inner, role="obstacle" if role != "obstacle" else "target", X=X)
-    elif isinstance(s, BoxSet) and role == "obstacle":
-        lo, hi = s.lower[:2], s.upper[:2]
-        ax.add_patch(Rectangle(lo, *(hi - lo), color="#7b3294", alpha=0.7, lw=0, label="obstacle"))
+        yield from _shapes(s.inner, _FLIP[role], comps, view)
+    elif getattr(s, "dim", 0) <= max(c):
+        return  # a set of another dimension: nothing sensible to draw
+    elif isinstance(s, BoxSet):
+        yield role, "box", (s.lower[c], s.upper[c])
     elif isinstance(s, Ellipsoid):
-        w, U = np.linalg.eigh(np.linalg.inv(s.Q[:2, :2]))
+        S = np.linalg.inv(s.Q)[np.ix_(c, c)]
+        yield role, "ellipse", (s.center[c], 0.5 * (S + S.T))
+    elif isinstance(s, Polytope) and view is not None and view[0].size == s.dim:
+        V = _polytope_vertices(s, *view)
+        if V is not None:
+            yield role, "points", V[:, c]
+
+
+def _covers(lo, hi, vlo, vhi) -> bool:
+    tol = 1e-9 * (1.0 + np.abs(vhi - vlo))
+    return bool(np.all(lo <= vlo + tol) and np.all(hi >= vhi - tol))
+
+
+def _draw_shape(ax, role, kind, data, comps, view) -> None:
+    vlo = vhi = None
+    if view is not None:
+        vlo, vhi = view[0][list(comps)], view[1][list(comps)]
+    label = role if role != "safe" else "safe set"
+    if kind == "box":
+        lo, hi = data
+        if vlo is not None:
+            if role == "safe" and _covers(lo, hi, vlo, vhi):
+                return  # the safe set is all of X' on these axes: its edges are the plot's
+            lo, hi = np.maximum(lo, vlo), np.minimum(hi, vhi)
+        if np.any(lo > hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return
+    elif kind == "ellipse":
+        ctr, S = data
+        r = np.sqrt(np.maximum(np.diag(S), 0.0))
+        lo, hi = ctr - r, ctr + r
+    else:
+        lo, hi = data.min(axis=0), data.max(axis=0)
+    if len(comps) == 1:  # timeline: horizontal bands
+        a, b = float(lo[0]), float(hi[0])
+        if vlo is not None:
+            a, b = max(a, float(vlo[0])), min(b, float(vhi[0]))
+            if a > b:
+                return
+        if role == "safe":
+            for y in (a, b):
+                if vlo is None or vlo[0] < y < vhi[0]:
+                    ax.axhline(y, color=_COLOR["safe"], ls="--", lw=1.0, label=label)
+        else:
+            ax.axhspan(a, b, color=_COLOR[role], alpha=_BAND_ALPHA[role], lw=0, label=label, zorder=1)
+        return
+    style = (dict(fill=False, ec=_COLOR["safe"], ls="--", lw=1.0) if role == "safe"
+             else dict(color=_COLOR[role], alpha=_ALPHA[role], lw=0))
+    if kind == "box":
+        ax.add_patch(Rectangle(lo, *(hi - lo), label=label, **style))
+    elif kind == "ellipse":
+        w, U = np.linalg.eigh(S)
+        w = np.maximum(w, 0.0)
         ang = np.degrees(np.arctan2(U[1, 1], U[0, 1]))
-        ax.add_patch(Ellipse(s.center[:2], 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=ang, color="#00bcd4",
-                             alpha=0.8, lw=0, label="target"))
+        ax.add_patch(Ellipse(ctr, 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=ang, label=label, **style))
+    else:
+        H = _hull(data)
+        if H.shape[0] >= 3:
+            ax.add_patch(Polygon(H, closed=True, label=label, **style))
 
 
-def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "") -> None:
-    """Grey winning domain of a 2-D grid controller, with the spec's obstacle and target."""
-    img = winning.reshape(grid.shape).T.astype(float)
-    ext = [grid.first[0] - grid.eta[0], grid.last[0] + grid.eta[0], grid.first[1] - grid.eta[1],
-           grid.last[1] + grid.eta[1]]
-    ax.imshow(np.where(img > 0, 0.8, 1.0), origin="lower", extent=ext, cmap="gray", vmin=0, vmax=1,
-              interpolation="nearest")
+def draw_set(ax, s, *, role: str, X=None, axes: Axes | None = None) -> None:
+    """Draw ``s`` on ``ax`` as a ``role`` ('target' cyan, 'obstacle' purple, 'safe' dashed green outline).
+
+    ``X``: the view box (a Box, BoxSet or Grid, or ``(lower, upper)``) — shapes are clipped to it and a
+    safe set covering it is not outlined.  ``axes``: the two state components to project onto
+    (default the first two); a 1-D set is drawn as horizontal bands of a timeline.
+    """
+    if role not in _ROLES:
+        raise ValueError(f"role must be one of {_ROLES}, got {role!r}")
+    n = int(getattr(s, "dim", 0) or 0)
+    if n < 2:
+        _no_timeline_axes(axes, f"the set {s!r}")
+    comps = _components(axes, max(n, 1), f"the set {s!r}")
+    view = _view(X)
+    for r, kind, data in _shapes(s, role, comps, view):
+        _draw_shape(ax, r, kind, data, comps, view)
+
+
+# --- domains --------------------------------------------------------------------------------------------
+def _column_share(grid, winning: np.ndarray, comps) -> np.ndarray:
+    """Share of winning cells in each column over the axes not in ``comps``; shape ``grid.shape[comps]``."""
+    W = np.asarray(winning, bool).reshape(grid.shape)
+    k = len(comps)
+    W = np.moveaxis(W, list(comps), list(range(k)))
+    return W.reshape(W.shape[:k] + (-1,)).mean(axis=-1)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1))
+
+
+def _sets_of(spec):
+    return getattr(spec, "safe", None), getattr(spec, "target", None)
+
+
+def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: Axes | None = None
+           ) -> tuple[int, ...]:
+    """Grey winning domain of a grid controller (any dimension), with the spec's obstacles and target.
+
+    Returns the drawn state components: ``axes`` (default ``(0, 1)``), or ``(0,)`` for a 1-D grid,
+    which is drawn as a timeline (state on the vertical axis; time is left to the caller).
+    """
+    n = grid.dim
+    winning = np.asarray(winning, bool).reshape(-1)
+    if winning.size != grid.size:
+        raise ValueError(f"winning has {winning.size} entries but the grid {grid!r} has {grid.size} points")
+    if n < 2:
+        _no_timeline_axes(axes, f"the grid {grid!r}")
+    comps = _components(axes, n, f"the grid {grid!r}")
+    share = _column_share(grid, winning, comps)
+    view = (grid.lower, grid.upper)
+    c = list(comps)
+    lo_c, hi_c = grid.first[c] - grid.eta[c], grid.last[c] + grid.eta[c]
+    if len(comps) == 1:
+        for a, b in _runs(share > 0):
+            y0 = float(grid.first[0] + grid.spacing[0] * a - grid.eta[0])
+            y1 = float(grid.first[0] + grid.spacing[0] * b + grid.eta[0])
+            ax.axhspan(y0, y1, color="0.9", lw=0, zorder=0.5)
+            ax.axhspan(y0, y1, xmin=0.0, xmax=0.035, color="0.45", lw=0, zorder=1.5, label="domain")
+        ax.set_ylim(grid.lower[0], grid.upper[0])
+        ax.set_ylabel("x0")
+    else:
+        shade = np.where(share > 0, 0.92 - 0.12 * share, 1.0).T
+        ax.imshow(shade, origin="lower", extent=[lo_c[0], hi_c[0], lo_c[1], hi_c[1]], cmap="gray", vmin=0,
+                  vmax=1, interpolation="nearest")
     if spec is not None:
-        draw_set(ax, spec.safe, role="safe")
-        draw_set(ax, spec.target, role="target")
-    ax.set_xlim(grid.lower[0], grid.upper[0])
-    ax.set_ylim(grid.lower[1], grid.upper[1])
-    ax.set_aspect("equal")
+        safe, target = _sets_of(spec)
+        for s, role in ((safe, "safe"), (target, "target")):
+            for r, kind, data in _shapes(s, role, comps, view):
+                _draw_shape(ax, r, kind, data, comps, view)
+    if len(comps) == 2:
+        i, j = comps
+        ax.set_xlim(grid.lower[i], grid.upper[i])
+        ax.set_ylim(grid.lower[j], grid.upper[j])
+        ax.set_xlabel(f"x{i}")
+        ax.set_ylabel(f"x{j}")
+        spans = grid.upper[c] - grid.lower[c]
+        ratio = spans[1] / spans[0] if spans[0] > 0 else np.inf
+        ax.set_aspect("equal" if 0.25 <= ratio <= 4 else "auto")
+        if n > 2:
+            rest = ", ".join(f"x{k}" for k in range(n) if k not in comps)
+            title = f"{title} (max over {rest})" if title else f"max over {rest}"
     if title:
         ax.set_title(title, fontsize=9)
+    return comps
 
 
+# --- figures --------------------------------------------------------------------------------------------
 def _finish(fig, path):
     fig.tight_layout()
     if path:
@@ -62,61 +334,152 @@ def _finish(fig, path):
     return fig
 
 
-def closed_loop(result, *, names=None, path=None):
-    """Paper Fig. 4: per-subsystem panels, domain grey, continuous (red) and abstract (blue) trajectories."""
-    names = list(result.names if names is None else names)
-    cols = min(len(names), 4)
-    rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
-    for ax, name in zip(axes.ravel(), names):
-        i = result.names.index(name)
-        local = result.locals[i]
-        domain(ax, local.grid, local.controller.winning, local.spec, title=name)
-        for r in range(result.dense.shape[0]):
-            xs = result.dense[r, :, result.offsets[i]:result.offsets[i] + 2]
-            ax.plot(xs[:, 0], xs[:, 1], "r-", lw=0.8)
-            xa = result.abstract[r, :, result.offsets[i]:result.offsets[i] + 2]
-            ax.plot(xa[:, 0], xa[:, 1], "b.", ms=1.5)
-            ax.plot(*xs[0], "o", color="#2ca02c", ms=4)
-    for ax in axes.ravel()[len(names):]:
-        ax.axis("off")
+def _panel_figure(k: int, size: float, max_cols: int = 4):
+    k = max(int(k), 1)
+    cols = min(k, max_cols)
+    rows = math.ceil(k / cols)
+    fig, axs = plt.subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
+    return fig, axs.ravel()
+
+
+def _empty(path, what: str):
+    fig, axs = _panel_figure(1, 3.2)
+    axs[0].axis("off")
+    axs[0].text(0.5, 0.5, what, ha="center", va="center", fontsize=9, transform=axs[0].transAxes)
     return _finish(fig, path)
 
 
-def all_trajectories(result, *, path=None, max_lines: int = 4000):
-    """Paper Fig. 5: every subsystem's continuous trajectories on one pair of axes per kind of subsystem."""
-    kinds = sorted({n.split("_")[0] for n in result.names})
-    fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 4.2), squeeze=False)
-    for ax, kind in zip(axes.ravel(), kinds):
-        idx = [i for i, n in enumerate(result.names) if n.split("_")[0] == kind]
+def _times(result):
+    """Times of the samples and of the dense points, and the time axis' label."""
+    stats = getattr(result, "stats", None) or {}
+    tau = stats.get("tau")
+    T = result.samples.shape[1] - 1
+    step = float(tau) if tau else 1.0
+    return (np.arange(T + 1) * step, np.linspace(0.0, T * step, result.dense.shape[1]),
+            "t [s]" if tau else "sample")
+
+
+def _check_max(max_panels: int) -> None:
+    if not isinstance(max_panels, (int, np.integer)) or max_panels < 1:
+        raise ValueError(f"max_panels must be an integer >= 1, got {max_panels!r}")
+
+
+def closed_loop(result, *, names=None, path=None, axes: Axes | None = None, max_panels: int = 16):
+    """Paper Fig. 4: per-subsystem panels, domain grey, continuous (red) and abstract (blue) trajectories.
+
+    At most ``max_panels`` panels (the first subsystems of ``names``; 4 per row); 1-D subsystems as
+    timelines, others projected onto ``axes``.
+    """
+    _check_max(max_panels)
+    names = list(result.names if names is None else names)
+    unknown = [n for n in names if n not in result.names]
+    if unknown:
+        raise ValueError(f"names: unknown subsystem(s) {unknown}; the result records {list(result.names)}")
+    total = len(names)
+    names = names[:max_panels]
+    if not names:
+        return _empty(path, "no subsystems to plot")
+    idx = [result.names.index(n) for n in names]
+    dims = [result.locals[i].grid.dim for i in idx]
+    _check_network_axes(axes, dims, names)
+    ts, td, tlabel = _times(result)
+    fig, axs = _panel_figure(len(names), 3.2)
+    for ax, name, i, n in zip(axs, names, idx, dims):
+        local, off = result.locals[i], result.offsets[i]
+        comps = domain(ax, local.grid, local.controller.winning, local.spec, title=name,
+                       axes=axes if n > 1 else None)
+        cols = [off + k for k in comps]
+        for r in range(result.dense.shape[0]):
+            xs, xa = result.dense[r][:, cols], result.abstract[r][:, cols]
+            if len(cols) == 1:
+                ax.plot(td, xs[:, 0], "r-", lw=0.8)
+                ax.plot(ts, xa[:, 0], "b.", ms=1.5)
+                ax.plot(td[0], xs[0, 0], "o", color="#2ca02c", ms=4)
+            else:
+                ax.plot(xs[:, 0], xs[:, 1], "r-", lw=0.8)
+                ax.plot(xa[:, 0], xa[:, 1], "b.", ms=1.5)
+                ax.plot(*xs[0], "o", color="#2ca02c", ms=4)
+        if len(cols) == 1:
+            ax.set_xlabel(tlabel)
+            if td[-1] > 0:
+                ax.set_xlim(0.0, td[-1])
+    for ax in axs[len(names):]:
+        ax.axis("off")
+    if total > len(names):
+        fig.suptitle(f"first {len(names)} of {total} subsystems", fontsize=9)
+    return _finish(fig, path)
+
+
+def all_trajectories(result, *, path=None, max_lines: int = 4000, axes: Axes | None = None,
+                     max_panels: int = 16):
+    """Paper Fig. 5: every subsystem's continuous trajectories, one panel per kind of subsystem.
+
+    A kind is the name's prefix before ``_`` (and the state dimension); its first member's domain is
+    drawn.  At most ``max_panels`` kinds (4 panels per row) and ``max_lines`` trajectories per panel.
+    """
+    _check_max(max_panels)
+    kinds: dict[tuple[str, int], list[int]] = {}
+    for i, nm in enumerate(result.names):
+        kinds.setdefault((nm.split("_")[0], result.locals[i].grid.dim), []).append(i)
+    if not kinds:
+        return _empty(path, "no subsystems to plot")
+    keys = sorted(kinds)
+    total = len(keys)
+    keys = keys[:max_panels]
+    _check_network_axes(axes, [n for _, n in keys], [f"{k}_*" for k, _ in keys])
+    mixed = len({k for k, _ in keys}) < len(keys)
+    ts, td, tlabel = _times(result)
+    fig, axs = _panel_figure(len(keys), 4.2)
+    for ax, key in zip(axs, keys):
+        kind, n = key
+        idx = kinds[key]
         local = result.locals[idx[0]]
-        domain(ax, local.grid, local.controller.winning, local.spec, title=f"{kind}_* ({len(idx)} subsystems)")
+        title = f"{kind}_* ({len(idx)} subsystem{'s' if len(idx) != 1 else ''}{f', {n}-D' if mixed else ''})"
+        comps = domain(ax, local.grid, local.controller.winning, local.spec, title=title,
+                       axes=axes if n > 1 else None)
         count = 0
         for i in idx:
+            cols = [result.offsets[i] + k for k in comps]
             for r in range(result.dense.shape[0]):
                 if count >= max_lines:
                     break
-                xs = result.dense[r, :, result.offsets[i]:result.offsets[i] + 2]
-                ax.plot(xs[:, 0], xs[:, 1], "-", lw=0.4, alpha=0.6)
+                xs = result.dense[r][:, cols]
+                if len(cols) == 1:
+                    ax.plot(td, xs[:, 0], "-", lw=0.4, alpha=0.6)
+                else:
+                    ax.plot(xs[:, 0], xs[:, 1], "-", lw=0.4, alpha=0.6)
                 count += 1
+        if len(comps) == 1:
+            ax.set_xlabel(tlabel)
+            if td[-1] > 0:
+                ax.set_xlim(0.0, td[-1])
+    for ax in axs[len(keys):]:
+        ax.axis("off")
+    if total > len(keys):
+        fig.suptitle(f"first {len(keys)} of {total} kinds of subsystem", fontsize=9)
     return _finish(fig, path)
 
 
-def design_sizes(design, *, path=None):
-    """Tuned parameters and predicted abstraction sizes per distinct subsystem, and the τ scan."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+def design_sizes(design, *, path=None, axes: Axes | None = None):
+    """Tuned parameters and predicted abstraction sizes per distinct subsystem, and the τ scan.
+
+    ``axes`` is accepted (and checked) for a uniform signature; this figure has no state axes.
+    """
+    _pair(axes)
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
     rows = design.distinct_rows()
     labels = [design.names[i] for i in rows]
     x = np.arange(len(rows))
-    ax = axes[0]
+    ax = axs[0]
     ax.bar(x - 0.25, design.epsilon[rows], 0.25, label="ε")
     ax.bar(x, 10 * design.eta[rows], 0.25, label="10·η")
     ax.bar(x + 0.25, design.omega[rows], 0.25, label="ω")
-    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_xticks(x, labels, fontsize=8 if len(rows) <= 8 else 6, rotation=0 if len(rows) <= 8 else 60)
     ax.legend(fontsize=8)
     ax.set_title(f"τ = {design.tau:.4g}", fontsize=9)
-    ax = axes[1]
-    scan = np.array(design.scan)
+    ax = axs[1]
+    scan = np.array(design.scan, float).reshape(-1, 2)
+    scan = scan[np.all(np.isfinite(scan), axis=1) & (scan[:, 1] > 0)]
     if scan.size:
         ax.semilogy(scan[:, 0], scan[:, 1], "o-")
         ax.axvline(design.tau, color="k", ls=":")
