@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from designer.errors import UserError
 from designer.model import GRID_TOL, grid_index_range
 
 __all__ = ["Grid", "SizeError"]
@@ -19,7 +20,7 @@ __all__ = ["Grid", "SizeError"]
 _TOL = GRID_TOL
 
 
-class SizeError(MemoryError):
+class SizeError(UserError, MemoryError):
     """An abstraction would not fit the memory budget; the message gives the predicted figure."""
 
 

@@ -16,12 +16,13 @@ from typing import Callable
 from designer.certify import Certification, CertifyOptions, certify
 from designer.conditions import eta_bound
 from designer.model import Network
-from designer.tuning import Design, TuningOptions, tune
+from designer.spec import ReachAvoid, SpecError
+from designer.tuning import Design, DesignInfeasible, TuningOptions, tune
 
 from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, simulate, synthesize_network
 from .spec import EmptySpecError
 
-__all__ = ["RunOptions", "RunResult", "design_network", "run", "paper_hand_choice"]
+__all__ = ["RunOptions", "RunResult", "check_specs", "design_network", "run", "paper_hand_choice"]
 
 Progress = Callable[[str, int, int], None]
 
@@ -61,9 +62,20 @@ class RunResult:
     times: dict
 
 
+def check_specs(network: Network) -> None:
+    """Every subsystem needs a spec the pipeline can synthesize for; refuse before any work otherwise."""
+    missing = [n for n in network.names if not isinstance(network.specs.get(n), ReachAvoid)]
+    if missing:
+        shown = ", ".join(map(repr, missing[:4])) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
+        what = "the network has no specs at all" if not network.specs else f"no ReachAvoid spec for {shown}"
+        raise SpecError(f"{what} — give network.specs[name] = ReachAvoid(target=..., safe=...) for every subsystem "
+                        "(use safe as the target too for a pure safety spec)")
+
+
 def design_network(network: Network, *, options: RunOptions = RunOptions(),
                    progress: Progress | None = None) -> tuple[Certification, Design, NetworkControllers, list[str]]:
     """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small."""
+    check_specs(network)
     log: list[str] = []
     if progress:
         progress("certify", 0, 1)
@@ -72,6 +84,7 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
                f"{cert.stats['seconds']:.2f} s; {cert.smallgain.status}")
     topt = options.tuning
     last_error: Exception | None = None
+    empty_spec: EmptySpecError | None = None
     for attempt in range(options.retries + 1):
         if progress:
             progress("tune", attempt, options.retries + 1)
@@ -81,6 +94,7 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             ctrls = synthesize_network(network, design, progress=progress, memory_budget=options.memory_budget)
         except EmptySpecError as exc:
             last_error = exc
+            empty_spec = exc
             topt = replace(topt, target_fraction=topt.target_fraction * 0.7)
             log.append(f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
             continue
@@ -101,12 +115,17 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             break
         topt = replace(topt, tau_range=(min(topt.tau_range[0], new_hi), new_hi))
         last_error = ValueError(f"winning domains too small: {', '.join(small)}")
+    if isinstance(last_error, EmptySpecError) or (empty_spec is not None and last_error is None):
+        # the spec itself is the cause: say so first, not as a footnote of the domain-size retry
+        raise EmptySpecError(f"{empty_spec} (still after {attempt + 1} tunings with a smaller ε share of the "
+                             "target)")
     why = ""
     grid_reason = design.stats.get("alternatives", {}).get("grid")
     if isinstance(grid_reason, str):
         why = f"; the paper's coupling mode is out too: {grid_reason}"
-    raise ValueError(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
-                     f"after {attempt} retries ({last_error}){why}")
+    raise DesignInfeasible(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
+                           f"after {attempt} retries ({last_error}){why} — enlarge the target/safe sets, allow more "
+                           "inputs (--max-inputs), or lower RunOptions.min_domain_fraction")
 
 
 def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,
@@ -117,6 +136,7 @@ def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progr
         raise ValueError(f"stop_after must be 'tune', 'synthesize' or 'verify', got {stop_after!r}")
     t0 = time.perf_counter()
     if stop_after == "tune":
+        check_specs(network)
         if progress:
             progress("certify", 0, 1)
         cert = certify(network, options=options.certify)

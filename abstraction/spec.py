@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from designer.errors import UserError
 from designer.spec import BoxSet, ReachAvoid, Set
 
 from .grid import Grid
@@ -24,7 +25,7 @@ from .grid import Grid
 __all__ = ["AbstractSpec", "abstract_spec", "cell_mask", "EmptySpecError"]
 
 
-class EmptySpecError(ValueError):
+class EmptySpecError(UserError, ValueError):
     """A deflated set has no grid point."""
 
 

@@ -38,9 +38,18 @@ and some stored x̂' within η of z gives V(q', x̂') ≤ V(q', z) + γη.  Henc
 
 with no coupling term at all: every subsystem is tuned on its own, no small-gain condition is
 needed, and Def. 3 holds for every ε̃ (the posts ignore ŵ).  The price is posts sized for W' rather
-than for the neighbours' grid hull — the same boxes up to O(τ²).  The compositional argument is an
-assume–guarantee induction: each controller keeps its state in B_i ⊆ X'_i as long as its
-neighbours stay in theirs, so at the first exit time nobody has left.
+than for the neighbours' grid hull — the same boxes up to O(τ²).
+
+*Why the assume–guarantee argument closes (no circularity).*  Each local guarantee assumes its
+neighbours' states stay in their X'_j, i.e. ``w_i(t) ∈ W'_i``, and delivers ``x_i(t) ∈ B_i ⊆ X'_i``.
+"At the first exit time nobody has left" needs one step more than continuity, because after that
+time the assumption is gone.  Replace every coupling by its projection onto the box,
+``w_i = Π_{W'_i}(x_j[c])``: Π is 1-Lipschitz, so the clipped closed loop (piecewise-constant inputs
+chosen from the sampled states) has a unique global solution.  In it every ``w_i`` lies in W'_i at
+all times, so every local guarantee holds on every sampling period, and ``x_j(t) ∈ B_j ⊆ X'_j`` for
+all j and t; hence the projections are never active, and the clipped solution solves the original
+closed loop.  f is locally Lipschitz in x, so by Grönwall's inequality the original solution is
+unique and is this one: nobody ever leaves.  (The same argument covers the grid coupling of Cor. 1.)
 """
 
 from __future__ import annotations
@@ -56,7 +65,16 @@ Intersample = Literal["integrated", "paper"]
 
 
 def intersample_factor(lam, tau, intersample: Intersample = "integrated"):
-    """The factor I(λ, τ) multiplying ψ (see module docstring), vectorized."""
+    r"""The factor I(λ, τ) multiplying ψ (see module docstring), vectorized.
+
+    *Accuracy of the integrated form.*  With x = λτ, ``I = τ²·(x − 1 + e^{−x})/x²
+    = τ²·Σ_{k≥0} (−x)^k/(k+2)!``, an alternating series with decreasing terms for 0 < x < 1.  For
+    x < 10⁻³ it is cut after the x⁴ term, a *positive* one, so the partial sum is an upper bound
+    (I is subtracted in Cor. 1, so over-estimating it is the safe side) with error
+    ≤ τ² x⁵/5040 < 2·10⁻¹⁹ τ², i.e. below 4·10⁻¹⁹ relative to I ≈ τ²/2.  For x ≥ 10⁻³ the closed form
+    ``(τ − g)/λ`` loses at most ≈ 2ε_mach/(x/2) ≤ 5·10⁻¹³ relative to cancellation.  Both are far
+    below the 10⁻⁹ relative margin that :func:`designer.tune` keeps between η and its bound.
+    """
     lam = np.asarray(lam, float)
     g = -np.expm1(-lam * tau) / lam  # (1 − e^{−λτ})/λ, accurate for small λτ
     if intersample == "paper":
@@ -64,8 +82,10 @@ def intersample_factor(lam, tau, intersample: Intersample = "integrated"):
     if intersample == "integrated":
         # τ/λ − (1−e^{−λτ})/λ² = (τ − g)/λ; use a series when λτ is tiny to avoid cancellation
         x = lam * tau
-        series = tau**2 * (0.5 - x / 6 + x**2 / 24 - x**3 / 120)
-        return np.where(x < 1e-3, series, (tau - g) / lam)
+        series = tau**2 * (0.5 - x / 6 + x**2 / 24 - x**3 / 120 + x**4 / 720)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            closed = (tau - g) / lam
+        return np.where(x < 1e-3, series, closed)
     raise ValueError(f"intersample must be 'integrated' or 'paper', got {intersample!r}")
 
 

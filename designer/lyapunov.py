@@ -33,6 +33,8 @@ from typing import Literal
 
 import numpy as np
 
+from .errors import UserError
+
 __all__ = [
     "Certificate",
     "CertificateNotFound",
@@ -47,7 +49,7 @@ __all__ = [
 Norm = Literal["inf", "paper"]
 
 
-class CertificateNotFound(RuntimeError):
+class CertificateNotFound(UserError, RuntimeError):
     """No quadratic δ-ISS certificate exists for this subsystem (best λ ≤ 0)."""
 
     def __init__(self, name: str, best_lambda: float, detail: str = "") -> None:

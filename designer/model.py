@@ -21,12 +21,13 @@ from typing import Iterable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .errors import UserError
 from .npfun import NumpyFunction
 
 __all__ = ["Box", "ControlSystem", "Network", "ModelError", "grid_index_range"]
 
 
-class ModelError(ValueError):
+class ModelError(UserError, ValueError):
     """A model is malformed; the message names the system, the parameter and the fix."""
 
 
@@ -264,6 +265,26 @@ class ControlSystem:
 Coupling = tuple[str, int]
 
 
+def _fingerprint(obj) -> str:
+    """Exact, canonical text of a spec/set tree (floats as hex, arrays with shape), for hashing."""
+    import dataclasses
+
+    if obj is None or isinstance(obj, (str, bool, int)):
+        return repr(obj)
+    if isinstance(obj, float):
+        return obj.hex()
+    if isinstance(obj, np.ndarray):
+        return f"array{obj.shape}[{','.join(float(v).hex() for v in obj.ravel())}]"
+    if isinstance(obj, (tuple, list)):
+        return "(" + ",".join(_fingerprint(v) for v in obj) + ")"
+    if isinstance(obj, dict):
+        return "{" + ",".join(f"{k!r}:{_fingerprint(v)}" for k, v in sorted(obj.items())) + "}"
+    if dataclasses.is_dataclass(obj):
+        return type(obj).__name__ + "(" + ",".join(
+            f"{f.name}={_fingerprint(getattr(obj, f.name))}" for f in dataclasses.fields(obj)) + ")"
+    return f"{type(obj).__name__}:{obj!r}"
+
+
 @dataclass(frozen=True, eq=False)
 class Network:
     """Systems plus couplings: ``couplings[name]`` lists ``(neighbour, component)`` forming ``w``.
@@ -307,9 +328,15 @@ class Network:
                     )
             cpl[s.name] = lst
         object.__setattr__(self, "couplings", cpl)
-        for name in dict(self.specs):
+        from .spec import Spec, SpecError  # spec imports nothing from model; keep the import local anyway
+
+        for name, spec in dict(self.specs).items():
             if name not in by:
                 raise ModelError(f"network: spec given for unknown system {name!r}")
+            if not isinstance(spec, Spec):
+                raise SpecError(f"network.specs[{name!r}]: got {type(spec).__name__}, expected a spec such as "
+                                "ReachAvoid(target=..., safe=...) (a bare set is not a specification)")
+            spec.check_dim(by[name].n, name)
         object.__setattr__(self, "_by_name", by)
 
     # -- structure ----------------------------------------------------------------------------------
@@ -349,6 +376,19 @@ class Network:
         lo = [self[j].X.lower[k] for j, k in lst]
         hi = [self[j].X.upper[k] for j, k in lst]
         return Box(np.array(lo, float), np.array(hi, float))
+
+    def content_key(self) -> str:
+        """sha256 over every subsystem's structural key (f, X', U', W'), the names, couplings and specs.
+
+        Two networks with the same key define the same synthesis problem; a saved output records it so
+        that ``dbsynth verify`` notices a changed model without rebuilding anything.
+        """
+        h = hashlib.sha256()
+        for s in self.systems:
+            W = self.W(s.name) if s.p else None
+            h.update(f"{s.name}|{s.structural_key(W)}|{self.couplings[s.name]}|".encode())
+            h.update(_fingerprint(self.specs.get(s.name)).encode())
+        return h.hexdigest()
 
     def validate(self) -> None:
         """Finite-ness of every f on its X'×U'×W' (raises :class:`ModelError`)."""

@@ -15,8 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import linprog
-from scipy.sparse.csgraph import connected_components
 
 __all__ = ["SmallGain", "small_gain"]
 
@@ -78,6 +76,8 @@ def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
     B.sum_duplicates()
     B.data[:] = c_sigma[np.repeat(np.arange(N), np.diff(B.indptr))]  # one entry per neighbour
     AiB = sp.diags(1.0 / a) @ B
+    from scipy.sparse.csgraph import connected_components
+
     ncomp, label = connected_components(B, directed=True, connection="strong")
     rho_comp = np.zeros(ncomp)
     for c in np.unique(label[np.bincount(label, minlength=ncomp)[label] > 1]):
@@ -87,6 +87,8 @@ def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
     failing = tuple(names[i] for i in np.flatnonzero(rho_comp[label] >= 1.0))
     # LP: find s ≥ 1 with (A − B) s ≥ 1 (homogeneous, so this normalisation loses nothing)
     M = (sp.diags(a) - B).tocsr()
+    from scipy.optimize import linprog  # local: keep `import designer` light
+
     res = linprog(np.ones(N), A_ub=-M, b_ub=-np.ones(N), bounds=[(1.0, None)] * N, method="highs")
     if res.status == 0 and not failing:
         s = res.x

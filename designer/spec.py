@@ -18,8 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["max_inradius", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement", "Intersection", "Union",
-           "ReachAvoid"]
+from .errors import UserError
+
+__all__ = ["max_inradius", "SpecError", "Spec", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement",
+           "Intersection", "Union", "ReachAvoid"]
+
+
+class SpecError(UserError, ValueError):
+    """A malformed set or specification; the message names the spec and the fix."""
 
 
 def _pts(x) -> np.ndarray:
@@ -41,6 +47,14 @@ class Set:
 
     def intersects_ball(self, x, r=0.0) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def centres(self) -> np.ndarray:
+        """Candidate centres of inscribed balls, shape ``(k, dim)`` (the set's own centres; may be empty).
+
+        :func:`max_inradius` tries them beside its grid, so a set far smaller than the grid spacing
+        (a 2e-4-wide target in a 6-wide X') is still found.
+        """
+        return np.zeros((0, self.dim))
 
     def contains(self, x) -> np.ndarray:
         return self.contains_ball(x, 0.0)
@@ -77,7 +91,7 @@ class BoxSet(Set):
         object.__setattr__(self, "lower", np.asarray(self.lower, float).reshape(-1))
         object.__setattr__(self, "upper", np.asarray(self.upper, float).reshape(-1))
         if np.any(self.lower > self.upper):
-            raise ValueError(f"BoxSet: lower {self.lower} exceeds upper {self.upper}")
+            raise SpecError(f"BoxSet: lower {self.lower} exceeds upper {self.upper}")
 
     @property
     def dim(self):
@@ -94,6 +108,9 @@ class BoxSet(Set):
     def inradius(self, hint=None):
         return float(0.5 * np.min(self.upper - self.lower))
 
+    def centres(self) -> np.ndarray:
+        return (0.5 * (self.lower + self.upper))[None]
+
     def __repr__(self):
         return "Box(" + " × ".join(f"[{a:g},{b:g}]" for a, b in zip(self.lower, self.upper)) + ")"
 
@@ -109,7 +126,7 @@ class Ellipsoid(Set):
         object.__setattr__(self, "center", np.asarray(self.center, float).reshape(-1))
         Q = np.atleast_2d(np.asarray(self.Q, float))
         if Q.shape != (self.center.size,) * 2 or np.linalg.eigvalsh(0.5 * (Q + Q.T))[0] <= 0:
-            raise ValueError("Ellipsoid: Q must be a positive definite matrix matching the centre")
+            raise SpecError("Ellipsoid: Q must be a positive definite matrix matching the centre")
         object.__setattr__(self, "Q", 0.5 * (Q + Q.T))
 
     @classmethod
@@ -144,6 +161,9 @@ class Ellipsoid(Set):
     def inradius(self, hint=None):
         return super().inradius(self.center if hint is None else hint)
 
+    def centres(self) -> np.ndarray:
+        return self.center[None]
+
     def __repr__(self):
         return f"Ellipsoid(c={np.round(self.center, 4).tolist()})"
 
@@ -159,7 +179,7 @@ class Polytope(Set):
         object.__setattr__(self, "A", np.atleast_2d(np.asarray(self.A, float)))
         object.__setattr__(self, "b", np.asarray(self.b, float).reshape(-1))
         if self.A.shape[0] != self.b.size:
-            raise ValueError(f"Polytope: A has {self.A.shape[0]} rows but b has {self.b.size}")
+            raise SpecError(f"Polytope: A has {self.A.shape[0]} rows but b has {self.b.size}")
 
     @property
     def dim(self):
@@ -172,6 +192,17 @@ class Polytope(Set):
     def intersects_ball(self, x, r=0.0):
         x = _pts(x)
         return np.all(x @ self.A.T - _radii(r, x) @ np.abs(self.A).T <= self.b, axis=1)
+
+    def centres(self) -> np.ndarray:
+        """The ∞-Chebyshev centre: max r s.t. A c + r·|A|·1 ≤ b (an LP; empty if none or unbounded)."""
+        from scipy.optimize import linprog
+
+        d = self.dim
+        cost = np.zeros(d + 1)
+        cost[-1] = -1.0
+        A = np.hstack([self.A, np.abs(self.A).sum(axis=1, keepdims=True)])
+        res = linprog(cost, A_ub=A, b_ub=self.b, bounds=[(None, None)] * d + [(0, None)], method="highs")
+        return res.x[None, :d] if res.status == 0 else np.zeros((0, d))
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,6 +237,23 @@ class Intersection(Set):
     def intersects_ball(self, x, r=0.0):
         return np.logical_and.reduce([p.intersects_ball(x, r) for p in self.parts])
 
+    def _flat(self) -> list:
+        out = []
+        for p in self.parts:
+            out += p._flat() if isinstance(p, Intersection) else [p]
+        return out
+
+    def centres(self) -> np.ndarray:
+        parts = self._flat()
+        cs = [p.centres() for p in parts]
+        boxes = [p for p in parts if isinstance(p, BoxSet)]
+        if boxes:  # the centre of the boxes' common part, e.g. a target box clipped by X'
+            lo = np.max([b.lower for b in boxes], axis=0)
+            hi = np.min([b.upper for b in boxes], axis=0)
+            if np.all(lo <= hi):
+                cs.append((0.5 * (lo + hi))[None])
+        return np.vstack(cs) if cs else np.zeros((0, self.dim))
+
     def __repr__(self):
         return " ∩ ".join(repr(p) for p in self.parts)
 
@@ -224,6 +272,9 @@ class Union(Set):
     def intersects_ball(self, x, r=0.0):
         return np.logical_or.reduce([p.intersects_ball(x, r) for p in self.parts])
 
+    def centres(self) -> np.ndarray:
+        return np.vstack([p.centres() for p in self.parts])
+
     def __repr__(self):
         return " ∪ ".join(repr(p) for p in self.parts)
 
@@ -233,13 +284,17 @@ def max_inradius(s: Set, lower, upper, *, resolution: int = 64, iters: int = 40)
     with ``contains_ball(c, r)`` over a grid of candidate centres (vectorized bisection).
 
     Because ``contains_ball`` never says yes wrongly, the returned ball really lies in ``s``; the
-    true inradius may be slightly larger (grid resolution).
+    true inradius may be slightly larger (grid resolution).  The set's own centres
+    (:meth:`Set.centres`) are candidates too, so sets narrower than the grid spacing are found.
     """
     lo_b, hi_b = np.asarray(lower, float), np.asarray(upper, float)
     d = lo_b.size
     k = max(2, min(resolution, int(round(65536 ** (1 / d)))))
     axes = [np.linspace(a, b, k) for a, b in zip(lo_b, hi_b)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+    extra = s.centres()
+    if extra.size:
+        pts = np.vstack([np.clip(extra, lo_b, hi_b), pts])
     inside = s.contains_ball(pts, 0.0)
     if not inside.any():
         return 0.0, pts[0]
@@ -255,13 +310,37 @@ def max_inradius(s: Set, lower, upper, *, resolution: int = 64, iters: int = 40)
     return float(lo[j]), pts[j]
 
 
+class Spec:
+    """Base class of the per-component specifications; ``sets()`` names the sets it uses."""
+
+    def sets(self) -> dict[str, Set]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def check_dim(self, n: int, owner: str) -> None:
+        """Raise :class:`SpecError` unless every set of the spec lives in R^n (no silent broadcasting)."""
+        for role, st in self.sets().items():
+            if st.dim != n:
+                raise SpecError(f"spec of {owner!r}: {role} set {st!r} is {st.dim}-D but the system has n = {n} "
+                                "states — give the set in the system's own coordinates")
+
+
 @dataclass(frozen=True, eq=False)
-class ReachAvoid:
+class ReachAvoid(Spec):
     """``◇ target ∧ □ safe`` for one component (eq. (26)); ``safe`` is intersected with X'."""
 
     target: Set
     safe: Set
     name: str = "reach-avoid"
+
+    def __post_init__(self) -> None:
+        for role in ("target", "safe"):
+            v = getattr(self, role)
+            if not isinstance(v, Set):
+                raise SpecError(f"ReachAvoid: {role} must be a designer.spec.Set (BoxSet, Ellipsoid, Polytope or a "
+                                f"combination), got {type(v).__name__}")
+
+    def sets(self) -> dict[str, Set]:
+        return {"target": self.target, "safe": self.safe}
 
     def room(self, lower, upper) -> float:
         """Certified ∞-inradius of ``target ∩ safe ∩ [lower, upper]``: how far the spec can be deflated."""

@@ -28,13 +28,37 @@ import numpy as np
 
 from .certify import Certification
 from .conditions import eta_bound, intersample_factor
+from .errors import UserError
 from .linear import flow_operators, robust_input_gain
 
-__all__ = ["TuningOptions", "Design", "DesignInfeasible", "tune"]
+__all__ = ["TuningOptions", "Design", "DesignInfeasible", "ConventionError", "require_grid_convention", "tune"]
 
 
-class DesignInfeasible(ValueError):
+class DesignInfeasible(UserError, ValueError):
     """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term."""
+
+
+class ConventionError(UserError, ValueError):
+    """Certificates in a norm convention the ∞-norm grid cannot use (``CertifyOptions(norm='paper')``)."""
+
+
+def require_grid_convention(cert: Certification, *, stage: str) -> None:
+    """Refuse certificates made with ``norm='paper'`` before anything is tuned or built from them.
+
+    The grid cells are ∞-balls, so Cor. 1 needs α, ᾱ, γ, σ_u against the ∞-norm.  The paper's Euclidean
+    constants are smaller by up to √n (e.g. γ = ‖P^{1/2}‖₂ instead of max_v ‖P^{1/2} v‖ over v ∈ {±1}ⁿ):
+    the snapping step γη, the surjectivity bound αε/ᾱ and σ_u·ω all come out too small, and the
+    resulting design breaks the relation (``tests/designer/test_tuning.py`` keeps a counterexample).
+    Converting would mean recertifying, so refuse and say how.
+    """
+    bad = [s.name for s in cert.subsystems if s.certificate.norm != "inf"]
+    if bad:
+        more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
+        raise ConventionError(
+            f"{stage}: the certificates of {', '.join(map(repr, bad[:3]))}{more} use norm='paper' (Table I's "
+            "Euclidean convention, for reproducing the paper only); against the ∞-norm grid their α, γ, σ_u lack "
+            "a factor up to √n and the design would break the relation — certify with CertifyOptions(norm='inf') "
+            "(the default)")
 
 
 @dataclass(frozen=True)
@@ -252,10 +276,13 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     """
     net = cert.network
     tau = opts.tau_range[0]
-    eps_g, om_g = [], []
+    eps_g, om_g, capped = [], [], {}
     for gi, i in enumerate(rows):
         s = net.systems[i]
-        cap = min(opts.target_fraction * room[gi] if math.isfinite(room[gi]) else np.inf, opts.epsilon_max or np.inf)
+        room_cap = opts.target_fraction * room[gi] if math.isfinite(room[gi]) else np.inf
+        cap = min(room_cap, opts.epsilon_max or np.inf)
+        if math.isfinite(room_cap) and room_cap <= (opts.epsilon_max or np.inf):
+            capped[i] = room[gi]
         eps_g.append(cap if math.isfinite(cap) else float(2 * s.X.radius.max()))
         om_g.append(float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1)))
     eps, om = np.array(eps_g)[groups], np.array(om_g)[groups]
@@ -270,8 +297,12 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     hint = {"σ_u·ω": "allow more input grid points (max_inputs) or a smaller U'",
             "σ_d·‖ε̃‖": "weaken the coupling, or use the robust coupling mode",
             "ψ·τ": "lower τ's range, weaken the coupling, or use the robust coupling mode"}[term]
+    largest = f"at its largest ε = {eps[i]:.3g}"
+    if i in capped:  # ε is capped by the target's size: a larger target is a remedy too
+        largest += (f" (ε + η may use {opts.target_fraction:g} of the target's ∞-inradius {capped[i]:.3g})")
+        hint += "; or enlarge the target"
     return (f"no τ in {opts.tau_range} admits η > 0: subsystem {net.names[i]!r} has λαε = "
-            f"{eb.terms['lam_alpha_eps'][i]:.3g} at its largest ε, but {shown} — the term {term} kills it ({hint})")
+            f"{eb.terms['lam_alpha_eps'][i]:.3g} {largest}, but {shown} — the term {term} is the largest ({hint})")
 
 
 def _search_tau(cert, groups, rows, options, room, arrays, coupling):
@@ -324,6 +355,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     the other's objective is reported in ``stats['alternatives']``.
     """
     t0 = time.perf_counter()
+    require_grid_convention(cert, stage="tune")
     net = cert.network
     groups = _groups(cert)
     G = int(groups.max()) + 1

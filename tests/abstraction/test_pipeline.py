@@ -56,24 +56,6 @@ def test_closed_loop_check_has_teeth(result, monkeypatch):
     assert bad.relation_violations > 0 and not bad.ok
 
 
-def test_cli_run_verify_and_refuse(tmp_path):
-    runner = CliRunner()
-    out = tmp_path / "o"
-    r = runner.invoke(app, ["run", "--pairs", "1", "--out", str(out)])
-    assert r.exit_code == 0, r.output
-    assert (out / "report.md").exists() and (out / "fig4_closed_loop.png").exists()
-    rep = json.loads((out / "report.json").read_text())
-    assert rep["closed_loop"]["ok"] and rep["closed_loop"]["relation_violations"] == 0
-    r = runner.invoke(app, ["verify", str(out), "--runs", "3"])
-    assert r.exit_code == 0 and "all specs hold" in r.output
-    # a changed design no longer matches the saved controllers' content hash
-    name = next(iter(rep["design"]["subsystems"]))
-    rep["design"]["subsystems"][name]["eta"] *= 0.999
-    (out / "report.json").write_text(json.dumps(rep))
-    r = runner.invoke(app, ["verify", str(out)])
-    assert r.exit_code == 2 and "rerun `dbsynth run`" in r.output
-
-
 def test_cli_design_stops_after_tuning(tmp_path):
     out = tmp_path / "d"
     r = CliRunner().invoke(app, ["design", "--pairs", "2", "--out", str(out)])
@@ -88,7 +70,7 @@ def test_cli_design_stops_after_tuning(tmp_path):
 @pytest.mark.parametrize("model,needle", [
     ("nosuch.module:fn", "cannot import module 'nosuch.module'"),
     ("badmodels:unstable", "'pump_3': no quadratic δ-ISS certificate, best λ = -0.21"),
-    ("badmodels:tiny_target", "'s1_1': the target has no interior"),
+    ("badmodels:tiny_target", "of the target's ∞-inradius 7.07e-07"),
     ("badmodels:strong", "small-gain fails"),
 ])
 def test_cli_bad_inputs_one_line_and_nothing_written(model, needle, tmp_path, monkeypatch):

@@ -84,3 +84,16 @@ def test_falsification_has_teeth(rng):
     name = "s2_2"
     v = _one_step_violations(cert, net, name, tau=0.1, eps=0.7, omega=0.1, eta=eb.eta[net.index(name)], rng=rng)
     assert v > 0
+
+
+def test_intersample_series_is_an_upper_bound_near_zero():
+    """For λτ < 1e-3 the series cut after a positive term over-estimates I (the safe side of Cor. 1)."""
+    from fractions import Fraction
+    from math import factorial
+
+    for lam, tau in [(1e-6, 0.1), (0.002, 0.4), (1.0, 9.9e-4), (3e-3, 0.3), (50.0, 1e-5)]:
+        x = Fraction(lam) * Fraction(tau)
+        exact = Fraction(tau) ** 2 * sum((-x) ** k / factorial(k + 2) for k in range(30))
+        got = Fraction(float(intersample_factor(lam, tau, "integrated")))
+        assert got >= exact * (1 - Fraction(1, 10**15))  # float rounding of the last ulp only
+        assert abs(got - exact) <= exact * Fraction(1, 10**14)

@@ -45,12 +45,12 @@ def test_input_cap_is_respected(cert3):
 
 def test_infeasible_names_subsystem_and_term():
     cert = certify(cascade(1, coupling=2.5))
-    with pytest.raises(DesignInfeasible, match=r"subsystem 's2_1'.*the term σ_d·‖ε̃‖ kills it"):
+    with pytest.raises(DesignInfeasible, match=r"subsystem 's2_1'.*the term σ_d·‖ε̃‖ is the largest"):
         tune(cert, options=TuningOptions(coupling="grid", tau_points=5, golden_steps=0))
 
 
 def test_too_few_inputs_names_the_input_term(cert3):
-    with pytest.raises(DesignInfeasible, match=r"σ_u·ω kills it \(allow more input grid points"):
+    with pytest.raises(DesignInfeasible, match=r"σ_u·ω is the largest \(allow more input grid points"):
         tune(cert3, options=TuningOptions(max_inputs=11, coupling="robust", tau_points=4, golden_steps=0))
 
 
