@@ -19,7 +19,7 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -m slow
 
 demo: $(STAMP)
-	$(BIN)/dbsynth run --out demo_out
+	$(BIN)/dbsynth run --out demo_out --force
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/certify_scaling.py

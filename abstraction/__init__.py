@@ -1,15 +1,45 @@
 """dbsynth.abstraction — grid abstractions, explicit synthesis, abstract specs, closed loop, CLI.
 
 Consumes plain parameters (τ, η, ω, coupling boxes) and the designer's model types; never calls cvxpy.
+
+The public names are loaded lazily: each comes from its submodule on first access.
 """
 
-from designer.linear import flow_operators, robust_input_gain
+from __future__ import annotations
 
-from .grid import Grid, SizeError
-from .intersample import intersample_allowed
-from .spec import AbstractSpec, EmptySpecError, abstract_spec, cell_mask
-from .synthesis import Controller, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
-from .transitions import Abstraction, AbstractionOptions, abstract, predict_size
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # static analysers see the eager imports
+    from designer.linear import flow_operators, robust_input_gain
+
+    from .grid import Grid, SizeError
+    from .intersample import intersample_allowed
+    from .spec import AbstractSpec, EmptySpecError, abstract_spec, cell_mask
+    from .synthesis import Controller, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
+    from .transitions import Abstraction, AbstractionOptions, abstract, predict_size
+
+_WHERE = {
+    'flow_operators': 'designer.linear',
+    'robust_input_gain': 'designer.linear',
+    'Grid': '.grid',
+    'SizeError': '.grid',
+    'intersample_allowed': '.intersample',
+    'AbstractSpec': '.spec',
+    'EmptySpecError': '.spec',
+    'abstract_spec': '.spec',
+    'cell_mask': '.spec',
+    'Controller': '.synthesis',
+    'HashMismatch': '.synthesis',
+    'load_controller': '.synthesis',
+    'solve_reach': '.synthesis',
+    'solve_reach_avoid': '.synthesis',
+    'solve_safety': '.synthesis',
+    'Abstraction': '.transitions',
+    'AbstractionOptions': '.transitions',
+    'abstract': '.transitions',
+    'predict_size': '.transitions',
+}
 
 __all__ = [
     "Grid", "SizeError", "intersample_allowed", "AbstractSpec", "EmptySpecError", "abstract_spec", "cell_mask",
@@ -17,3 +47,18 @@ __all__ = [
     "HashMismatch", "load_controller", "solve_reach", "solve_reach_avoid", "solve_safety", "Abstraction",
     "AbstractionOptions", "abstract", "flow_operators", "robust_input_gain", "predict_size",
 ]
+
+
+def __getattr__(name: str):
+    """Import the defining submodule on first use (PEP 562), so that e.g. ``import abstraction`` does
+    not pay for cvxpy, scipy.optimize or matplotlib unless a stage that needs them is used."""
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(mod, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

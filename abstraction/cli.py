@@ -1,56 +1,118 @@
 """``dbsynth`` command line: ``run`` (the whole job), ``design`` (stop after tuning), ``verify``.
 
-Errors print one line naming the cause and exit with code 2; outputs are written into a fresh
-temporary directory beside ``--out`` and moved into place only when everything succeeded, so a failed
-run leaves nothing half-written.
+Contract with the user:
+
+* every argument is validated before any work starts (``--out`` by :mod:`abstraction.outdir`);
+* a problem that is the user's to fix (:class:`designer.errors.UserError`: bad model, spec, option,
+  infeasible design, tampered output) prints exactly one ``error:`` line and exits with code 2;
+* anything else is a bug in dbsynth: one ``internal error: … (details in LOG)`` line, exit code 1,
+  the traceback in a log file under ``$DBSYNTH_LOG_DIR`` (default ``~/.cache/dbsynth/logs``);
+* Ctrl-C, SIGTERM, SIGHUP: one line, exit code 128 + signal number, nothing left behind;
+* outputs are staged beside ``--out`` and swapped in only when complete, so a failed run leaves
+  nothing half-written and never removes a file dbsynth did not write.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
+import inspect
 import json
-import shutil
+import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=False,
+from designer.errors import UserError
+
+app = typer.Typer(add_completion=False, no_args_is_help=False, pretty_exceptions_enable=False,
                   help="Compositional abstraction-based controller synthesis with certificates (dbsynth).")
 
 DEFAULT_MODEL = "designer.examples:cascade"
 
 
-class UserError(Exception):
-    """A problem with the user's input, reported as one line."""
+class CliError(UserError, ValueError):
+    """A bad command-line argument or model reference."""
+
+
+def _log_dir() -> Path:
+    base = os.environ.get("DBSYNTH_LOG_DIR")
+    if base:
+        return Path(base)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dbsynth" / "logs"
+
+
+def _user_frame(tb) -> str:
+    """``file:line (function)`` of the innermost traceback frame outside dbsynth and installed packages."""
+    import traceback
+
+    ours = (str(Path(__file__).resolve().parent.parent / "designer"), str(Path(__file__).resolve().parent))
+    frames = traceback.extract_tb(tb)
+    pick = None
+    for fr in frames:
+        f = str(Path(fr.filename).resolve()) if fr.filename and not fr.filename.startswith("<") else fr.filename
+        if f.startswith(ours) or "site-packages" in f or f.startswith(sys.prefix) or f.startswith(sys.base_prefix):
+            continue
+        pick = fr
+    if pick is None:
+        return ""
+    return f"{pick.filename}:{pick.lineno} in {pick.name}()"
 
 
 def load_model(spec: str | None, pairs: int | None):
-    """Import ``package.module:function`` and call it (with ``N=pairs`` when given)."""
+    """Import ``package.module:function`` and call it (``function(pairs)`` when ``--pairs`` is given).
+
+    An exception raised while the user's function runs is reported as coming from the model, with
+    the file and line where it was raised.
+    """
     spec = spec or DEFAULT_MODEL
-    if ":" not in spec:
-        raise UserError(f"MODEL must look like package.module:function, got {spec!r}")
-    mod_name, fn_name = spec.split(":", 1)
+    if spec.count(":") != 1 or not all(spec.split(":")):
+        raise CliError(f"MODEL must look like package.module:function, got {spec!r}")
+    mod_name, fn_name = spec.split(":")
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)  # models next to where the user runs dbsynth, as `python -m` would find them
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise UserError(f"MODEL {spec!r}: cannot import module {mod_name!r} ({exc})") from None
+        raise CliError(f"MODEL {spec!r}: cannot import module {mod_name!r} ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - the user's module failed while importing
+        where = _user_frame(exc.__traceback__)
+        raise CliError(f"MODEL {spec!r}: importing {mod_name!r} raised {type(exc).__name__}: "
+                       f"{_first_line(exc)}{f' (at {where})' if where else ''}") from None
     fn = getattr(mod, fn_name, None)
-    if fn is None:
-        raise UserError(f"MODEL {spec!r}: module {mod_name!r} has no function {fn_name!r}")
+    if not callable(fn):
+        raise CliError(f"MODEL {spec!r}: module {mod_name!r} has no function {fn_name!r}")
     from designer.model import Network
 
+    args = (pairs,) if pairs is not None else ((3,) if spec == DEFAULT_MODEL else ())
     try:
-        net = fn(pairs) if pairs is not None else (fn(3) if spec == DEFAULT_MODEL else fn())
-    except TypeError as exc:
-        raise UserError(f"MODEL {spec!r}: could not call it{' with --pairs' if pairs else ''} ({exc})") from None
+        inspect.signature(fn).bind(*args)
+    except TypeError:
+        how = "with one argument (--pairs N)" if args else "without arguments"
+        raise CliError(f"MODEL {spec!r}: {fn_name}() cannot be called {how}") from None
+    except ValueError:
+        pass  # no signature available (builtins); just call it
+    try:
+        net = fn(*args)
+    except UserError as exc:
+        where = _user_frame(exc.__traceback__)
+        raise CliError(f"MODEL {spec!r} is invalid: {_first_line(exc)}{f' (at {where})' if where else ''}") from None
+    except Exception as exc:  # noqa: BLE001 - the user's code raised: say so, and where
+        where = _user_frame(exc.__traceback__)
+        raise CliError(f"MODEL {spec!r} raised {type(exc).__name__} in the model's own code: {_first_line(exc)}"
+                       f"{f' (at {where})' if where else ''}") from None
     if not isinstance(net, Network):
-        raise UserError(f"MODEL {spec!r} returned {type(net).__name__}, expected designer.Network")
+        raise CliError(f"MODEL {spec!r} returned {type(net).__name__}, expected designer.Network")
     return net
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _progress():
@@ -77,37 +139,62 @@ def _progress():
     return p, cb
 
 
-def _fail(exc: BaseException) -> None:
-    msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=2)
+def _guard(fn):
+    """Turn every failure of a command into one line and an exit code (see the module docstring)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from .outdir import Interrupted
+
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except UserError as exc:
+            typer.echo(f"error: {_first_line(exc)}", err=True)
+            raise typer.Exit(code=2) from None
+        except KeyboardInterrupt:
+            typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+            raise typer.Exit(code=130) from None
+        except Interrupted as exc:
+            typer.echo(f"error: {exc}; nothing was written", err=True)
+            raise typer.Exit(code=128 + exc.signum) from None
+        except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in the log
+            log = _write_log(exc)
+            typer.echo(f"internal error: {type(exc).__name__}: {_first_line(exc)} (details in {log})", err=True)
+            raise typer.Exit(code=1) from None
+
+    return wrapper
 
 
-def _known_errors():
-    from abstraction.grid import SizeError
-    from abstraction.spec import EmptySpecError
-    from abstraction.synthesis import HashMismatch
-    from designer.lyapunov import CertificateNotFound
-    from designer.model import ModelError
-    from designer.tuning import DesignInfeasible
+def _write_log(exc: BaseException) -> str:
+    import traceback
 
-    return (UserError, ModelError, CertificateNotFound, DesignInfeasible, EmptySpecError, SizeError, HashMismatch,
-            ValueError, FileNotFoundError)
-
-
-def _atomic_out(out: Path):
-    out = out.resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent)), out
+    text = (f"dbsynth {' '.join(sys.argv[1:])}\n{time.strftime('%Y-%m-%d %H:%M:%S')}\n\n"
+            + "".join(traceback.format_exception(exc)))
+    try:
+        d = _log_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / f"dbsynth-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        path.write_text(text)
+        return str(path)
+    except OSError:
+        return "<no log: the log directory is not writable; set DBSYNTH_LOG_DIR>"
 
 
-def _commit(tmp: Path, out: Path) -> None:
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+def _check_ranges(**vals) -> None:
+    """``name=(value, minimum)``; the first violation is one error naming the option."""
+    for name, (v, lo) in vals.items():
+        if v is not None and v < lo:
+            raise CliError(f"--{name.replace('_', '-')} must be >= {lo}, got {v}")
 
 
-def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: int = 5):
+def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: int, force: bool):
+    from .outdir import check_out_dir, staged_output
+
+    _check_ranges(pairs=(pairs, 1), runs=(runs, 1), seed=(seed, 0), max_inputs=(max_inputs, 2),
+                  retries=(retries, 0))
+    check_out_dir(out, force=force)  # before any work
     from abstraction.pipeline import RunOptions, run
     from abstraction.report import write_outputs
     from designer.tuning import TuningOptions
@@ -116,37 +203,43 @@ def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: in
     net = load_model(model, pairs)
     opts = RunOptions(runs=runs, seed=seed, retries=retries,
                       tuning=TuningOptions(tau_range=(0.02, 0.25), max_inputs=max_inputs))
-    tmp, final = _atomic_out(out)
-    try:
+    meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": runs, "seed": seed, "max_inputs": max_inputs,
+            "command": "run" if stop_after == "verify" else "design", "model_key": net.content_key()}
+    with staged_output(out, force=force, manifest={"command": meta["command"], "model": meta["model"]}) as stage:
         prog, cb = _progress()
         with prog:
             res = run(net, options=opts, progress=cb, stop_after=stop_after)
-        meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": runs, "seed": seed, "max_inputs": max_inputs,
-                "command": "run" if stop_after == "verify" else "design", "seconds": time.perf_counter() - t0}
-        write_outputs(res, tmp, meta=meta)
-        _commit(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return res, final
+        meta["seconds"] = time.perf_counter() - t0
+        failed = write_outputs(res, stage, meta=meta)
+    for f, why, tb in failed:
+        log = _write_log(RuntimeError(f"figure {f}: {why}\n{tb}"))
+        typer.echo(f"warning: figure {f} could not be drawn ({why}); the report is complete otherwise "
+                   f"(details in {log})", err=True)
+    return res, Path(os.path.abspath(out))
+
+
+_OUT = typer.Option(Path("dbsynth_out"), "--out", "-o", help="output directory (new, empty, or a previous "
+                    "dbsynth output with --force)")
+_FORCE = typer.Option(False, "--force", help="replace a previous dbsynth output in --out (never other files)")
 
 
 @app.command("run")
+@_guard
 def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:function returning a Network "
                                                    "with specs (default: the paper's cascade)"),
             pairs: Optional[int] = typer.Option(None, "--pairs", "-N",
                                                 help="number of pairs for the cascade (default 3)"),
-            out: Path = typer.Option(Path("dbsynth_out"), "--out", "-o", help="output directory"),
+            out: Path = _OUT,
+            force: bool = _FORCE,
             runs: int = typer.Option(5, help="random initial states per subsystem"),
-            seed: int = typer.Option(0, help="random seed of the initial states"),
-            max_inputs: int = typer.Option(101, help="cap on input grid points per input axis"),
+            seed: int = typer.Option(0, help="random seed of the initial states (>= 0)"),
+            max_inputs: int = typer.Option(101, help="cap on input grid points per input axis (>= 2)"),
             retries: int = typer.Option(5, help="re-tunings with a smaller τ when a winning domain is too small"),
             ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
-    try:
-        res, final = _run(model, pairs, out, runs, seed, max_inputs, "verify", retries=retries)
-    except _known_errors() as exc:
-        _fail(exc)
+    import numpy as np
+
+    res, final = _run(model, pairs, out, runs, seed, max_inputs, "verify", retries, force)
     cl = res.closed_loop
     typer.echo(res.certification.table())
     sg = res.certification.smallgain
@@ -160,17 +253,15 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
 
 
 @app.command("design")
+@_guard
 def design_cmd(model: Optional[str] = typer.Argument(None), pairs: Optional[int] = typer.Option(None, "--pairs", "-N"),
-               out: Path = typer.Option(Path("dbsynth_out"), "--out", "-o"),
-               max_inputs: int = typer.Option(101)) -> None:
+               out: Path = _OUT, force: bool = _FORCE,
+               max_inputs: int = typer.Option(101, help="cap on input grid points per input axis (>= 2)")) -> None:
     """Certify and tune only: the Design (τ, ε, ω, η, predicted sizes) and its report; nothing is built.
 
     `run` may still lower τ afterwards, when a winning domain comes out too small.
     """
-    try:
-        res, final = _run(model, pairs, out, 1, 0, max_inputs, "tune")
-    except _known_errors() as exc:
-        _fail(exc)
+    res, final = _run(model, pairs, out, 1, 0, max_inputs, "tune", 0, force)
     typer.echo(res.certification.table())
     typer.echo(res.design.table())
     typer.echo(res.design.status)
@@ -178,36 +269,79 @@ def design_cmd(model: Optional[str] = typer.Argument(None), pairs: Optional[int]
 
 
 @app.command("verify")
+@_guard
 def verify_cmd(out: Path = typer.Argument(..., help="directory written by `dbsynth run`"),
-               runs: int = typer.Option(5), seed: int = typer.Option(1)) -> None:
-    """Re-simulate the network with the saved controllers (refused if model or design changed)."""
+               rebuild: bool = typer.Option(False, "--rebuild", help="also rebuild the abstractions from the model, "
+                                            "compare the controllers' keys and re-simulate the closed loop"),
+               runs: int = typer.Option(5, help="random initial states per subsystem (with --rebuild)"),
+               seed: int = typer.Option(1, help="random seed (with --rebuild, >= 0)")) -> None:
+    """Check a saved output: file and array digests, model and design keys (< 1 s); --rebuild re-checks all."""
+    _check_ranges(runs=(runs, 1), seed=(seed, 0))
+    summary, rep, ctrls = _verify_integrity(out)
+    typer.echo(summary)
+    if rebuild:
+        res = _verify_rebuild(out, rep, ctrls, runs, seed)
+        typer.echo(res.status)
+        if not res.ok:
+            raise typer.Exit(code=1)
+
+
+def _verify_integrity(out: Path):
+    """Digests of every file and array, and the recorded keys against the current model; no rebuilding."""
+    from .integrity import IntegrityError
+    from .outdir import MARKER, check_manifest
+    from .synthesis import HashMismatch, load_controller
+
+    t0 = time.perf_counter()
+    if not out.is_dir():
+        raise CliError(f"{out}: no such directory — give the --out directory of a `dbsynth run`")
+    if not (out / MARKER).is_file():
+        raise CliError(f"{out}: not a dbsynth output (no {MARKER} marker) — run `dbsynth run --out {out}` first")
+    man = check_manifest(out)
     try:
-        res = _verify(out, runs, seed)
-    except _known_errors() as exc:
-        _fail(exc)
-    typer.echo(res.status)
-    if not res.ok:
-        raise typer.Exit(code=1)
+        rep = json.loads((out / "report.json").read_text())
+        meta, design = rep["meta"], rep["design"]
+        par = design["subsystems"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise IntegrityError(f"{out / 'report.json'}: unreadable report ({_first_line(exc)})") from None
+    if meta.get("command") != "run":
+        raise CliError(f"{out}: written by `dbsynth {meta.get('command')}` — there are no controllers to verify")
+    ctrls = {}
+    for name, p in par.items():
+        path = out / "controllers" / f"{name}.npz"
+        if f"controllers/{name}.npz" not in man["files"]:
+            raise IntegrityError(f"{path}: the report lists controller {name!r} but {MARKER} has no record of it")
+        c = load_controller(path)
+        m = c.stats["meta"]
+        for k in ("tau", "eta", "omega", "epsilon"):
+            want = design["tau"] if k == "tau" else p[k]
+            if not isinstance(m.get(k), (int, float)) or float(m[k]) != float(want):
+                raise IntegrityError(f"{path}: records {k} = {m.get(k)} but report.json has {want} for {name!r}")
+        if m.get("coupling") != design["coupling"]:
+            raise IntegrityError(f"{path}: records coupling {m.get('coupling')!r}, report.json {design['coupling']!r}")
+        ctrls[name] = c
+    net = load_model(meta["model"], meta["pairs"])
+    if net.content_key() != meta.get("model_key"):
+        raise HashMismatch(f"{out}: model {meta['model']!r} has changed since this output was written (its content "
+                           "key differs) — rerun `dbsynth run`")
+    dt = time.perf_counter() - t0
+    summary = (f"integrity: {len(man['files'])} files and {sum(len(c.arrays()) for c in ctrls.values())} arrays of "
+               f"{len(ctrls)} controllers match their sha256; model and design keys match ({dt:.2f} s)")
+    return summary, rep, ctrls
 
 
-def _verify(out: Path, runs: int, seed: int):
+def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     import numpy as np
 
     from abstraction.closedloop import simulate, synthesize_network
-    from abstraction.synthesis import load_controller
     from designer.certify import certify
     from designer.conditions import eta_bound
     from designer.tuning import Design, _groups
 
-    rep_path = out / "report.json"
-    if not rep_path.exists():
-        raise UserError(f"{out}: no report.json — run `dbsynth run --out {out}` first")
-    rep = json.loads(rep_path.read_text())
-    meta = rep["meta"]
+    meta, d = rep["meta"], rep["design"]
     net = load_model(meta["model"], meta["pairs"])
     cert = certify(net)
     groups = _groups(cert)
-    d = rep["design"]
     par = d["subsystems"]
     rows = {int(groups[net.index(n)]): n for n in par}
     eps = np.array([par[rows[int(g)]]["epsilon"] for g in groups])
@@ -215,24 +349,31 @@ def _verify(out: Path, runs: int, seed: int):
     eta = np.array([par[rows[int(g)]]["eta"] for g in groups])
     eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=d["tau"], epsilon=eps, omega=om, coupling=d["coupling"])
     if np.any(eta > eb.eta):
-        raise UserError(f"{out}: the saved η exceed the Cor. 1 bound of the current model — rerun `dbsynth run`")
+        raise CliError(f"{out}: the saved η exceed the Cor. 1 bound of the current model — rerun `dbsynth run`")
     sizes = {n: {"pairs": 0} for n in net.names}
     design = Design(tuple(net.names), float(d["tau"]), eps, om, eta, eb.eta, groups, cert,
                     {n: "" for n in net.names}, sizes, [], d["coupling"], {})
-    ctrls = {}
-    for n in par:
-        path = out / "controllers" / f"{n}.npz"
-        if not path.exists():
-            raise UserError(f"{out}: missing controller {path.name}")
-        ctrls[n] = load_controller(path)
     loaded = synthesize_network(net, design, controllers=ctrls)
     return simulate(loaded, runs=runs, seed=seed)
 
 
 def main() -> None:  # console-script entry point
-    if len(sys.argv) == 1 or sys.argv[1] not in {"run", "design", "verify", "--help", "-h"}:
-        sys.argv.insert(1, "run")  # `dbsynth [MODEL] [--pairs N]` means `dbsynth run ...`
-    app()
+    """``dbsynth``; ``dbsynth [MODEL] [--pairs N]`` means ``dbsynth run ...``.  Usage errors are one line too."""
+    from typer._click.exceptions import ClickException
+
+    argv = sys.argv[1:]
+    if not argv or argv[0] not in {"run", "design", "verify", "--help", "-h"}:
+        argv = ["run", *argv]
+    try:
+        rc = app(args=argv, prog_name="dbsynth", standalone_mode=False)
+    except ClickException as exc:
+        typer.echo(f"error: {exc.format_message().strip().splitlines()[0]} (see `dbsynth {argv[0]} --help`)",
+                   err=True)
+        rc = 2
+    except KeyboardInterrupt:
+        typer.echo("error: interrupted (SIGINT)", err=True)
+        rc = 130
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

@@ -51,9 +51,27 @@ def design_markdown(res: RunResult, hc: dict) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
-    """Everything goes to ``out`` (the caller makes it atomic by writing into a fresh directory)."""
+def _figure(figs: list, failed: list, fn, path: Path, caption: str, **kw) -> None:
+    """Draw one figure; a plotting failure is recorded (and reported), never fatal — the work is done."""
     from . import plotting  # matplotlib only here, never in the algorithm modules
+
+    try:
+        getattr(plotting, fn)(path=path, **kw)
+        figs.append((path.name, caption))
+    except Exception as exc:  # noqa: BLE001 - any plotting bug must not cost the user the report
+        import traceback
+
+        failed.append((path.name, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+                       traceback.format_exc()))
+        path.unlink(missing_ok=True)
+
+
+def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, str, str]]:
+    """Everything goes to ``out`` (the caller makes it atomic by writing into a fresh directory).
+
+    Returns the figures that could not be drawn as ``(file, one-line reason, traceback)``; the report
+    lists them instead of the figure.
+    """
 
     out.mkdir(parents=True, exist_ok=True)
     ctrls = res.controllers
@@ -79,7 +97,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
                "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
                "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
     cl = res.closed_loop
-    figs = []
+    figs: list = []
+    failed: list = []
     if cl is not None:
         md += ["## Closed-loop verification", "", cl.status, ""]
         rs = cl.reach_step
@@ -89,15 +108,17 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
                       f"(τ = {res.design.tau:.4g}).")
             md.append("")
         show = cl.names[: min(len(cl.names), 6)]
-        plotting.closed_loop(cl, names=show, path=out / "fig4_closed_loop.png")
-        figs.append(("fig4_closed_loop.png",
-                     "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and "
-                     "abstract (blue) trajectories"))
-        plotting.all_trajectories(cl, path=out / "fig5_all_trajectories.png")
-        figs.append(("fig5_all_trajectories.png", f"Fig. 5: all recorded trajectories ({len(cl.names)} subsystems)"))
-    plotting.design_sizes(res.design, path=out / "design.png")
-    figs.append(("design.png", "Tuned parameters and the τ scan of predicted abstraction size"))
-    md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs] + ["", "## Log", ""]
+        _figure(figs, failed, "closed_loop", out / "fig4_closed_loop.png",
+                "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and abstract (blue) "
+                "trajectories", result=cl, names=show)
+        _figure(figs, failed, "all_trajectories", out / "fig5_all_trajectories.png",
+                f"Fig. 5: all recorded trajectories ({len(cl.names)} subsystems)", result=cl)
+    _figure(figs, failed, "design_sizes", out / "design.png",
+            "Tuned parameters and the τ scan of predicted abstraction size", design=res.design)
+    md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs]
+    md += [f"- {f} could not be drawn ({why}) — a bug in dbsynth's plotting; the results above are unaffected"
+           for f, why, _ in failed]
+    md += ["", "## Log", ""]
     times = ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())
     md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
     (out / "report.md").write_text("\n".join(md) + "\n")
@@ -106,3 +127,4 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> None:
               "abstractions": None if ctrls is None else {loc.name: loc.stats for loc in ctrls.distinct},
               "closed_loop": None if cl is None else cl.to_dict(), "log": res.log, "times": res.times}
     (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))
+    return failed

@@ -27,13 +27,14 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy.ndimage import maximum_filter
 
-from ._kernels import HAVE_NUMBA, reach_fixed_point
-from .transitions import Abstraction
+from designer.errors import UserError
+
+if TYPE_CHECKING:  # loading a controller needs neither the abstraction code nor numba
+    from .transitions import Abstraction
 
 __all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve_reach_avoid", "load_controller",
            "HashMismatch"]
@@ -41,7 +42,7 @@ __all__ = ["Controller", "controller_key", "solve_reach", "solve_safety", "solve
 Kind = Literal["reach", "safety", "reach-avoid"]
 
 
-class HashMismatch(ValueError):
+class HashMismatch(UserError, ValueError):
     """A saved controller belongs to another model/parameters."""
 
 
@@ -87,13 +88,25 @@ class Controller:
         bits = np.unpackbits(self.admissible[state], count=self.n_inputs).astype(bool)
         return np.flatnonzero(bits)
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The stored per-state arrays, by their archive names."""
+        out = {"winning": self.winning, "steps": self.steps, "choice": self.choice, "admissible": self.admissible}
+        if self.invariant is not None:
+            out.update(invariant=self.invariant, safe_choice=self.safe_choice)
+        return out
+
     def save(self, path: str | Path, **extra) -> Path:
+        """Write a ``.npz`` whose ``meta`` records a sha256 per array and one over everything
+        (:mod:`abstraction.integrity`); :func:`load_controller` refuses any mismatch."""
+        from .integrity import array_digest, meta_digest
+
         path = Path(path)
-        meta = {"kind": self.kind, "name": self.name, "n_inputs": self.n_inputs, "key": self.key,
-                "params": self.params, **extra}
-        extra_arrays = {} if self.invariant is None else {"invariant": self.invariant, "safe_choice": self.safe_choice}
-        np.savez_compressed(path, winning=self.winning, steps=self.steps, choice=self.choice,
-                            admissible=self.admissible, meta=np.array(json.dumps(meta)), **extra_arrays)
+        arrays = self.arrays()
+        meta = {"format": 2, "kind": self.kind, "name": self.name, "n_inputs": self.n_inputs, "key": self.key,
+                "params": self.params, **extra,
+                "arrays_sha256": {k: array_digest(k, v) for k, v in arrays.items()}}
+        meta["sha256"] = meta_digest(meta)
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
         return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 
     def __repr__(self) -> str:
@@ -102,16 +115,47 @@ class Controller:
 
 
 def load_controller(path: str | Path, *, expect_key: str | None = None) -> Controller:
-    """Load a saved controller; refuse with a message if ``expect_key`` (model+parameters hash) differs."""
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        if expect_key is not None and meta["key"] != expect_key:
-            raise HashMismatch(f"{path}: controller was built for key {meta['key']}, this model/parameters "
-                               f"hash to {expect_key} — rebuild it (dbsynth run) instead of reusing it")
-        inv = z["invariant"] if "invariant" in z else None
-        sc = z["safe_choice"] if "safe_choice" in z else None
-        return Controller(meta["kind"], meta["name"], z["winning"], z["steps"], z["choice"], z["admissible"],
-                          int(meta["n_inputs"]), meta["key"], meta["params"], {}, inv, sc)
+    """Load a saved controller after checking every array against its recorded sha256.
+
+    Raises :class:`abstraction.integrity.IntegrityError` naming the file and what differs (an array,
+    the metadata, or an unreadable archive), and :class:`HashMismatch` if ``expect_key`` (model +
+    parameters hash) differs from the recorded one.
+    """
+    import zipfile
+
+    from .integrity import IntegrityError, array_digest, meta_digest
+
+    path = Path(path)
+    names = ("winning", "steps", "choice", "admissible", "invariant", "safe_choice")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: z[k] for k in names if k in z.files}
+            extra = sorted(set(z.files) - set(names) - {"meta"})
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        raise IntegrityError(f"{path}: not a readable dbsynth controller archive ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else 'corrupt'}) — rerun `dbsynth run`") from None
+    if not isinstance(meta, dict) or "sha256" not in meta or "arrays_sha256" not in meta:
+        raise IntegrityError(f"{path}: no integrity record (written by an older dbsynth, or not by dbsynth) — "
+                             "rerun `dbsynth run`")
+    if meta_digest(meta) != meta["sha256"]:
+        raise IntegrityError(f"{path}: the metadata does not match its recorded sha256 (edited after dbsynth "
+                             "wrote it) — rerun `dbsynth run`")
+    recorded = meta["arrays_sha256"]
+    if extra or set(arrays) != set(recorded):
+        diff = sorted(set(arrays) ^ set(recorded)) + extra
+        raise IntegrityError(f"{path}: arrays {diff} are missing or were added after dbsynth wrote it — "
+                             "rerun `dbsynth run`")
+    for k, a in arrays.items():
+        if array_digest(k, a) != recorded[k]:
+            raise IntegrityError(f"{path}: array {k!r} does not match its recorded sha256 (edited after dbsynth "
+                                 "wrote it) — rerun `dbsynth run`")
+    if expect_key is not None and meta["key"] != expect_key:
+        raise HashMismatch(f"{path}: controller was built for key {meta['key']}, this model/parameters "
+                           f"hash to {expect_key} — rebuild it (dbsynth run) instead of reusing it")
+    return Controller(meta["kind"], meta["name"], arrays["winning"], arrays["steps"], arrays["choice"],
+                      arrays["admissible"], int(meta["n_inputs"]), meta["key"], meta["params"], {"meta": meta},
+                      arrays.get("invariant"), arrays.get("safe_choice"))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -202,6 +246,8 @@ def _dilate(mask: np.ndarray, shape, D) -> np.ndarray:
         out[np.ravel_multi_index(tuple(cand[keep].T), shape)] = True
         return out
     size = tuple(int(2 * d + 1) for d in D)
+    from scipy.ndimage import maximum_filter
+
     return maximum_filter(mask.reshape(shape).view(np.uint8), size=size, mode="constant").ravel().astype(bool)
 
 
@@ -266,6 +312,8 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
 def _use_numba(engine: str) -> bool:
     if engine not in ("auto", "numba", "numpy"):
         raise ValueError(f"engine must be 'auto', 'numba' or 'numpy', got {engine!r}")
+    from ._kernels import HAVE_NUMBA
+
     return engine == "numba" or (engine == "auto" and HAVE_NUMBA)
 
 
@@ -276,6 +324,8 @@ def _reach_core(abs_, target, within, allowed, tester, S, M, engine="auto"):
     :mod:`abstraction._kernels`, linear in the transitions; ``'numpy'``: the vectorized layered BFS.
     """
     if _use_numba(engine):
+        from ._kernels import reach_fixed_point
+
         a = abs_
         dep = np.flatnonzero(~a.relative).astype(np.int64)
         sl_shape = np.array(a.slice_shape, np.int64)

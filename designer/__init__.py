@@ -2,24 +2,83 @@
 
 Stages (one entry point each): :func:`certify` (SDP certificates, χ/ψ bounds, small gain),
 :func:`eta_bound` (Cor. 1), and the model/spec types they take.  Never imports ``abstraction``.
+
+The public names are loaded lazily: each comes from its submodule on first access.
 """
 
-from .bounds import Bound, BoundOptions, enclose, interval_eval, sample_range, sup_abs
-from .certify import Certification, CertifyOptions, SubsystemCertificate, certify, jacobian_enclosure
-from .conditions import EtaBound, eta_bound, intersample_factor, neighbour_norm
-from .examples import cascade
-from .lyapunov import (
-                       Certificate,
-                       CertificateNotFound,
-                       JacobianEnclosure,
-                       LyapunovOptions,
-                       certificate_from_P,
-                       certify_quadratic,
-)
-from .model import Box, ControlSystem, ModelError, Network
-from .smallgain import SmallGain, small_gain
-from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Union
-from .tuning import Design, DesignInfeasible, TuningOptions, tune
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # static analysers see the eager imports
+    from .bounds import Bound, BoundOptions, enclose, interval_eval, sample_range, sup_abs
+    from .certify import Certification, CertifyOptions, SubsystemCertificate, certify, jacobian_enclosure
+    from .conditions import EtaBound, eta_bound, intersample_factor, neighbour_norm
+    from .errors import UserError
+    from .examples import cascade
+    from .lyapunov import (
+        Certificate,
+        CertificateNotFound,
+        JacobianEnclosure,
+        LyapunovOptions,
+        certificate_from_P,
+        certify_quadratic,
+    )
+    from .model import Box, ControlSystem, ModelError, Network
+    from .smallgain import SmallGain, small_gain
+    from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Spec, SpecError, Union
+    from .tuning import ConventionError, Design, DesignInfeasible, TuningOptions, tune
+
+# `certify` is both a function and the submodule defining it: import it eagerly, else the first import
+# of ``designer.certify`` (by anyone) would rebind the package attribute to the module.
+from .certify import certify  # noqa: E402
+
+_WHERE = {
+    'Bound': '.bounds',
+    'BoundOptions': '.bounds',
+    'enclose': '.bounds',
+    'interval_eval': '.bounds',
+    'sample_range': '.bounds',
+    'sup_abs': '.bounds',
+    'Certification': '.certify',
+    'CertifyOptions': '.certify',
+    'SubsystemCertificate': '.certify',
+    'jacobian_enclosure': '.certify',
+    'EtaBound': '.conditions',
+    'eta_bound': '.conditions',
+    'intersample_factor': '.conditions',
+    'neighbour_norm': '.conditions',
+    'UserError': '.errors',
+    'cascade': '.examples',
+    'Certificate': '.lyapunov',
+    'CertificateNotFound': '.lyapunov',
+    'JacobianEnclosure': '.lyapunov',
+    'LyapunovOptions': '.lyapunov',
+    'certificate_from_P': '.lyapunov',
+    'certify_quadratic': '.lyapunov',
+    'Box': '.model',
+    'ControlSystem': '.model',
+    'ModelError': '.model',
+    'Network': '.model',
+    'SmallGain': '.smallgain',
+    'small_gain': '.smallgain',
+    'BoxSet': '.spec',
+    'Complement': '.spec',
+    'Ellipsoid': '.spec',
+    'Intersection': '.spec',
+    'Polytope': '.spec',
+    'ReachAvoid': '.spec',
+    'Set': '.spec',
+    'Spec': '.spec',
+    'SpecError': '.spec',
+    'Union': '.spec',
+    'ConventionError': '.tuning',
+    'Design': '.tuning',
+    'DesignInfeasible': '.tuning',
+    'TuningOptions': '.tuning',
+    'tune': '.tuning',
+}
 
 __all__ = [
     "Bound", "BoundOptions", "enclose", "interval_eval", "sample_range", "sup_abs",
@@ -27,6 +86,22 @@ __all__ = [
     "EtaBound", "eta_bound", "intersample_factor", "neighbour_norm", "cascade",
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
-    "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Union",
-    "Design", "DesignInfeasible", "TuningOptions", "tune",
+    "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
+    "UserError",
+    "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "tune",
 ]
+
+
+def __getattr__(name: str):
+    """Import the defining submodule on first use (PEP 562), so that e.g. ``import abstraction`` does
+    not pay for cvxpy, scipy.optimize or matplotlib unless a stage that needs them is used."""
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(mod, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

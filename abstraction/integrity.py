@@ -1,0 +1,47 @@
+"""Integrity records: sha256 over canonical bytes of every stored array and of every written file.
+
+A controller archive (``.npz``) records, in its ``meta`` entry, one digest per array and a digest of
+the whole (meta without the digest itself + the array digests), so a changed entry of ``choice``, a
+flipped byte or a truncated file is caught on load and named.  An output directory records the
+digest of every file in its marker ``.dbsynth`` (:mod:`abstraction.outdir`).  This guards against
+accidents (editing, partial copies, bit rot), not against an adversary, who could recompute them;
+``dbsynth verify --rebuild`` re-derives the controllers' guarantees from the model instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from designer.errors import UserError
+
+__all__ = ["IntegrityError", "array_digest", "meta_digest", "file_sha256"]
+
+
+class IntegrityError(UserError, ValueError):
+    """A stored file or array does not match the digest recorded when dbsynth wrote it."""
+
+
+def array_digest(name: str, a: np.ndarray) -> str:
+    """sha256 of ``name``, dtype (with byte order), shape and the C-order bytes of ``a``."""
+    a = np.asarray(a)
+    h = hashlib.sha256(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+    h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def meta_digest(meta: dict) -> str:
+    """sha256 of the canonical JSON of ``meta`` without its own ``"sha256"`` entry."""
+    body = {k: v for k, v in meta.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,307 @@
+"""Issue 7 §1, §2, §4: every bad input gets one line, the right exit code, and loses nothing.
+
+Each case runs ``dbsynth`` in-process (``abstraction.cli.main``) inside a scratch working directory
+holding a model package, a user file and (for §2) copies of one real output, and asserts:
+
+* the exit code (2 for the user's errors, 1 for dbsynth's own);
+* exactly one line on stderr, no ``Traceback``;
+* no file outside ``--out`` created, changed or removed (a snapshot of names, sizes, mtimes, hashes);
+* ``--out`` exactly as it was before (absent stays absent: no staging directory left behind).
+
+The signal cases run the real console script in a subprocess and send SIGINT/SIGTERM/SIGHUP while
+it works.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from abstraction import cli
+
+MODELS = '''
+import casadi as ca
+import numpy as np
+from designer import BoxSet, ControlSystem, Network, ReachAvoid, cascade
+
+
+def _one(n=2):
+    x, u = ca.SX.sym("x", n), ca.SX.sym("u")
+    f = -x + ca.vertcat(u, *([0] * (n - 1)))
+    return ControlSystem("a", x, u, ca.SX(0, 1), f, ([-1] * n, [1] * n), ([-1], [1]))
+
+
+def raises():
+    raise ValueError("the pump curve table is empty")
+
+
+def bare_set():
+    return Network((_one(),), {}, {"a": BoxSet([-1, -1], [1, 1])})
+
+
+def wrong_dim():
+    return Network((_one(),), {}, {"a": ReachAvoid(BoxSet([0, 0, 0], [.5, .5, .5]), BoxSet([-1] * 3, [1] * 3))})
+
+
+def no_spec():
+    return Network((_one(),), {}, {})
+
+
+def not_a_network():
+    return 42
+
+
+def bad_box():
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u")
+    return ControlSystem("a", x, u, ca.SX(0, 1), -x + u, ([1], [-1]), ([-1], [1]))
+
+
+def needs_args(k):
+    return cascade(k)
+
+
+def paper_small():
+    return cascade(1)
+'''
+
+
+def _snapshot(root: Path, skip: set[str]) -> dict:
+    """name → (kind, size, mtime_ns, sha256) for everything under ``root`` except the ``skip`` tops."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if rel.parts[0] in skip:
+            continue
+        if p.is_dir():
+            out[str(rel)] = ("dir", 0, 0, "")
+        else:
+            st = p.stat()
+            out[str(rel)] = ("file", st.st_size, st.st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+    return out
+
+
+@pytest.fixture(scope="module")
+def real_output(tmp_path_factory):
+    """One real `dbsynth run` output (the cascade with one pair), reused by every §2 case."""
+    root = tmp_path_factory.mktemp("real")
+    rc, _, err = _main(["run", "--pairs", "1", "--out", str(root / "out"), "--runs", "2"])
+    assert rc == 0, err
+    return root / "out"
+
+
+def _main(argv: list[str]) -> tuple[int, str, str]:
+    """Run the console entry point in-process; returns (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+
+    old = sys.argv
+    sys.argv = ["dbsynth", *argv]
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                cli.main()
+                rc = 0
+            except SystemExit as exc:
+                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = old
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch, real_output):
+    """A user's working directory: a model package, a notes file, a previous output, tampered copies."""
+    w = tmp_path / "work"
+    (w / "mymodels").mkdir(parents=True)
+    (w / "mymodels" / "__init__.py").write_text("")
+    (w / "mymodels" / "nets.py").write_text(MODELS)
+    (w / "notes.txt").write_text("my notes\n")
+    shutil.copytree(real_output, w / "prev")
+    shutil.copytree(real_output, w / "prev_foreign")
+    (w / "prev_foreign" / "mine.txt").write_text("not dbsynth's\n")
+    # §2 tampering: one choice edited (manifest and array digest both disagree)
+    shutil.copytree(real_output, w / "t_choice")
+    p = w / "t_choice" / "controllers" / "s1_1.npz"
+    z = dict(np.load(p))
+    i = int(np.flatnonzero(z["choice"] >= 0)[0])
+    z["choice"][i] = (z["choice"][i] + 1) % 7
+    np.savez_compressed(p, **z)
+    # ... and the same edit with the directory manifest re-signed: the array digest still catches it
+    shutil.copytree(w / "t_choice", w / "t_resigned")
+    man = json.loads((w / "t_resigned" / ".dbsynth").read_text())
+    man["files"]["controllers/s1_1.npz"] = hashlib.sha256(
+        (w / "t_resigned" / "controllers" / "s1_1.npz").read_bytes()).hexdigest()
+    (w / "t_resigned" / ".dbsynth").write_text(json.dumps(man))
+    # every choice edited, re-signed
+    shutil.copytree(real_output, w / "t_all")
+    p = w / "t_all" / "controllers" / "s2_1.npz"
+    z = dict(np.load(p))
+    z["choice"] = np.where(z["choice"] >= 0, 0, z["choice"]).astype(z["choice"].dtype)
+    np.savez_compressed(p, **z)
+    man = json.loads((w / "t_all" / ".dbsynth").read_text())
+    man["files"]["controllers/s2_1.npz"] = hashlib.sha256(p.read_bytes()).hexdigest()
+    (w / "t_all" / ".dbsynth").write_text(json.dumps(man))
+    # a flipped byte, a missing controller, an edited report
+    shutil.copytree(real_output, w / "t_byte")
+    p = w / "t_byte" / "controllers" / "s2_1.npz"
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))
+    shutil.copytree(real_output, w / "t_missing")
+    (w / "t_missing" / "controllers" / "s1_1.npz").unlink()
+    shutil.copytree(real_output, w / "t_report")
+    rep = json.loads((w / "t_report" / "report.json").read_text())
+    next(iter(rep["design"]["subsystems"].values()))["eta"] *= 0.999
+    (w / "t_report" / "report.json").write_text(json.dumps(rep))
+    (w / "afile").write_text("x")
+    (w / "emptydir").mkdir()
+    monkeypatch.chdir(w)
+    monkeypatch.syspath_prepend(str(w))
+    monkeypatch.setenv("DBSYNTH_LOG_DIR", str(tmp_path / "logs"))
+    for mod in [m for m in sys.modules if m == "mymodels" or m.startswith("mymodels.")]:
+        del sys.modules[mod]
+    return w
+
+
+M = "mymodels.nets"
+# (id, argv, exit code, needle in the one stderr line, the --out path whose state must not change)
+CASES = [
+    # §1 output directories and arguments
+    ("out-cwd", ["run", "--out", "."], 2, "not empty and holds no dbsynth output", "."),
+    ("out-model-package", ["run", "--out", "mymodels"], 2, "not empty and holds no dbsynth output", "mymodels"),
+    ("out-model-package-force", ["run", "--out", "mymodels", "--force"], 2, "holds no dbsynth output", "mymodels"),
+    ("out-is-file", ["run", "--out", "afile"], 2, "is an existing file", "afile"),
+    ("out-under-file", ["run", "--out", "afile/sub"], 2, "is a file, not a directory", "afile"),
+    ("out-proc", ["run", "--out", "/proc/dbsynth_out"], 2, "under /proc", None),
+    ("out-dev-null", ["run", "--out", "/dev/null/x"], 2, "under /dev", None),
+    ("out-previous-no-force", ["run", "--out", "prev"], 2, "pass --force to replace it", "prev"),
+    ("out-previous-foreign", ["run", "--out", "prev_foreign", "--force"], 2, "did not write (mine.txt)",
+     "prev_foreign"),
+    ("seed-negative", ["run", "--seed", "-1", "--out", "new"], 2, "--seed must be >= 0", "new"),
+    ("retries-negative", ["run", "--retries", "-1", "--out", "new"], 2, "--retries must be >= 0", "new"),
+    ("runs-zero", ["run", "--runs", "0", "--out", "new"], 2, "--runs must be >= 1", "new"),
+    ("pairs-zero", ["run", "--pairs", "0", "--out", "new"], 2, "--pairs must be >= 1", "new"),
+    ("max-inputs-one", ["design", "--max-inputs", "1", "--out", "new"], 2, "--max-inputs must be >= 2", "new"),
+    ("unknown-option", ["run", "--bogus", "--out", "new"], 2, "No such option", "new"),
+    ("seed-not-int", ["run", "--seed", "abc", "--out", "new"], 2, "Invalid value for '--seed'", "new"),
+    ("verify-seed-negative", ["verify", "prev", "--seed", "-2"], 2, "--seed must be >= 0", "prev"),
+    # §2 controller integrity
+    ("verify-one-choice", ["verify", "t_choice"], 2, "s1_1.npz: content differs from the sha256", "t_choice"),
+    ("verify-one-choice-resigned", ["verify", "t_resigned"], 2, "array 'choice' does not match", "t_resigned"),
+    ("verify-all-choices", ["verify", "t_all"], 2, "array 'choice' does not match", "t_all"),
+    ("verify-byte-flip", ["verify", "t_byte"], 2, "s2_1.npz: content differs", "t_byte"),
+    ("verify-missing", ["verify", "t_missing"], 2, "s1_1.npz: listed in .dbsynth but missing", "t_missing"),
+    ("verify-report-edited", ["verify", "t_report"], 2, "report.json: content differs", "t_report"),
+    ("verify-not-output", ["verify", "mymodels"], 2, "not a dbsynth output", "mymodels"),
+    ("verify-no-dir", ["verify", "nowhere"], 2, "no such directory", "nowhere"),
+    ("verify-rebuild-tampered", ["verify", "t_all", "--rebuild"], 2, "array 'choice' does not match", "t_all"),
+    # §4 the user's model
+    ("model-raises", ["run", f"{M}:raises", "--out", "new"], 2, "raised ValueError in the model's own code: the pump "
+     "curve table is empty (at", "new"),
+    ("model-bare-set", ["run", f"{M}:bare_set", "--out", "new"], 2, "got BoxSet, expected a spec", "new"),
+    ("model-wrong-dim", ["run", f"{M}:wrong_dim", "--out", "new"], 2, "is 3-D but the system has n = 2", "new"),
+    ("model-no-spec", ["run", f"{M}:no_spec", "--out", "new"], 2, "the network has no specs at all", "new"),
+    ("model-not-network", ["run", f"{M}:not_a_network", "--out", "new"], 2, "returned int, expected", "new"),
+    ("model-bad-box", ["run", f"{M}:bad_box", "--out", "new"], 2, "is invalid: box is empty/inverted", "new"),
+    ("model-needs-args", ["run", f"{M}:needs_args", "--out", "new"], 2, "cannot be called without arguments", "new"),
+    ("model-no-module", ["run", "nosuch.mod:f", "--out", "new"], 2, "cannot import module 'nosuch.mod'", "new"),
+    ("model-no-function", ["run", f"{M}:nosuch", "--out", "new"], 2, "has no function 'nosuch'", "new"),
+    ("model-malformed", ["run", "justaname", "--out", "new"], 2, "must look like package.module:function", "new"),
+]
+
+
+@pytest.mark.parametrize("argv,code,needle,guarded", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input(workdir, argv, code, needle, guarded):
+    before = _snapshot(workdir, skip=set())
+    rc, _out, err = _main(argv)
+    lines = err.strip().splitlines()
+    assert rc == code, err
+    assert len(lines) == 1, err
+    assert needle in lines[0], lines[0]
+    assert lines[0].startswith("error: ") and "Traceback" not in err
+    assert _snapshot(workdir, skip=set()) == before        # nothing created, changed or removed anywhere
+    if guarded == "new":
+        assert not (workdir / "new").exists()
+
+
+def test_internal_error_is_one_line_with_a_log(workdir, monkeypatch, tmp_path):
+    import abstraction.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated bug in a stage")
+
+    monkeypatch.setattr(pipeline, "run", boom)
+    before = _snapshot(workdir, skip=set())
+    rc, _out, err = _main(["run", "--out", "new"])
+    lines = err.strip().splitlines()
+    assert rc == 1 and len(lines) == 1 and "Traceback" not in err
+    assert lines[0].startswith("internal error: RuntimeError: simulated bug in a stage (details in ")
+    log = Path(lines[0].rsplit("(details in ", 1)[1].rstrip(")"))
+    assert log.parent == tmp_path / "logs" and "Traceback" in log.read_text() and "boom" in log.read_text()
+    assert _snapshot(workdir, skip=set()) == before
+
+
+def test_force_replaces_a_previous_output_only(workdir, real_output):
+    """--force on a previous output swaps in the new one; modes follow the umask; nothing else moves."""
+    before = _snapshot(workdir, skip={"prev"})
+    rc, _out, err = _main(["design", "--pairs", "1", "--out", "prev", "--force"])
+    assert rc == 0, err
+    assert _snapshot(workdir, skip={"prev"}) == before
+    assert json.loads((workdir / "prev" / "report.json").read_text())["meta"]["command"] == "design"
+    assert not (workdir / "prev" / "controllers").exists()      # the old run's files are gone, not merged
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (workdir / "prev").stat().st_mode & 0o777 == 0o777 & ~umask
+    assert not [p for p in workdir.iterdir() if p.name.startswith(".prev.")]
+
+
+def test_new_output_in_missing_parents_and_empty_dir(workdir):
+    rc, _out, err = _main(["design", "--pairs", "1", "--out", "a/b/c"])
+    assert rc == 0, err
+    assert (workdir / "a" / "b" / "c" / ".dbsynth").is_file()
+    umask = os.umask(0)
+    os.umask(umask)
+    for d in ("a", "a/b", "a/b/c"):
+        assert (workdir / d).stat().st_mode & 0o777 == 0o777 & ~umask, d
+    rc, _out, err = _main(["design", "--pairs", "1", "--out", "emptydir"])
+    assert rc == 0, err and (workdir / "emptydir" / "report.md").is_file()
+
+
+def test_verify_intact_output_is_fast(real_output):
+    t0 = time.perf_counter()
+    rc, out, err = _main(["verify", str(real_output)])
+    dt = time.perf_counter() - t0
+    assert rc == 0, err
+    assert "integrity: 7 files and 12 arrays of 2 controllers match their sha256" in out
+    assert dt < 1.0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_signal_mid_run_leaves_nothing(tmp_path, sig):
+    """The real console script, interrupted while it works: one line, 128+signal, no staging left."""
+    exe = Path(sys.executable).with_name("dbsynth")
+    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs")}
+    proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    assert list(tmp_path.glob(".o.tmp-*")), "the run never started staging"
+    time.sleep(0.3)
+    proc.send_signal(sig)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0] and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []   # no DIR, no .o.tmp-*, no log
