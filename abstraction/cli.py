@@ -15,7 +15,6 @@ Contract with the user:
 from __future__ import annotations
 
 import functools
-import importlib
 import inspect
 import json
 import os
@@ -29,6 +28,7 @@ import typer
 from designer.errors import UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=False, pretty_exceptions_enable=False,
+                  context_settings={"help_option_names": ["-h", "--help"]},
                   help="Compositional abstraction-based controller synthesis with certificates (dbsynth).")
 
 DEFAULT_MODEL = "designer.examples:cascade"
@@ -70,13 +70,13 @@ def load_model(spec: str | None, pairs: int | None):
     """
     spec = spec or DEFAULT_MODEL
     if spec.count(":") != 1 or not all(spec.split(":")):
-        raise CliError(f"MODEL must look like package.module:function, got {spec!r}")
+        raise CliError(f"MODEL must look like package.module:function or path/to/file.py:function, got {spec!r}")
     mod_name, fn_name = spec.split(":")
     cwd = os.getcwd()
     if cwd not in sys.path and "" not in sys.path:
         sys.path.insert(0, cwd)  # models next to where the user runs dbsynth, as `python -m` would find them
     try:
-        mod = importlib.import_module(mod_name)
+        mod = _import_model_module(mod_name)
     except ImportError as exc:
         raise CliError(f"MODEL {spec!r}: cannot import module {mod_name!r} ({exc})") from None
     except Exception as exc:  # noqa: BLE001 - the user's module failed while importing
@@ -110,33 +110,101 @@ def load_model(spec: str | None, pairs: int | None):
     return net
 
 
+def _import_model_module(mod_name: str):
+    """``package.module`` from the import path, or ``path/to/file.py`` (its folder joins the path)."""
+    import hashlib
+    import importlib.util
+
+    if not mod_name.endswith(".py"):
+        return importlib.import_module(mod_name)
+
+    path = Path(mod_name).expanduser().resolve()
+    if not path.is_file():
+        raise ImportError(f"no such file {mod_name}")
+    folder = str(path.parent)
+    if folder not in sys.path:
+        sys.path.insert(0, folder)  # so that the model file can import its siblings
+    name = f"_dbsynth_model_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return mod
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _progress():
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+class _Progress:
+    """Progress for people: a rich bar on a terminal, timestamped lines otherwise; optional JSON lines.
 
-    p = Progress(TextColumn("{task.description:<42}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                 TimeRemainingColumn(), transient=True, console=Console(stderr=True))
-    tasks: dict[str, int] = {}
+    Lines are printed when a stage starts, when it finishes, and at most every ``every`` seconds in
+    between (with an ETA), so a log of a long run stays readable.
+    """
 
-    def cb(stage: str, k: int, n: int) -> None:
+    def __init__(self, *, json_log: Path | None = None, every: float = 10.0):
+        self.tty = sys.stderr.isatty()
+        self.every = every
+        self.json = open(json_log, "w") if json_log is not None else None  # noqa: SIM115 - closed in __exit__
+        self.bar = None
+        self.tasks: dict[str, int] = {}
+        self.last: dict[str, float] = {}
+        self.start: dict[str, float] = {}
+
+    def __enter__(self):
+        if self.tty:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.bar = Progress(TextColumn("{task.description:<42}"), BarColumn(), MofNCompleteColumn(),
+                                TimeElapsedColumn(), TimeRemainingColumn(), transient=True,
+                                console=Console(stderr=True))
+            self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
+        if self.json is not None:
+            self.json.close()
+        return False
+
+    def __call__(self, stage: str, k: int, n: int) -> None:
+        now = time.time()
         key = stage.split(" ")[0]
-        if key not in tasks:
-            tasks[key] = p.add_task(stage, total=n)
-        p.update(tasks[key], description=stage, completed=k + 1, total=n)
-
-    return p, cb
+        if self.json is not None:
+            self.json.write(json.dumps({"time": round(now, 3), "stage": stage, "done": k + 1, "total": n}) + "\n")
+            self.json.flush()
+        if self.bar is not None:
+            if key not in self.tasks:
+                self.tasks[key] = self.bar.add_task(stage, total=n)
+            self.bar.update(self.tasks[key], description=stage, completed=k + 1, total=n)
+            return
+        first = self.start.get(stage) is None
+        if first:
+            self.start[stage] = now
+        done = k + 1 >= n
+        if first or done or now - self.last.get(stage, 0) >= self.every:
+            self.last[stage] = now
+            el = now - self.start[stage]
+            eta = f", ETA {el / (k + 1) * (n - k - 1):.0f} s" if 0 < k + 1 < n and el > 1 else ""
+            stamp = time.strftime("%H:%M:%S", time.localtime(now))
+            print(f"[{stamp}] {stage}: {k + 1}/{n}{eta}", file=sys.stderr, flush=True)
 
 
 def _guard(fn):
@@ -189,25 +257,52 @@ def _check_ranges(**vals) -> None:
             raise CliError(f"--{name.replace('_', '-')} must be >= {lo}, got {v}")
 
 
-def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: int, force: bool):
+def _parse_tau(tau: str | None):
+    """``--tau 0.1`` (fixed) or ``--tau 0.02:0.25`` (a range to scan) → (lo, hi)."""
+    if tau is None:
+        return None
+    try:
+        parts = [float(x) for x in tau.split(":")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2) or not all(0 < x < float("inf") for x in parts) or parts[0] > parts[-1]:
+        raise CliError(f"--tau {tau!r}: expected a positive value (0.1) or a range lo:hi with 0 < lo <= hi")
+    return (parts[0], parts[-1])
+
+
+def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None = None,
+         log_json: Path | None = None, run_opts: dict, tuning_opts: dict):
+    from .config import build_options, load_config, parse_bytes
     from .outdir import check_out_dir, staged_output
 
-    _check_ranges(pairs=(pairs, 1), runs=(runs, 1), seed=(seed, 0), max_inputs=(max_inputs, 2),
-                  retries=(retries, 0))
-    check_out_dir(out, force=force)  # before any work
-    from abstraction.pipeline import RunOptions, run
-    from abstraction.report import write_outputs
-    from designer.tuning import TuningOptions
-
+    _check_ranges(pairs=(pairs, 1), runs=(run_opts.get("runs"), 1), seed=(run_opts.get("seed"), 0),
+                  max_inputs=(tuning_opts.get("max_inputs"), 2), retries=(run_opts.get("retries"), 0))
+    for name in ("epsilon_max", "eta_max"):
+        v = tuning_opts.get(name)
+        if v is not None and not v > 0:
+            raise CliError(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    if run_opts.get("min_domain_fraction") is not None and not 0 <= run_opts["min_domain_fraction"] < 1:
+        raise CliError(f"--min-domain must be in [0, 1), got {run_opts['min_domain_fraction']}")
+    if tuning_opts.get("coupling") not in (None, "auto", "grid", "robust"):
+        raise CliError(f"--coupling must be auto, grid or robust, got {tuning_opts['coupling']!r}")
+    if run_opts.get("memory_budget") is not None:
+        run_opts["memory_budget"] = parse_bytes(run_opts["memory_budget"], what="--memory-budget")
+        tuning_opts["memory_budget"] = run_opts["memory_budget"]
+    cfg = load_config(config) if config is not None else None
+    opts = build_options(cfg, run=run_opts, tuning=tuning_opts)
+    out_abs = check_out_dir(out, force=force)  # before any work
+    if log_json is not None:
+        _check_log_json(log_json, out_abs)
     t0 = time.perf_counter()
     net = load_model(model, pairs)
-    opts = RunOptions(runs=runs, seed=seed, retries=retries,
-                      tuning=TuningOptions(tau_range=(0.02, 0.25), max_inputs=max_inputs))
-    meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": runs, "seed": seed, "max_inputs": max_inputs,
+    meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": opts.runs, "seed": opts.seed,
+            "max_inputs": opts.tuning.max_inputs, "config": None if config is None else str(config),
             "command": "run" if stop_after == "verify" else "design", "model_key": net.content_key()}
     with staged_output(out, force=force, manifest={"command": meta["command"], "model": meta["model"]}) as stage:
-        prog, cb = _progress()
-        with prog:
+        from abstraction.pipeline import run
+        from abstraction.report import write_outputs
+
+        with _Progress(json_log=log_json) as cb:
             res = run(net, options=opts, progress=cb, stop_after=stop_after)
         meta["seconds"] = time.perf_counter() - t0
         failed = write_outputs(res, stage, meta=meta)
@@ -215,31 +310,73 @@ def _run(model, pairs, out, runs, seed, max_inputs, stop_after: str, retries: in
         log = _write_log(RuntimeError(f"figure {f}: {why}\n{tb}"))
         typer.echo(f"warning: figure {f} could not be drawn ({why}); the report is complete otherwise "
                    f"(details in {log})", err=True)
-    return res, Path(os.path.abspath(out))
+    return res, out_abs
+
+
+def _check_log_json(path: Path, out: Path) -> None:
+    """``--log-json FILE``: a new file, or one dbsynth wrote before (its first record says so)."""
+    p = Path(os.path.abspath(path))
+    if p.is_dir():
+        raise CliError(f"--log-json {path}: is a directory")
+    if p.exists():
+        try:
+            first = p.read_text().splitlines()[0] if p.stat().st_size else ""
+            ours = '"stage"' in first and '"time"' in first and json.loads(first)
+        except (OSError, ValueError, IndexError):
+            ours = False
+        if not ours:
+            raise CliError(f"--log-json {path}: exists and was not written by dbsynth — choose a new file")
+    if out in p.parents:
+        raise CliError(f"--log-json {path}: lies inside --out, which is replaced as a whole — put it elsewhere")
+    if not p.parent.is_dir() or not os.access(p.parent, os.W_OK):
+        raise CliError(f"--log-json {path}: {p.parent} is not a writable directory")
 
 
 _OUT = typer.Option(Path("dbsynth_out"), "--out", "-o", help="output directory (new, empty, or a previous "
                     "dbsynth output with --force)")
 _FORCE = typer.Option(False, "--force", help="replace a previous dbsynth output in --out (never other files)")
+_CONFIG = typer.Option(None, "--config", help="TOML file mirroring RunOptions (top-level keys and the tables "
+                       "tuning and certify); command-line options override it")
+_TAU = typer.Option(None, "--tau", help="sampling time: a value (0.1) or a range to scan (0.02:0.25); "
+                    "default: derived from the dynamics")
+_EPS = typer.Option(None, "--epsilon-max", help="cap on every ε (relation radius)")
+_ETA = typer.Option(None, "--eta-max", help="cap on every η (state grid radius)")
+_MAXIN = typer.Option(None, "--max-inputs", help="cap on input grid points per input axis (>= 2; sets ω)")
+_MEM = typer.Option(None, "--memory-budget", help="largest abstraction allowed, e.g. 4GiB or 512M (default 12GiB)")
+_COUPLING = typer.Option(None, "--coupling", help="auto (default), grid (the paper's Cor. 1) or robust")
+_LOGJSON = typer.Option(None, "--log-json", help="also write progress as JSON lines to this file")
 
 
 @app.command("run")
 @_guard
-def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:function returning a Network "
-                                                   "with specs (default: the paper's cascade)"),
+def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:function or path/to/file.py:function "
+                                                   "returning a Network with specs (default: the paper's cascade)"),
             pairs: Optional[int] = typer.Option(None, "--pairs", "-N",
                                                 help="number of pairs for the cascade (default 3)"),
             out: Path = _OUT,
             force: bool = _FORCE,
-            runs: int = typer.Option(5, help="random initial states per subsystem"),
-            seed: int = typer.Option(0, help="random seed of the initial states (>= 0)"),
-            max_inputs: int = typer.Option(101, help="cap on input grid points per input axis (>= 2)"),
-            retries: int = typer.Option(5, help="re-tunings with a smaller τ when a winning domain is too small"),
+            config: Optional[Path] = _CONFIG,
+            tau: Optional[str] = _TAU,
+            epsilon_max: Optional[float] = _EPS,
+            eta_max: Optional[float] = _ETA,
+            max_inputs: Optional[int] = _MAXIN,
+            memory_budget: Optional[str] = _MEM,
+            coupling: Optional[str] = _COUPLING,
+            min_domain: Optional[float] = typer.Option(None, "--min-domain", help="retry when a winning domain "
+                                                       "covers less than this fraction of its safe set (default 0.2)"),
+            runs: Optional[int] = typer.Option(None, help="closed-loop simulation runs per subsystem"),
+            seed: Optional[int] = typer.Option(None, help="random seed of the initial states (>= 0)"),
+            retries: Optional[int] = typer.Option(None, help="re-tunings when a winning domain is too small"),
+            log_json: Optional[Path] = _LOGJSON,
             ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     import numpy as np
 
-    res, final = _run(model, pairs, out, runs, seed, max_inputs, "verify", retries, force)
+    res, final = _run(model, pairs, out, "verify", force, config=config, log_json=log_json,
+                      run_opts={"runs": runs, "seed": seed, "retries": retries, "min_domain_fraction": min_domain,
+                                "memory_budget": memory_budget},
+                      tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
+                                   "max_inputs": max_inputs, "coupling": coupling})
     cl = res.closed_loop
     typer.echo(res.certification.table())
     sg = res.certification.smallgain
@@ -254,14 +391,20 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
 
 @app.command("design")
 @_guard
-def design_cmd(model: Optional[str] = typer.Argument(None), pairs: Optional[int] = typer.Option(None, "--pairs", "-N"),
-               out: Path = _OUT, force: bool = _FORCE,
-               max_inputs: int = typer.Option(101, help="cap on input grid points per input axis (>= 2)")) -> None:
+def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth run`"),
+               pairs: Optional[int] = typer.Option(None, "--pairs", "-N"),
+               out: Path = _OUT, force: bool = _FORCE, config: Optional[Path] = _CONFIG,
+               tau: Optional[str] = _TAU, epsilon_max: Optional[float] = _EPS, eta_max: Optional[float] = _ETA,
+               max_inputs: Optional[int] = _MAXIN, memory_budget: Optional[str] = _MEM,
+               coupling: Optional[str] = _COUPLING, log_json: Optional[Path] = _LOGJSON) -> None:
     """Certify and tune only: the Design (τ, ε, ω, η, predicted sizes) and its report; nothing is built.
 
     `run` may still lower τ afterwards, when a winning domain comes out too small.
     """
-    res, final = _run(model, pairs, out, 1, 0, max_inputs, "tune", 0, force)
+    res, final = _run(model, pairs, out, "tune", force, config=config, log_json=log_json,
+                      run_opts={"memory_budget": memory_budget},
+                      tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
+                                   "max_inputs": max_inputs, "coupling": coupling})
     typer.echo(res.certification.table())
     typer.echo(res.design.table())
     typer.echo(res.design.status)
@@ -357,12 +500,26 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     return simulate(loaded, runs=runs, seed=seed)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dbsynth")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def main() -> None:  # console-script entry point
-    """``dbsynth``; ``dbsynth [MODEL] [--pairs N]`` means ``dbsynth run ...``.  Usage errors are one line too."""
+    """``dbsynth``; ``dbsynth MODEL [...]`` means ``dbsynth run MODEL [...]``.  Usage errors are one line too."""
     from typer._click.exceptions import ClickException
 
     argv = sys.argv[1:]
-    if not argv or argv[0] not in {"run", "design", "verify", "--help", "-h"}:
+    if not argv:
+        argv = ["--help"]
+    elif argv[0] in ("--version", "-V"):
+        typer.echo(f"dbsynth {_version()}")
+        sys.exit(0)
+    elif argv[0] not in {"run", "design", "verify", "--help", "-h"}:
         argv = ["run", *argv]
     try:
         rc = app(args=argv, prog_name="dbsynth", standalone_mode=False)

@@ -165,6 +165,9 @@ def workdir(tmp_path, monkeypatch, real_output):
     next(iter(rep["design"]["subsystems"].values()))["eta"] *= 0.999
     (w / "t_report" / "report.json").write_text(json.dumps(rep))
     (w / "afile").write_text("x")
+    (w / "typo.toml").write_text("[tuning]\nmax_input = 11\n")
+    (w / "wrongtype.toml").write_text('runs = "many"\n')
+    (w / "rejected.toml").write_text("[tuning]\ntarget_fraction = 2.0\n")
     (w / "emptydir").mkdir()
     monkeypatch.chdir(w)
     monkeypatch.syspath_prepend(str(w))
@@ -196,6 +199,23 @@ CASES = [
     ("unknown-option", ["run", "--bogus", "--out", "new"], 2, "No such option", "new"),
     ("seed-not-int", ["run", "--seed", "abc", "--out", "new"], 2, "Invalid value for '--seed'", "new"),
     ("verify-seed-negative", ["verify", "prev", "--seed", "-2"], 2, "--seed must be >= 0", "prev"),
+    ("tau-zero", ["run", "--tau", "0", "--out", "new"], 2, "--tau '0': expected a positive value", "new"),
+    ("tau-inverted", ["run", "--tau", "0.3:0.1", "--out", "new"], 2, "range lo:hi with 0 < lo <= hi", "new"),
+    ("memory-budget-unit", ["run", "--memory-budget", "12XB", "--out", "new"], 2, "--memory-budget = '12XB'", "new"),
+    ("coupling-unknown", ["run", "--coupling", "tight", "--out", "new"], 2, "--coupling must be auto, grid", "new"),
+    ("min-domain-range", ["run", "--min-domain", "1.5", "--out", "new"], 2, "--min-domain must be in [0, 1)", "new"),
+    ("epsilon-max-negative", ["run", "--epsilon-max", "-1", "--out", "new"], 2, "--epsilon-max must be > 0", "new"),
+    ("config-missing", ["run", "--config", "nope.toml", "--out", "new"], 2, "--config nope.toml: no such file", "new"),
+    ("config-not-toml", ["run", "--config", "notes.txt", "--out", "new"], 2, "not valid TOML", "new"),
+    ("config-unknown-key", ["run", "--config", "typo.toml", "--out", "new"], 2, "[tuning] max_input: unknown option",
+     "new"),
+    ("config-wrong-type", ["run", "--config", "wrongtype.toml", "--out", "new"], 2, "runs = 'many': expected", "new"),
+    ("config-rejected", ["run", "--config", "rejected.toml", "--out", "new"], 2, "target_fraction must be in (0, 1]",
+     "new"),
+    ("log-json-foreign", ["run", "--log-json", "notes.txt", "--out", "new"], 2, "was not written by dbsynth", "new"),
+    ("log-json-inside-out", ["run", "--log-json", "prev/log.jsonl", "--out", "prev", "--force"], 2,
+     "lies inside --out", "prev"),
+    ("model-file-missing", ["run", "nosuch/file.py:f", "--out", "new"], 2, "no such file nosuch/file.py", "new"),
     # §2 controller integrity
     ("verify-one-choice", ["verify", "t_choice"], 2, "s1_1.npz: content differs from the sha256", "t_choice"),
     ("verify-one-choice-resigned", ["verify", "t_resigned"], 2, "array 'choice' does not match", "t_resigned"),
@@ -302,6 +322,9 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig):
     proc.send_signal(sig)
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + sig, err
-    lines = err.strip().splitlines()
+    import re
+
+    # stderr is not a terminal: timestamped progress lines, then exactly one error line
+    lines = [ln for ln in err.strip().splitlines() if not re.match(r"^\[\d\d:\d\d:\d\d\] ", ln)]
     assert len(lines) == 1 and "interrupted" in lines[0] and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == []   # no DIR, no .o.tmp-*, no log

@@ -1,0 +1,138 @@
+"""``dbsynth run --config FILE``: a TOML file that mirrors :class:`abstraction.pipeline.RunOptions`.
+
+Top-level keys are ``RunOptions`` fields; the tables ``[tuning]`` and ``[certify]`` are
+:class:`designer.TuningOptions` and :class:`designer.CertifyOptions` fields.  For example::
+
+    runs = 200
+    memory_budget = "4 GiB"
+    min_domain_fraction = 0.1
+
+    [tuning]
+    tau_range = [0.05, 0.2]
+    max_inputs = 41
+    coupling = "robust"
+
+Unknown keys, wrong types and values the options reject are one error each, naming the key, the
+value and what is allowed.  Command-line options override the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from pathlib import Path
+
+from designer.errors import UserError
+
+__all__ = ["ConfigError", "parse_bytes", "load_config", "build_options"]
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration file or option value dbsynth cannot use."""
+
+
+_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 10**3, "kib": 1 << 10, "m": 1 << 20, "mb": 10**6, "mib": 1 << 20,
+          "g": 1 << 30, "gb": 10**9, "gib": 1 << 30, "t": 1 << 40, "tb": 10**12, "tib": 1 << 40}
+
+
+def parse_bytes(v, *, what: str = "memory_budget") -> int:
+    """``4294967296``, ``"4 GiB"``, ``"512M"``, ``"2.5GB"`` → bytes."""
+    if isinstance(v, bool):
+        raise ConfigError(f"{what} = {v!r}: expected a size such as 4294967296, '4 GiB' or '512M'")
+    if isinstance(v, (int, float)):
+        n = float(v)
+    else:
+        m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([A-Za-z]*)\s*", str(v))
+        if not m or m.group(2).lower() not in _UNITS:
+            raise ConfigError(f"{what} = {v!r}: expected a size such as 4294967296, '4 GiB' or '512M'")
+        n = float(m.group(1)) * _UNITS[m.group(2).lower()]
+    if not n >= 1:
+        raise ConfigError(f"{what} = {v!r}: must be at least 1 byte")
+    return int(n)
+
+
+def _coerce(cls, name: str, value, where: str):
+    """Check ``value`` against the annotated type of ``cls.name``; TOML lists become tuples."""
+    hints = typing.get_type_hints(cls)
+    t = hints[name]
+    if name == "memory_budget":
+        return parse_bytes(value, what=f"{where}{name}")
+    allowed = typing.get_args(t) if typing.get_origin(t) in (typing.Union, getattr(__import__("types"),
+                                                                                    "UnionType", ())) else (t,)
+    for a in allowed:
+        origin = typing.get_origin(a) or a
+        if a is type(None) and value is None:
+            return None
+        if origin is tuple and isinstance(value, (list, tuple)):
+            args = typing.get_args(a)
+            if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value) and (
+                    not args or len(args) == len(value) or args[-1] is Ellipsis):
+                return tuple(float(x) for x in value)
+        if origin is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if origin is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if origin is bool and isinstance(value, bool):
+            return value
+        if origin is str and isinstance(value, str):
+            return value
+        if origin is typing.Literal and value in typing.get_args(a):
+            return value
+    raise ConfigError(f"{where}{name} = {value!r}: expected {t}".replace("typing.", ""))
+
+
+def _make(cls, table: dict, where: str, skip=()):
+    fields = {f.name for f in dataclasses.fields(cls)} - set(skip)
+    kw = {}
+    for k, v in table.items():
+        if k not in fields:
+            raise ConfigError(f"{where}{k}: unknown option — valid keys are {', '.join(sorted(fields))}")
+        kw[k] = _coerce(cls, k, v, where)
+    return kw
+
+
+def load_config(path: Path) -> dict:
+    """Parse and check the TOML file; returns ``{"run": {...}, "tuning": {...}, "certify": {...}}``."""
+    import tomllib
+
+    from designer.certify import CertifyOptions
+    from designer.tuning import TuningOptions
+
+    from .pipeline import RunOptions
+
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"--config {path}: cannot read it ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config {path}: not valid TOML ({exc})") from None
+    tuning = raw.pop("tuning", {})
+    certify = raw.pop("certify", {})
+    if not isinstance(tuning, dict) or not isinstance(certify, dict):
+        raise ConfigError(f"--config {path}: 'tuning' and 'certify' must be tables ([tuning], [certify])")
+    return {"run": _make(RunOptions, raw, f"{path}: ", skip=("tuning", "certify")),
+            "tuning": _make(TuningOptions, tuning, f"{path}: [tuning] "),
+            "certify": _make(CertifyOptions, certify, f"{path}: [certify] ", skip=("lyapunov", "bounds", "P"))}
+
+
+def build_options(config: dict | None, *, run: dict, tuning: dict):
+    """RunOptions from the file's values overridden by the command line's (``None`` = not given)."""
+    from designer.certify import CertifyOptions
+    from designer.tuning import TuningOptions
+
+    from .pipeline import RunOptions
+
+    config = config or {"run": {}, "tuning": {}, "certify": {}}
+    t = {**config["tuning"], **{k: v for k, v in tuning.items() if v is not None}}
+    r = {**config["run"], **{k: v for k, v in run.items() if v is not None}}
+    if "memory_budget" in r and "memory_budget" not in t:
+        t["memory_budget"] = r["memory_budget"]  # one budget: the tuner refuses what synthesis could not build
+    try:
+        topt = TuningOptions(**t)
+        copt = CertifyOptions(**config["certify"])
+        return RunOptions(certify=copt, tuning=topt, **r)
+    except ValueError as exc:  # the options' own validation: one line naming the field
+        raise ConfigError(str(exc).splitlines()[0]) from None
