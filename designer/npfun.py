@@ -3,8 +3,10 @@
 CasADi's virtual machine evaluates an SX function point by point; on 10⁵–10⁷ points (grids, sampled
 falsification, closed-loop simulation of a whole network) it is the bottleneck.  This module walks
 the function's instruction list once, at construction, and then evaluates each instruction on whole
-numpy arrays: the same arithmetic, vectorized over the batch.  Unsupported operations fall back to
-``casadi.Function.map``.
+numpy arrays: the same arithmetic, vectorized over the batch — including comparisons, logic and
+``if_else`` (switched models), fmin/fmax with C's NaN rule, atan2, hypot, fmod, erf.  An operation
+without a numpy form (e.g. a call to another Function) falls back to ``casadi.Function.map`` and
+warns once per operation, naming it.
 """
 
 from __future__ import annotations
@@ -14,18 +16,53 @@ import numpy as np
 
 __all__ = ["NumpyFunction"]
 
+def _erf(a):
+    from scipy.special import erf
+
+    return erf(a)
+
+
+def _erfinv(a):
+    from scipy.special import erfinv
+
+    return erfinv(a)
+
+
+def _remainder(a, b):
+    # C's remainder(): a − n·b with n = a/b rounded half to even (np.remainder is Python's modulo)
+    return a - np.round(a / b) * b
+
+
+def _truth(a):
+    return np.asarray(a) != 0
+
+
 _UNARY = {
     ca.OP_NEG: np.negative, ca.OP_SQRT: np.sqrt, ca.OP_SQ: np.square, ca.OP_EXP: np.exp, ca.OP_LOG: np.log,
     ca.OP_SIN: np.sin, ca.OP_COS: np.cos, ca.OP_TAN: np.tan, ca.OP_ASIN: np.arcsin, ca.OP_ACOS: np.arccos,
     ca.OP_ATAN: np.arctan, ca.OP_SINH: np.sinh, ca.OP_COSH: np.cosh, ca.OP_TANH: np.tanh, ca.OP_FABS: np.abs,
     ca.OP_INV: np.reciprocal, ca.OP_TWICE: lambda a: 2.0 * a, ca.OP_ASSIGN: lambda a: a,
     ca.OP_FLOOR: np.floor, ca.OP_CEIL: np.ceil, ca.OP_SIGN: np.sign,
+    ca.OP_ASINH: np.arcsinh, ca.OP_ACOSH: np.arccosh, ca.OP_ATANH: np.arctanh, ca.OP_LOG1P: np.log1p,
+    ca.OP_EXPM1: np.expm1, ca.OP_ERF: _erf, ca.OP_ERFINV: _erfinv,
+    ca.OP_NOT: lambda a: (~_truth(a)).astype(float),
 }
+# fmin/fmax follow C (a NaN operand is ignored), as CasADi does; comparisons and logic give 0.0/1.0;
+# if_else_zero(c, x) is "c ? x : 0" (if_else(c, a, b) in SX is if_else_zero(c, a) + if_else_zero(!c, b)).
 _BINARY = {
     ca.OP_ADD: np.add, ca.OP_SUB: np.subtract, ca.OP_MUL: np.multiply, ca.OP_DIV: np.divide,
-    ca.OP_POW: np.power, ca.OP_CONSTPOW: np.power, ca.OP_FMIN: np.minimum, ca.OP_FMAX: np.maximum,
-    ca.OP_ATAN2: np.arctan2,
+    ca.OP_POW: np.power, ca.OP_CONSTPOW: np.power, ca.OP_FMIN: np.fmin, ca.OP_FMAX: np.fmax,
+    ca.OP_ATAN2: np.arctan2, ca.OP_HYPOT: np.hypot, ca.OP_COPYSIGN: np.copysign, ca.OP_FMOD: np.fmod,
+    ca.OP_REMAINDER: _remainder,
+    ca.OP_LT: lambda a, b: np.less(a, b).astype(float), ca.OP_LE: lambda a, b: np.less_equal(a, b).astype(float),
+    ca.OP_EQ: lambda a, b: np.equal(a, b).astype(float), ca.OP_NE: lambda a, b: np.not_equal(a, b).astype(float),
+    ca.OP_AND: lambda a, b: (_truth(a) & _truth(b)).astype(float),
+    ca.OP_OR: lambda a, b: (_truth(a) | _truth(b)).astype(float),
+    ca.OP_IF_ELSE_ZERO: lambda c, x: np.where(_truth(c), x, 0.0),
+    ca.OP_PRINTME: lambda a, _b: a,
 }
+_OP_NAMES = {getattr(ca, k): k[3:].lower() for k in dir(ca) if k.startswith("OP_")}
+_WARNED: set[str] = set()
 
 
 class NumpyFunction:
@@ -44,6 +81,7 @@ class NumpyFunction:
         self.sz_w = fn.sz_w()
         prog = []
         supported = True
+        self.fallback: str | None = None
         for k in range(fn.n_instructions()):
             op = fn.instruction_id(k)
             i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
@@ -59,8 +97,15 @@ class NumpyFunction:
                 prog.append(("b", i_out[0], _BINARY[op], i_in[0], i_in[1]))
             else:
                 supported = False
+                self.fallback = _OP_NAMES.get(op, f"#{op}")
                 break
         self.prog = prog if supported else None
+        if self.prog is None and self.fallback not in _WARNED:
+            import warnings
+
+            _WARNED.add(self.fallback)
+            warnings.warn(f"CasADi operation '{self.fallback}' has no vectorized numpy form: f is evaluated point "
+                          "by point (slow on large grids)", RuntimeWarning, stacklevel=3)
 
     def __call__(self, Z: np.ndarray) -> np.ndarray:
         Z = np.asarray(Z, float).reshape(-1, self.n_in)
