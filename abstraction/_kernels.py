@@ -1,4 +1,4 @@
-r"""Compiled kernel for the reachability fixed point (numba), linear in the number of transitions.
+r"""Compiled kernels for the reachability and safety fixed points (numba), linear in the transitions.
 
 The vectorized layered BFS of :mod:`abstraction.synthesis` pays O(grid) per layer (a summed-area
 table and a frontier dilation), which dominates for problems with hundreds of layers (the vehicle
@@ -11,6 +11,15 @@ the box means every successor has steps ≤ k, the current layer, so the pair is
 value k + 1 — and since pairs become ready in nondecreasing k, the first ready pair of a state gives
 its minimal worst-case steps (the same value as the layered BFS).  Each pair's scan position only
 moves forward, so the total work is Σ post sizes = the number of transitions, plus O(pairs).
+
+*Safety by predecessor counting* (:func:`safety_fixed_point`).  A pair is *alive* while its whole post
+lies in Z; a state stays while it has an alive pair.  The initial alive set is one summed-area pass
+over Z₀ = B (done by the caller, vectorized).  Each state that loses its last alive pair is removed
+and queued once; popping a removed cell c kills every alive pair whose post contains c.  Those
+pairs' sources lie within the reach radius D (per axis, :meth:`Abstraction.reach_radius`) of c, so
+the kernel enumerates that window instead of storing reverse edges: the work is Σ over removed
+cells of |window|·M box tests, with O(pairs) memory (the alive mask itself).  The result is νZ.B ∩
+Pre(Z) with the maximally permissive alive pairs, the same as the sweeping numpy engine (tested).
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the numpy engine remains usable
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "reach_watch", "reach_fixed_point"]
+__all__ = ["HAVE_NUMBA", "reach_watch", "reach_fixed_point", "safety_worklist", "safety_fixed_point"]
 
 
 def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, has_allowed,
@@ -146,3 +155,97 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
     return reach_watch(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid,
                        allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
                        target, within, M, nxt, wid, off)
+
+
+def _safety_worklist_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, D):
+    n = shape.size
+    S = Z.size
+    M = alive.shape[1]
+    strides = np.ones(n, np.int64)
+    for k in range(n - 2, -1, -1):
+        strides[k] = strides[k + 1] * shape[k + 1]
+    count = np.zeros(S, np.int32)
+    queue = np.empty(S, np.int64)
+    qt = 0
+    for s in range(S):
+        if Z[s]:
+            c = 0
+            for u in range(M):
+                if alive[s, u]:
+                    c += 1
+            count[s] = c
+            if c == 0:
+                Z[s] = False
+                queue[qt] = s
+                qt += 1
+    qh = 0
+    mc = np.zeros(n, np.int64)
+    off = np.zeros(n, np.int64)
+    ms = np.zeros(n, np.int64)
+    while qh < qt:
+        c = queue[qh]
+        qh += 1
+        r = c
+        for k in range(n - 1, -1, -1):
+            mc[k] = r % shape[k]
+            r //= shape[k]
+        for k in range(n):
+            off[k] = -D[k]
+        while True:
+            # candidate source s = c − off, inside the grid and still in Z
+            inside = True
+            sidx = 0
+            for k in range(n):
+                v = mc[k] - off[k]
+                if v < 0 or v >= shape[k]:
+                    inside = False
+                    break
+                ms[k] = v
+                sidx += v * strides[k]
+            if inside and Z[sidx]:
+                sl = 0
+                for j in range(dep_axes.size):
+                    sl += ms[dep_axes[j]] * slice_strides[j]
+                for u in range(M):
+                    if not alive[sidx, u]:
+                        continue
+                    hit = True
+                    for k in range(n):
+                        lo = lo_arr[sl, u, k]
+                        hi = hi_arr[sl, u, k]
+                        if relative[k]:
+                            lo += ms[k]
+                            hi += ms[k]
+                        if mc[k] < lo or mc[k] > hi:
+                            hit = False
+                            break
+                    if hit:
+                        alive[sidx, u] = False
+                        count[sidx] -= 1
+                        if count[sidx] == 0:
+                            Z[sidx] = False
+                            queue[qt] = sidx
+                            qt += 1
+            # next offset (odometer over the window [−D, D]ⁿ)
+            k = n - 1
+            while k >= 0:
+                off[k] += 1
+                if off[k] <= D[k]:
+                    break
+                off[k] = -D[k]
+                k -= 1
+            if k < 0:
+                break
+    return qt
+
+
+if HAVE_NUMBA:
+    safety_worklist = numba.njit(cache=True, nogil=True)(_safety_worklist_py)
+else:  # pragma: no cover
+    safety_worklist = _safety_worklist_py
+
+
+def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, D):
+    """Run :func:`safety_worklist` in place on ``alive (S, M)`` and ``Z (S,)``; returns removed count."""
+    return int(safety_worklist(np.asarray(shape, np.int64), relative, dep_axes, slice_strides, lo_arr, hi_arr,
+                               alive, Z, np.asarray(D, np.int64)))

@@ -266,7 +266,30 @@ def controller_key(abs_: Abstraction, kind: str, *masks: np.ndarray | None) -> s
     return h.hexdigest()[:16]
 
 
-def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester):
+def _slice_layout(a: Abstraction):
+    """The kernels' view of the slices: dependent axes and their strides in the slice index."""
+    dep = np.flatnonzero(~a.relative).astype(np.int64)
+    sl_shape = np.array(a.slice_shape, np.int64)
+    sl_strides = np.array([int(np.prod(sl_shape[j + 1:])) for j in range(dep.size)], np.int64)
+    return dep, sl_strides
+
+
+def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester, engine: str = "auto"):
+    """νZ. safe ∩ Pre(Z); returns (Z, iterations, alive pairs of Z's states or None)."""
+    if _use_numba(engine):
+        from ._kernels import safety_fixed_point
+
+        Z = safe.copy()
+        alive = np.zeros((abs_.n_states, abs_.n_inputs), bool)
+        dom = np.flatnonzero(Z)
+        step = max(1, (1 << 20) // max(1, abs_.n_inputs))
+        C = tester.table(Z)
+        for a in range(0, dom.size, step):  # one summed-area pass: the pairs alive in Z₀
+            alive[dom[a:a + step]] = tester.inside(C, dom[a:a + step])
+        dep, sl_strides = _slice_layout(abs_)
+        removed = safety_fixed_point(np.array(abs_.states.shape), abs_.relative.copy(), dep, sl_strides,
+                                     abs_.lo, abs_.hi, alive, Z, abs_.reach_radius())
+        return Z, removed, alive
     shape, D = abs_.states.shape, abs_.reach_radius()
     Z = safe.copy()
     check = Z.copy()
@@ -285,21 +308,26 @@ def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester):
         rm = np.zeros_like(Z)
         rm[removed] = True
         check = _dilate(rm, shape, D)
-    return Z, it
+    return Z, it, None
 
 
-def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | None = None) -> Controller:
+def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | None = None,
+                 engine: str = "auto") -> Controller:
     """Maximal controlled invariant inside ``safe`` (flat bool mask), maximally permissive.
 
     ``allowed``: optional ``(states, inputs)`` mask of pairs that may be used at all (e.g. the
-    inter-sample tube check of :func:`abstraction.spec.intersample_allowed`).
+    inter-sample tube check of :func:`abstraction.spec.intersample_allowed`).  ``engine``:
+    ``'numba'`` (predecessor counting on a worklist), ``'numpy'`` (re-testing sweeps) or ``'auto'``.
     """
     t0 = time.perf_counter()
     safe = np.asarray(safe, bool).ravel()
     tester = _BoxTester(abs_, allowed)
-    Z, iters = _safety_core(abs_, safe, tester)
+    Z, iters, alive = _safety_core(abs_, safe, tester, engine)
     dom = np.flatnonzero(Z)
-    adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
+    if alive is not None:
+        adm = alive[dom]
+    else:
+        adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
     S, M = abs_.n_states, abs_.n_inputs
     choice = np.full(S, -1, np.int32)
     choice[dom] = np.argmax(adm, axis=1)
@@ -327,9 +355,7 @@ def _reach_core(abs_, target, within, allowed, tester, S, M, engine="auto"):
         from ._kernels import reach_fixed_point
 
         a = abs_
-        dep = np.flatnonzero(~a.relative).astype(np.int64)
-        sl_shape = np.array(a.slice_shape, np.int64)
-        sl_strides = np.array([int(np.prod(sl_shape[j + 1:])) for j in range(dep.size)], np.int64)
+        dep, sl_strides = _slice_layout(a)
         steps, choice, adm = reach_fixed_point(
             np.array(a.states.shape, np.int64), a.relative.copy(), dep, sl_strides, a.lo, a.hi, a.valid,
             None if allowed is None else np.asarray(allowed, bool).reshape(S, M), target & within, within, M)
@@ -387,13 +413,13 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *
     safe = np.asarray(safe, bool).ravel()
     tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
-    inv, iters = _safety_core(abs_, safe, tester)
+    inv, iters, alive = _safety_core(abs_, safe, tester, engine)
     Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, allowed, tester, S, M, engine)
     # in R ∩ Safe: the safety controller's inputs; after the target, the safety controller on Safe
     dom = np.flatnonzero(inv)
     safe_choice = np.full(S, -1, np.int32)
     if dom.size:
-        ins = tester.inside(tester.table(inv), dom)
+        ins = alive[dom] if alive is not None else tester.inside(tester.table(inv), dom)
         safe_choice[dom] = np.argmax(ins, axis=1)
         tgt = np.flatnonzero(target[dom])
         choice[dom[tgt]] = safe_choice[dom[tgt]]

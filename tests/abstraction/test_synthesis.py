@@ -108,7 +108,7 @@ def test_fixed_points_match_naive(case, engine):
     _check_controller(c, posts, c.steps)
     # safety
     inv = _naive_safety(posts, safe)
-    cs = solve_safety(ab, safe, allowed=allowed)
+    cs = solve_safety(ab, safe, allowed=allowed, engine=engine)
     assert set(np.flatnonzero(cs.winning).tolist()) == inv
     for s in inv:
         assert all(posts[(s, u)] <= inv for u in cs.admissible_inputs(s))
