@@ -14,12 +14,13 @@ moves forward, so the total work is Σ post sizes = the number of transitions, p
 
 *Safety by predecessor counting* (:func:`safety_fixed_point`).  A pair is *alive* while its whole post
 lies in Z; a state stays while it has an alive pair.  The initial alive set is one summed-area pass
-over Z₀ = B (done by the caller, vectorized).  Each state that loses its last alive pair is removed
-and queued once; popping a removed cell c kills every alive pair whose post contains c.  Those
-pairs' sources lie within the reach radius D (per axis, :meth:`Abstraction.reach_radius`) of c, so
-the kernel enumerates that window instead of storing reverse edges: the work is Σ over removed
-cells of |window|·M box tests, with O(pairs) memory (the alive mask itself).  The result is νZ.B ∩
-Pre(Z) with the maximally permissive alive pairs, the same as the sweeping numpy engine (tested).
+over Z₀ = B (done by the caller, vectorized).  The reverse edges of the alive pairs (cell → pairs
+whose post contains it) are built in two compiled passes (count, fill) as CSR arrays, transitions × 4
+bytes.  Each state that loses its last alive pair is removed and queued once; popping it kills every
+alive pair on its reverse list.  Work and memory are linear in the transitions, whatever the drift
+of the dynamics (a window search around removed cells would pay for the distance posts travel).  The
+result is νZ.B ∩ Pre(Z) with the maximally permissive alive pairs, the same as the sweeping numpy
+engine (tested).
 """
 
 from __future__ import annotations
@@ -157,13 +158,64 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
                        target, within, M, nxt, wid, off)
 
 
-def _safety_worklist_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, D):
+def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, rev_ptr, rev_idx,
+                  fill):
+    """Pass over the cells of every alive pair's post: count them per cell, or (``fill``) write the pair
+    ids into the reverse-edge lists ``rev_idx[rev_ptr[c]:rev_ptr[c+1]]`` (``rev_ptr`` is advanced)."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
-    strides = np.ones(n, np.int64)
-    for k in range(n - 2, -1, -1):
-        strides[k] = strides[k + 1] * shape[k + 1]
+    multi = np.zeros(n, np.int64)
+    lo = np.zeros(n, np.int64)
+    hi = np.zeros(n, np.int64)
+    cur = np.zeros(n, np.int64)
+    for s in range(S):
+        if not Z[s]:
+            continue
+        r = s
+        for k in range(n - 1, -1, -1):
+            multi[k] = r % shape[k]
+            r //= shape[k]
+        sl = 0
+        for j in range(dep_axes.size):
+            sl += multi[dep_axes[j]] * slice_strides[j]
+        for u in range(M):
+            if not alive[s, u]:
+                continue
+            cell = 0
+            for k in range(n):
+                lo[k] = lo_arr[sl, u, k]
+                hi[k] = hi_arr[sl, u, k]
+                if relative[k]:
+                    lo[k] += multi[k]
+                    hi[k] += multi[k]
+                cur[k] = lo[k]
+                cell += lo[k] * strides[k]
+            p = s * M + u
+            while True:
+                if fill:
+                    rev_idx[rev_ptr[cell]] = p
+                    rev_ptr[cell] += 1
+                else:
+                    rev_ptr[cell + 1] += 1
+                k = n - 1
+                while k >= 0:
+                    cur[k] += 1
+                    cell += strides[k]
+                    if cur[k] <= hi[k]:
+                        break
+                    cell -= (hi[k] - lo[k] + 1) * strides[k]
+                    cur[k] = lo[k]
+                    k -= 1
+                if k < 0:
+                    break
+
+
+def _safety_worklist_py(alive, Z, rev_ptr, rev_idx):
+    """Predecessor counting: remove states without alive pairs; a removed cell kills the pairs that
+    list it.  ``rev_ptr``/``rev_idx``: CSR reverse edges (cell → pair ids) of the alive pairs."""
+    S = Z.size
+    M = alive.shape[1]
     count = np.zeros(S, np.int32)
     queue = np.empty(S, np.int64)
     qt = 0
@@ -179,73 +231,49 @@ def _safety_worklist_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr
                 queue[qt] = s
                 qt += 1
     qh = 0
-    mc = np.zeros(n, np.int64)
-    off = np.zeros(n, np.int64)
-    ms = np.zeros(n, np.int64)
     while qh < qt:
         c = queue[qh]
         qh += 1
-        r = c
-        for k in range(n - 1, -1, -1):
-            mc[k] = r % shape[k]
-            r //= shape[k]
-        for k in range(n):
-            off[k] = -D[k]
-        while True:
-            # candidate source s = c − off, inside the grid and still in Z
-            inside = True
-            sidx = 0
-            for k in range(n):
-                v = mc[k] - off[k]
-                if v < 0 or v >= shape[k]:
-                    inside = False
-                    break
-                ms[k] = v
-                sidx += v * strides[k]
-            if inside and Z[sidx]:
-                sl = 0
-                for j in range(dep_axes.size):
-                    sl += ms[dep_axes[j]] * slice_strides[j]
-                for u in range(M):
-                    if not alive[sidx, u]:
-                        continue
-                    hit = True
-                    for k in range(n):
-                        lo = lo_arr[sl, u, k]
-                        hi = hi_arr[sl, u, k]
-                        if relative[k]:
-                            lo += ms[k]
-                            hi += ms[k]
-                        if mc[k] < lo or mc[k] > hi:
-                            hit = False
-                            break
-                    if hit:
-                        alive[sidx, u] = False
-                        count[sidx] -= 1
-                        if count[sidx] == 0:
-                            Z[sidx] = False
-                            queue[qt] = sidx
-                            qt += 1
-            # next offset (odometer over the window [−D, D]ⁿ)
-            k = n - 1
-            while k >= 0:
-                off[k] += 1
-                if off[k] <= D[k]:
-                    break
-                off[k] = -D[k]
-                k -= 1
-            if k < 0:
-                break
+        for e in range(rev_ptr[c], rev_ptr[c + 1]):
+            p = rev_idx[e]
+            s = p // M
+            u = p - s * M
+            if alive[s, u]:
+                alive[s, u] = False
+                count[s] -= 1
+                if count[s] == 0:
+                    Z[s] = False
+                    queue[qt] = s
+                    qt += 1
     return qt
 
 
 if HAVE_NUMBA:
+    box_cells = numba.njit(cache=True, nogil=True)(_box_cells_py)
     safety_worklist = numba.njit(cache=True, nogil=True)(_safety_worklist_py)
 else:  # pragma: no cover
+    box_cells = _box_cells_py
     safety_worklist = _safety_worklist_py
 
 
-def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, D):
-    """Run :func:`safety_worklist` in place on ``alive (S, M)`` and ``Z (S,)``; returns removed count."""
-    return int(safety_worklist(np.asarray(shape, np.int64), relative, dep_axes, slice_strides, lo_arr, hi_arr,
-                               alive, Z, np.asarray(D, np.int64)))
+def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z):
+    """νZ.Z₀ ∩ Pre(Z) in place on ``alive (S, M)`` (pairs whose post ⊆ Z₀) and ``Z (S,)``.
+
+    Builds the reverse edges of the alive pairs (one count pass, one fill pass: transitions × 4 or
+    8 bytes), then runs the worklist.  Returns the number of removed states.
+    """
+    shape = np.asarray(shape, np.int64)
+    n = shape.size
+    strides = np.ones(n, np.int64)
+    for k in range(n - 2, -1, -1):
+        strides[k] = strides[k + 1] * shape[k + 1]
+    S = Z.size
+    ptr = np.zeros(S + 1, np.int64)
+    dummy = np.zeros(0, np.int32)
+    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, ptr, dummy, False)
+    np.cumsum(ptr, out=ptr)
+    idx = np.empty(int(ptr[-1]), np.int32 if alive.size < 2**31 - 1 else np.int64)
+    fill = ptr[:-1].copy()
+    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, fill, idx, True)
+    del fill
+    return int(safety_worklist(alive, Z, ptr, idx))

@@ -288,7 +288,7 @@ def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester, engine
             alive[dom[a:a + step]] = tester.inside(C, dom[a:a + step])
         dep, sl_strides = _slice_layout(abs_)
         removed = safety_fixed_point(np.array(abs_.states.shape), abs_.relative.copy(), dep, sl_strides,
-                                     abs_.lo, abs_.hi, alive, Z, abs_.reach_radius())
+                                     abs_.lo, abs_.hi, alive, Z)
         return Z, removed, alive
     shape, D = abs_.states.shape, abs_.reach_radius()
     Z = safe.copy()
