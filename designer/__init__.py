@@ -12,7 +12,16 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # static analysers see the eager imports
-    from .bounds import Bound, BoundOptions, enclose, interval_eval, sample_range, sup_abs
+    from .bounds import (
+        Bound,
+        BoundOptions,
+        DomainError,
+        UnsupportedOperation,
+        enclose,
+        interval_eval,
+        sample_range,
+        sup_abs,
+    )
     from .certify import Certification, CertifyOptions, SubsystemCertificate, certify, jacobian_enclosure
     from .conditions import EtaBound, eta_bound, intersample_factor, neighbour_norm
     from .errors import UserError
@@ -36,6 +45,8 @@ from .certify import certify  # noqa: E402
 
 _WHERE = {
     'Bound': '.bounds',
+    'DomainError': '.bounds',
+    'UnsupportedOperation': '.bounds',
     'BoundOptions': '.bounds',
     'enclose': '.bounds',
     'interval_eval': '.bounds',
@@ -81,7 +92,8 @@ _WHERE = {
 }
 
 __all__ = [
-    "Bound", "BoundOptions", "enclose", "interval_eval", "sample_range", "sup_abs",
+    "Bound", "BoundOptions", "DomainError", "UnsupportedOperation", "enclose", "interval_eval", "sample_range",
+    "sup_abs",
     "Certification", "CertifyOptions", "SubsystemCertificate", "certify", "jacobian_enclosure",
     "EtaBound", "eta_bound", "intersample_factor", "neighbour_norm", "cascade",
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
