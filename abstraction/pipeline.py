@@ -5,6 +5,12 @@ be reached and the safe set kept at that τ); so the pipeline closes the loop: w
 subsystem's winning domain covers less than ``min_domain_fraction`` of its abstract safe set, τ's
 upper limit is lowered (×``tau_shrink``) and the design is tuned again; when a deflated set comes out
 empty, the share of the target's inradius that ε may use is lowered.  Every retry is logged.
+
+τ's range is by default derived from the dynamics (``TuningOptions.tau_range=None``:
+``[T/200, T/2]``, :mod:`designer.tuning`), so the same loop works for a model in minutes or in
+microseconds; the retry starts from the range the first tuning scanned (``design.stats['tau_range']``)
+and lowers its upper end through ``TuningOptions.tau_cap``, which keeps the lower end and is not
+mistaken for a range that should be widened.
 """
 
 from __future__ import annotations
@@ -29,11 +35,12 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True)
 class RunOptions:
-    """Options of :func:`run`; ``tuning`` is passed to :func:`designer.tune`."""
+    """Options of :func:`run`; ``tuning`` is passed to :func:`designer.tune` (τ's range derived from the
+    dynamics unless ``tuning.tau_range`` is given)."""
 
     certify: CertifyOptions = field(default_factory=CertifyOptions)
-    tuning: TuningOptions = field(default_factory=lambda: TuningOptions(tau_range=(0.02, 0.25)))
-    runs: int = 5
+    tuning: TuningOptions = field(default_factory=TuningOptions)
+    runs: int = 120  # ≥ 100 closed-loop runs, adversarial starts mixed in (abstraction.closedloop.simulate)
     seed: int = 0
     substeps: int = 20
     min_domain_fraction: float = 0.2
@@ -108,12 +115,15 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
                     small.append(f"{loc.name} ({frac:.1%})")
         if not small:
             return cert, design, ctrls, log
-        new_hi = max(topt.tau_range[0], design.tau * options.tau_shrink)
+        lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)
+        new_hi = max(lo, design.tau * options.tau_shrink)
+        unit = network.time_unit
         log.append(f"retry: winning domain below {options.min_domain_fraction:.0%} of the safe set for "
-                   f"{', '.join(small)} at τ = {design.tau:.4g}; lowering τ's upper limit to {new_hi:.4g}")
-        if new_hi <= topt.tau_range[0] * (1 + 1e-12) and design.tau <= topt.tau_range[0] * (1 + 1e-12):
+                   f"{', '.join(small)} at τ = {design.tau:.4g} {unit}; lowering τ's upper limit to "
+                   f"{new_hi:.4g} {unit}")
+        if new_hi <= lo * (1 + 1e-12) and design.tau <= lo * (1 + 1e-12):
             break
-        topt = replace(topt, tau_range=(min(topt.tau_range[0], new_hi), new_hi))
+        topt = replace(topt, tau_cap=new_hi)
         last_error = ValueError(f"winning domains too small: {', '.join(small)}")
     if isinstance(last_error, EmptySpecError) or (empty_spec is not None and last_error is None):
         # the spec itself is the cause: say so first, not as a footnote of the domain-size retry

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from designer.tuning import TAU_LOWER, TAU_UPPER
+
 from .pipeline import RunResult, paper_hand_choice
 
 __all__ = ["write_outputs", "design_markdown"]
@@ -29,6 +31,7 @@ def _jsonable(o):
 def design_markdown(res: RunResult, hc: dict) -> str:
     """Certificates, design and the paper's hand choice ``hc`` (from :func:`paper_hand_choice`)."""
     cert, design = res.certification, res.design
+    unit = design.time_unit
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
              f"Small gain: {cert.smallgain.status}", "",
              "## Design (automatic tuning)", "", "```", design.table(), "```", "", design.status, ""]
@@ -37,8 +40,18 @@ def design_markdown(res: RunResult, hc: dict) -> str:
         lines.append("Predicted total transitions per coupling mode: " + ", ".join(
             f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: infeasible ({v})" for k, v in alt.items()))
         lines.append("")
+    st = design.stats
+    if st.get("tau_range"):
+        lo, hi = st["tau_range"]
+        ts = st.get("time_scale") or {}
+        how = (f"derived from the dynamics: [T/{1 / TAU_LOWER:g}, T/{1 / TAU_UPPER:g}] with T = {ts['T']:.4g} "
+               f"{unit} ({ts['by']} of {ts['subsystem']})" if st.get("tau_range_source") == "derived" and ts
+               else "given")
+        if st.get("tau_cap") is not None:
+            how += f"; upper end lowered to tau_cap = {st['tau_cap']:.4g} {unit} (the retries below)"
+        lines += [f"τ scanned over [{lo:.4g}, {hi:.4g}] {unit}, {how}.", ""]
     lines += ["## The paper's hand choice under the same sound bounds", "",
-              f"τ = {hc['tau']}, ω = {hc['omega']}, ε = {hc['epsilon']} (Sec. VIII):", ""]
+              f"τ = {hc['tau']} {unit}, ω = {hc['omega']}, ε = {hc['epsilon']} (Sec. VIII):", ""]
     for mode in ("grid", "robust"):
         h = hc[mode]
         if not h["feasible_eta"]:
@@ -103,9 +116,9 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
         md += ["## Closed-loop verification", "", cl.status, ""]
         rs = cl.reach_step
         if (rs >= 0).any():
-            tau = res.design.tau
-            md.append(f"Reach times: mean {rs[rs >= 0].mean() * tau:.2f} s, max {rs.max() * tau:.2f} s "
-                      f"(τ = {res.design.tau:.4g}).")
+            tau, unit = res.design.tau, res.design.time_unit
+            md.append(f"Reach times: mean {rs[rs >= 0].mean() * tau:.3g} {unit}, max {rs.max() * tau:.3g} {unit} "
+                      f"(τ = {tau:.4g} {unit}).")
             md.append("")
         show = cl.names[: min(len(cl.names), 6)]
         _figure(figs, failed, "closed_loop", out / "fig4_closed_loop.png",

@@ -37,7 +37,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     from .model import Box, ControlSystem, ModelError, Network
     from .smallgain import SmallGain, small_gain
     from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Spec, SpecError, Union
-    from .tuning import ConventionError, Design, DesignInfeasible, TuningOptions, tune
+    from .tuning import ConventionError, Design, DesignInfeasible, TauEdgeWarning, TuningOptions, time_scale, tune
 
 # `certify` is both a function and the submodule defining it: import it eagerly, else the first import
 # of ``designer.certify`` (by anyone) would rebind the package attribute to the module.
@@ -88,6 +88,8 @@ _WHERE = {
     'Design': '.tuning',
     'DesignInfeasible': '.tuning',
     'TuningOptions': '.tuning',
+    'TauEdgeWarning': '.tuning',
+    'time_scale': '.tuning',
     'tune': '.tuning',
 }
 
@@ -100,7 +102,7 @@ __all__ = [
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
     "UserError",
-    "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "tune",
+    "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "TauEdgeWarning", "time_scale", "tune",
 ]
 
 

@@ -291,13 +291,22 @@ class Network:
 
     The k-th entry of ``couplings[i]`` says that ``w_i[k] = x_neighbour[component]``.  Systems whose
     ``p == 0`` need no entry.  N(i), the neighbour set of the paper, is the set of neighbour names.
+
+    ``time_unit`` names the unit of the model's time (``f`` is a rate per that unit): ``"s"`` by
+    default, e.g. ``"min"`` for a thermal model.  It only labels results (τ, reach times); τ's search
+    range comes from the dynamics whatever the unit (:func:`designer.tuning.time_scale`).
     """
 
     systems: tuple[ControlSystem, ...]
     couplings: Mapping[str, tuple[Coupling, ...]] = field(default_factory=dict)
     specs: Mapping[str, object] = field(default_factory=dict)
+    time_unit: str = "s"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.time_unit, str) or not self.time_unit.strip():
+            raise ModelError(f"network: time_unit must be a non-empty string such as 's' or 'min', "
+                             f"got {self.time_unit!r}")
+        object.__setattr__(self, "time_unit", self.time_unit.strip())
         systems = tuple(self.systems)
         object.__setattr__(self, "systems", systems)
         names = [s.name for s in systems]
@@ -378,7 +387,8 @@ class Network:
         return Box(np.array(lo, float), np.array(hi, float))
 
     def content_key(self) -> str:
-        """sha256 over every subsystem's structural key (f, X', U', W'), the names, couplings and specs.
+        """sha256 over every subsystem's structural key (f, X', U', W'), the names, couplings, specs and
+        the time unit (hashed only when it is not the default ``"s"``, so older keys stay valid).
 
         Two networks with the same key define the same synthesis problem; a saved output records it so
         that ``dbsynth verify`` notices a changed model without rebuilding anything.
@@ -388,6 +398,8 @@ class Network:
             W = self.W(s.name) if s.p else None
             h.update(f"{s.name}|{s.structural_key(W)}|{self.couplings[s.name]}|".encode())
             h.update(_fingerprint(self.specs.get(s.name)).encode())
+        if self.time_unit != "s":
+            h.update(f"|time_unit:{self.time_unit}".encode())
         return h.hexdigest()
 
     def validate(self) -> None:

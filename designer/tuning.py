@@ -16,13 +16,53 @@ problem is a geometric program (convex in log variables; cvxpy with ``gp=True``)
 the same structural key (model, X', U', W') share one variable set, with Cor. 1 imposed for every
 member, so the program has as many blocks as there are distinct subsystems, whatever N.  τ is
 scanned on a log grid and refined by golden-section search on the optimal value.
+
+*τ's range from the dynamics* (``TuningOptions.tau_range=None``, the default).  A fixed interval
+means nothing across models — a thermal model in minutes (λ ≈ 0.05/min) and a power converter
+(λ ≈ 10⁴/s) differ by six decades — so the range is read off the certificates and the vector
+field (:func:`time_scale`):
+
+    T = min_i min( 1/λ_i ,  1/L_i ,  min_k |X'_i,k| / sup|f_i,k| ),
+
+the shortest of the contraction times 1/λ, of the fastest linearized rates (``L = max ‖∂f/∂x‖∞``
+over the certificate's Jacobian enclosure, so ``‖e^{Jt}‖∞ ≤ e^{Lt}``) and of the times the fastest
+component needs to cross its box at full speed (``sup|f_i,k|`` over X'×U'×W' is the sound
+``SubsystemCertificate.rates``), and the scanned range is ``[T/200, T/2]``:
+
+* *upper end T/2* — within one period no component moves more than half its box.  The size
+  objective cannot see the spec: for the robust coupling (and any system without coupling) it keeps
+  falling with τ until τ ≈ 4/λ, because the η bound grows with (1 − e^{−λτ})/λ, while the closed
+  loop gets coarser in time.  On the paper's cascade (λ = 1; ‖A‖∞ = 2 gives T = 0.5, the box
+  crossing of Σ₂'s second axis 8.4 / 16.36 = 0.513 is next) the winning domain of Σ₂ is empty at
+  τ = 0.5, 0.2 % of the safe set at τ = 0.3 and 2.7 % at T/2 = 0.25 (the pipeline's retry then
+  lowers τ to 0.15); T/2 is the hand-set upper limit 0.25 the pipeline used before, now derived.
+  The optimum sitting at T/2 is the cap doing its job, not a warning (``stats['tau_at_cap']``).
+  The 1/L term matters for nonlinear models: their posts enclose the τ-flow by a Picard iteration
+  ``δ ← τ·sup_{X'⊕δ}|f|``, which contracts by τL ≤ 1/2 at τ ≤ T/2, and their growth bounds grow
+  like e^{Lτ}.
+* *lower end T/200* — at τ = T/200 a step moves at most 1/200 of a box at full speed, and Cor. 1
+  (γη ≤ τ·λαε for small τ) already needs ≥ γ/(ατλ) ≥ 200 cells per axis; smaller τ only grows the
+  abstraction.  An interior optimum comes from the grid coupling's ψ·τ²/2 term against λαε·τ
+  (τ* ≈ λαε/ψ); 2.3 decades below the cap leave room for it.  The cascade's scan thus runs over
+  [0.0025, 0.25].
+
+Scaling f by c (the same model in other time units) scales λ, the rates, σ_u, σ_d by c and ψ by c²;
+Cor. 1 at τ/c is then the program at τ, so T, the range and the tuned τ scale by exactly 1/c
+(``tests/designer/test_time_scale.py``).
+
+*Edges.*  When the optimum lies on an edge of a given range (or on the lower end of the derived
+one), a smaller or larger τ outside the scan may give a smaller abstraction: ``stats['tau_edge']``
+and ``Design.status`` say so and :class:`TauEdgeWarning` is raised once per :func:`tune` call.
+``TuningOptions.tau_cap`` lowers the upper end on top of either range (the pipeline's retry uses it);
+an optimum at the cap is deliberate and not warned about.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -31,11 +71,20 @@ from .conditions import eta_bound, intersample_factor
 from .errors import UserError
 from .linear import flow_operators, robust_input_gain
 
-__all__ = ["TuningOptions", "Design", "DesignInfeasible", "ConventionError", "require_grid_convention", "tune"]
+__all__ = ["TuningOptions", "Design", "DesignInfeasible", "ConventionError", "TauEdgeWarning",
+           "require_grid_convention", "time_scale", "scanned_tau_range", "tune"]
+
+#: the derived τ range is ``[TAU_LOWER · T, TAU_UPPER · T]`` with T from :func:`time_scale` (module docstring)
+TAU_LOWER = 1 / 200
+TAU_UPPER = 1 / 2
 
 
 class DesignInfeasible(UserError, ValueError):
     """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term."""
+
+
+class TauEdgeWarning(UserWarning):
+    """The tuned τ sits on an edge of the scanned range: τ outside it may give a smaller abstraction."""
 
 
 class ConventionError(UserError, ValueError):
@@ -65,7 +114,11 @@ def require_grid_convention(cert: Certification, *, stage: str) -> None:
 class TuningOptions:
     """Options of :func:`tune`.
 
-    ``tau_range``: scanned interval (log grid of ``tau_points``, then ``golden_steps`` refinements);
+    ``tau_range``: scanned interval (log grid of ``tau_points``, then ``golden_steps`` refinements),
+    in the model's time unit; ``None`` (default): ``[T/200, T/2]`` with T the time scale of the
+    dynamics (:func:`time_scale`, module docstring); ``(τ, τ)`` fixes τ;
+    ``tau_cap``: an upper limit on τ on top of either range (the pipeline's retry lowers it; an
+    optimum at the cap is not warned about);
     ``max_inputs``: cap on input grid points per input axis; ``target_fraction``: ε + η may use this
     fraction of the target's ∞-inradius; ``epsilon_max``: optional absolute cap on every ε (e.g. to
     keep narrow passages open); ``intersample`` / ``psi``: which η-bound variant (both sound);
@@ -75,8 +128,9 @@ class TuningOptions:
     ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond).
     """
 
-    tau_range: tuple[float, float] = (0.02, 0.5)
-    tau_points: int = 13
+    tau_range: tuple[float, float] | None = None
+    tau_cap: float | None = None
+    tau_points: int = 17
     golden_steps: int = 8
     max_inputs: int = 101
     target_fraction: float = 0.5
@@ -89,9 +143,17 @@ class TuningOptions:
     solver: str = "CLARABEL"
 
     def __post_init__(self) -> None:
-        lo, hi = self.tau_range
-        if not 0 < lo <= hi:
-            raise ValueError(f"TuningOptions.tau_range must satisfy 0 < lo <= hi, got {self.tau_range}")
+        if self.tau_range is not None:
+            try:
+                lo, hi = (float(v) for v in self.tau_range)
+            except (TypeError, ValueError):
+                raise ValueError(f"TuningOptions.tau_range must be None or a pair (lo, hi), got {self.tau_range!r}") \
+                    from None
+            if not 0 < lo <= hi < math.inf:
+                raise ValueError(f"TuningOptions.tau_range must satisfy 0 < lo <= hi < inf, got {self.tau_range}")
+            object.__setattr__(self, "tau_range", (lo, hi))
+        if self.tau_cap is not None and not 0 < self.tau_cap < math.inf:
+            raise ValueError(f"TuningOptions.tau_cap must be None or a positive number, got {self.tau_cap!r}")
         if self.tau_points < 1 or self.golden_steps < 0:
             raise ValueError("TuningOptions.tau_points must be >= 1 and golden_steps >= 0")
         if self.max_inputs < 2:
@@ -111,6 +173,10 @@ class Design:
     ``eta_bound``: the Cor. 1 bound at the chosen (τ, ε, ω) — every ``eta ≤ eta_bound``;
     ``binding``: per distinct subsystem, the active constraint; ``sizes``: predicted states, inputs,
     pairs, transitions and bytes per distinct subsystem; ``scan``: (τ, objective) pairs tried.
+    ``stats`` holds, besides timings, ``tau_range`` (the range scanned), ``tau_range_source``
+    (``'derived'`` or ``'given'``), ``tau_cap`` (the option's value), ``time_scale`` (T and what set
+    it), ``tau_edge`` (a warning text when τ sits on an edge worth widening, else None) and
+    ``tau_at_cap`` (None, ``'time scale'`` or ``'tau_cap'``).  τ is in the network's ``time_unit``.
     """
 
     names: tuple[str, ...]
@@ -128,12 +194,21 @@ class Design:
     stats: dict = field(default_factory=dict)
 
     @property
+    def time_unit(self) -> str:
+        """The network's time unit (τ and every time are in it)."""
+        return getattr(self.certification.network, "time_unit", "s")
+
+    @property
     def status(self) -> str:
         rows = [self.sizes[self.names[i]] for i in self.distinct_rows()]
         tot = sum(v["pairs"] for v in rows)
-        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g}, {len(rows)} distinct abstractions, "
-                f"{tot:.3g} (state, input) "
-                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted")
+        cap = self.stats.get("tau_at_cap")
+        at = {"time scale": " (the time-scale cap T/2)", "tau_cap": " (at tau_cap)"}.get(cap, "")
+        edge = self.stats.get("tau_edge")
+        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g} {self.time_unit}{at}, {len(rows)} distinct "
+                f"abstractions, {tot:.3g} (state, input) "
+                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted"
+                + (f"; warning: {edge}" if edge else ""))
 
     def distinct_rows(self) -> list[int]:
         seen: dict[int, int] = {}
@@ -143,7 +218,7 @@ class Design:
 
     def to_dict(self) -> dict:
         rows = self.distinct_rows()
-        return {"tau": self.tau, "coupling": self.coupling, "status": self.status,
+        return {"tau": self.tau, "time_unit": self.time_unit, "coupling": self.coupling, "status": self.status,
                 "subsystems": {self.names[i]: {"epsilon": float(self.epsilon[i]), "omega": float(self.omega[i]),
                                                "eta": float(self.eta[i]), "eta_bound": float(self.eta_bound[i]),
                                                "binding": self.binding[self.names[i]], **self.sizes[self.names[i]]}
@@ -163,10 +238,85 @@ class Design:
         return "\n".join(out)
 
     def __repr__(self) -> str:
-        return f"Design(τ={self.tau:.4g})\n{self.table()}\n{self.status}"
+        return f"Design(τ={self.tau:.4g} {self.time_unit})\n{self.table()}\n{self.status}"
 
 
 # ---------------------------------------------------------------------------------------------------
+def time_scale(cert: Certification) -> dict:
+    """The time scale of the dynamics, ``T = min_i min(1/λ_i, 1/L_i, min_k |X'_i,k| / sup|f_i,k|)``.
+
+    λ_i is the certificate's contraction rate, ``L_i = max ‖∂f_i/∂x‖∞`` over the certificate's sound
+    Jacobian enclosure, and ``sup|f_i,k|`` the sound per-component rate over X'×U'×W'
+    (``SubsystemCertificate.rates``); components that do not move (rate 0) or have a degenerate box
+    are skipped.  Returns ``{"T", "subsystem", "by"}`` (``by`` names the term: ``"1/λ"``,
+    ``"1/‖∂f/∂x‖∞"`` or ``"|X'_k|/sup|f_k|, k = …"``).  In the network's time unit.
+    """
+    net = cert.network
+    best = (math.inf, "", "")
+    seen: set = set()
+    for s in cert.subsystems:
+        if s.key in seen:
+            continue
+        seen.add(s.key)
+        lam = float(s.certificate.lam)
+        cands = [(1 / lam, "1/λ")] if 0 < lam < math.inf else []
+        enc = s.enclosure
+        L = float(np.max(np.sum(np.maximum(np.abs(enc.Jx_lo), np.abs(enc.Jx_hi)), axis=1), initial=0.0))
+        if 0 < L < math.inf:
+            cands.append((1 / L, "1/‖∂f/∂x‖∞"))
+        width = 2 * net[s.name].X.radius
+        for k, b in enumerate(s.rates):
+            r = float(b.upper)
+            if 0 < r < math.inf and width[k] > 0:
+                cands.append((float(width[k]) / r, f"|X'_k|/sup|f_k|, k = {k}"))
+        for t, by in cands:
+            if t < best[0]:
+                best = (t, s.name, by)
+    if not 0 < best[0] < math.inf:
+        raise DesignInfeasible("no time scale: every subsystem has λ ≤ 0 and no moving component — give "
+                               "TuningOptions.tau_range explicitly")
+    return {"T": best[0], "subsystem": best[1], "by": best[2]}
+
+
+def scanned_tau_range(cert: Certification,
+                      options: "TuningOptions | None" = None) -> tuple[tuple[float, float], str]:
+    """The τ interval :func:`tune` scans, and ``'derived'`` or ``'given'``.
+
+    ``options.tau_range`` if given, else ``[T/200, T/2]`` (:func:`time_scale`); then ``tau_cap``
+    lowers the upper end (and the lower one, if the cap lies below it).
+    """
+    options = options if options is not None else TuningOptions()
+    if options.tau_range is None:
+        T = time_scale(cert)["T"]
+        lo, hi, src = TAU_LOWER * T, TAU_UPPER * T, "derived"
+    else:
+        (lo, hi), src = options.tau_range, "given"
+    if options.tau_cap is not None:
+        lo, hi = min(lo, options.tau_cap), min(hi, options.tau_cap)
+    return (float(lo), float(hi)), src
+
+
+def _edge(tau: float, rng: tuple[float, float], src: str, options: "TuningOptions", unit: str):
+    """``(warning text or None, cap label or None)`` for the tuned τ against the scanned range."""
+    lo, hi = rng
+    shown = f"[{lo:.4g}, {hi:.4g}] {unit}"
+    what = "derived" if src == "derived" else "scanned"
+    if not hi > lo * (1 + 1e-9):
+        return None, None  # τ fixed by the user
+    if tau <= lo * (1 + 1e-9):
+        return (f"τ = {tau:.4g} {unit} is the lower end of the {what} range {shown}: a smaller τ may give a "
+                f"smaller abstraction — widen TuningOptions.tau_range (e.g. ({lo / 10:.3g}, {hi:.3g}))"), None
+    if tau >= hi * (1 - 1e-9):
+        if options.tau_cap is not None and hi >= options.tau_cap * (1 - 1e-12):
+            return None, "tau_cap"
+        if src == "derived":
+            return None, "time scale"
+        return (f"τ = {tau:.4g} {unit} is the upper end of the scanned range {shown}: a larger τ may give a "
+                f"smaller abstraction — widen TuningOptions.tau_range (e.g. ({lo:.3g}, {hi * 4:.3g})) or leave "
+                "it None to derive it from the dynamics; to cap τ on purpose, set TuningOptions.tau_cap instead"), None
+    return None, None
+
+
 def _groups(cert: Certification) -> np.ndarray:
     """Subsystems with the same structural key (model, X', U', W') share one parameter block.
 
@@ -301,7 +451,9 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     if i in capped:  # ε is capped by the target's size: a larger target is a remedy too
         largest += (f" (ε + η may use {opts.target_fraction:g} of the target's ∞-inradius {capped[i]:.3g})")
         hint += "; or enlarge the target"
-    return (f"no τ in {opts.tau_range} admits η > 0: subsystem {net.names[i]!r} has λαε = "
+    lo, hi = opts.tau_range
+    unit = getattr(net, "time_unit", "s")
+    return (f"no τ in [{lo:.4g}, {hi:.4g}] {unit} admits η > 0: subsystem {net.names[i]!r} has λαε = "
             f"{eb.terms['lam_alpha_eps'][i]:.3g} {largest}, but {shown} — the term {term} is the largest ({hint})")
 
 
@@ -357,6 +509,9 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     t0 = time.perf_counter()
     require_grid_convention(cert, stage="tune")
     net = cert.network
+    scanned, src = scanned_tau_range(cert, options)
+    given = options
+    options = replace(options, tau_range=scanned, tau_cap=None)  # what the search and the diagnosis see
     groups = _groups(cert)
     G = int(groups.max()) + 1
     rows = [int(np.flatnonzero(groups == g)[0]) for g in range(G)]
@@ -415,6 +570,16 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
                 "(max_inputs), a larger ε (epsilon_max) or more memory")
     alternatives = {m: results[m][0][1][0] for m in results}
     alternatives.update({m: reasons[m] for m in reasons})
+    unit = getattr(net, "time_unit", "s")
+    edge, at_cap = _edge(tau, scanned, src, given, unit)
+    try:
+        ts = time_scale(cert)
+    except DesignInfeasible:
+        ts = None
     stats = {"seconds": time.perf_counter() - t0, "objective_transitions": objv, "distinct": G,
-             "programs": sum(len(results[m][1]) for m in results), "alternatives": alternatives}
+             "programs": sum(len(results[m][1]) for m in results), "alternatives": alternatives,
+             "tau_range": scanned, "tau_range_source": src, "tau_cap": given.tau_cap, "time_scale": ts,
+             "tau_edge": edge, "tau_at_cap": at_cap}
+    if edge:
+        warnings.warn(edge, TauEdgeWarning, stacklevel=2)
     return Design(tuple(net.names), tau, eps, om, eta, eb.eta, groups, cert, binding, sizes, scan, coupling, stats)

@@ -46,7 +46,8 @@ def test_input_cap_is_respected(cert3):
 def test_infeasible_names_subsystem_and_term():
     cert = certify(cascade(1, coupling=2.5))
     with pytest.raises(DesignInfeasible, match=r"subsystem 's2_1'.*the term σ_d·‖ε̃‖ is the largest"):
-        tune(cert, options=TuningOptions(coupling="grid", tau_points=5, golden_steps=0))
+        # τ ≥ 0.02: the derived range reaches τ ≈ 0.002, where ψ·τ vanishes and Cor. 1 holds (at 10³ GiB)
+        tune(cert, options=TuningOptions(coupling="grid", tau_range=(0.02, 0.5), tau_points=5, golden_steps=0))
 
 
 def test_too_few_inputs_names_the_input_term(cert3):
