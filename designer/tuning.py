@@ -401,11 +401,19 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling):
             if pj > 0:
                 obj = obj + (coef * pj) * eta[gi] ** (-(n + j)) * om[gi] ** (-m)
     prob = cp.Problem(cp.Minimize(obj), cons)
+    import warnings
+
     try:
-        prob.solve(gp=True, solver=opts.solver)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below instead
+            prob.solve(gp=True, solver=opts.solver)
     except (cp.error.SolverError, cp.error.DGPError):
         return None
     if prob.status not in ("optimal", "optimal_inaccurate") or eps.value is None:
+        return None
+    if prob.status == "optimal_inaccurate" and not _constraints_hold(cons):
+        # an infeasible program can come back "optimal_inaccurate" with garbage (η ≈ 1e-11): treat
+        # it as infeasible so that the diagnosis names the killing term, not a 10¹⁵ GiB abstraction
         return None
     binding = {}
     for gi in range(G):
@@ -416,6 +424,16 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling):
         if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
             binding[gi] += " + target room"
     return float(prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
+
+
+def _constraints_hold(cons, rel: float = 1e-6) -> bool:
+    """Every GP constraint ``lhs ≤ rhs`` holds at the returned point to a relative tolerance."""
+    for c in cons:
+        lhs, rhs = c.args
+        a, b = np.asarray(lhs.value, float), np.asarray(rhs.value, float)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(a <= b * (1 + rel) + 1e-300)):
+            return False
+    return True
 
 
 def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
@@ -533,6 +551,9 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         else:
             results[mode] = (best, scan)
     if not results:
+        texts = list(dict.fromkeys(reasons.values()))
+        if len(texts) == 1:  # e.g. no coupling at all: both modes fail for the same reason
+            raise DesignInfeasible(texts[0])
         raise DesignInfeasible("; ".join(f"[{m}] {r}" for m, r in reasons.items()))
     coupling = min(results, key=lambda m: results[m][0][1][0])
     (tau, (objv, eps_g, om_g, eta_g, binding_g)), scan = results[coupling]

@@ -65,3 +65,22 @@ def test_options_validate():
         TuningOptions(coupling="tight")
     with pytest.raises(ValueError, match="tau_range"):
         TuningOptions(tau_range=(0.3, 0.1))
+
+
+def test_inaccurate_infeasible_program_is_diagnosed_not_returned():
+    """A single slow system whose target is too small for the input grid: the GP is infeasible (the
+    solver may say 'optimal_inaccurate'); the error names σ_u·ω and the target, once."""
+    import casadi as ca
+
+    from designer import BoxSet, ControlSystem, Network, ReachAvoid, certify
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    s = ControlSystem("a", x, u, ca.SX(0, 1), ca.vertcat(-x[0] + x[1], -x[1] + u), ([-1, -1], [1, 1]), ([-1], [1]))
+    net = Network((s,), {}, {"a": ReachAvoid(BoxSet([0.2, 0.2], [0.6, 0.6]), BoxSet([-1, -1], [1, 1]))})
+    cert = certify(net)
+    with pytest.raises(DesignInfeasible) as ei:
+        tune(cert, options=TuningOptions(max_inputs=21))
+    msg = str(ei.value)
+    assert "σ_u·ω is the largest" in msg and "enlarge the target" in msg and "[grid]" not in msg
+    d = tune(cert, options=TuningOptions(max_inputs=101))
+    assert d.sizes["a"]["pairs"] < 1e8 and d.eta[0] > 1e-3
