@@ -406,23 +406,32 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
                                                  ca.vec(ca.densify(ca.jacobian(system.f, system.w))),
                                                  ca.densify(Jx @ system.f), system.f)])
     # a-priori enclosure: K = X' ⊕ δ with δ ≥ τ·sup_K |f| contains every true trajectory piece of length
-    # ≤ τ that starts in X' (fixed point by iteration; converges when τ·Lipschitz < 1)
+    # ≤ τ that starts in X' (a trajectory leaving K would need more than τ to cross the margin δ).
+    # With F(δ) ≈ F₀ + Lδ the least such δ is τF₀/(1 − τL); plain iteration δ ← τF(δ) approaches it
+    # only geometrically, so each step overshoots by 25 %: the iterates then pass the fixed point in
+    # finitely many steps whenever 1.25·τL < 1, and the check below is exact (no tolerance).
     lo0, hi0 = states.lower, states.upper
     Ulo, Uhi = U.min(0), U.max(0)
     delta = np.zeros(n)
     fx = ca.Function("fz", [z], [system.f])
-    for _ in range(50):
+    for _ in range(200):
         Klo, Khi = lo0 - delta, hi0 + delta
         flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
                            options=BoundOptions(splits=2, refine_rounds=2))
         F = np.maximum(np.abs(flo), np.abs(fhi))
-        need = 1.01 * tau * F
-        if np.all(need <= delta + 1e-15):
+        if not np.all(np.isfinite(F)):
             break
-        delta = np.maximum(delta, need)
+        need = 1.01 * tau * F
+        if np.all(need <= delta):
+            break
+        delta = np.maximum(delta, 1.25 * need)
     else:
-        raise ValueError(f"system {system.name!r}: no a-priori enclosure of the τ-flow found (f grows too fast "
-                         "on the enlarged X'); reduce tau")
+        F = np.full(n, np.inf)
+    if not np.all(np.isfinite(F)) or not np.all(need <= delta):
+        from designer.model import ModelError
+
+        raise ModelError(f"system {system.name!r}: no a-priori enclosure of the τ-flow found at τ = {tau:.4g} (f "
+                         "grows too fast on X' enlarged by τ·sup|f|) — use a smaller τ (--tau) or a smaller X'")
     p = system.p
     olo, ohi = _per_input_sup(F_all, Klo, Khi, U, wl, wu, options.bound_splits)
     Jxl, Jxh = olo[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1), ohi[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1)
@@ -431,7 +440,10 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     Jwh = ohi[:, n * n:n * n + n * p].reshape(Mi, p, n).transpose(0, 2, 1)
     Dl, Dh = olo[:, n * n + n * p:n * n + n * p + n], ohi[:, n * n + n * p:n * n + n * p + n]
     if not all(np.all(np.isfinite(a)) for a in (Jxl, Jxh, Jwl, Jwh, Dl, Dh)):
-        raise ValueError(f"system {system.name!r}: unbounded Jacobian on the a-priori enclosure")
+        from designer.model import ModelError
+
+        raise ModelError(f"system {system.name!r}: unbounded Jacobian on the a-priori enclosure of the τ-flow — "
+                         "use a smaller τ or X'")
     Mz = np.maximum(np.abs(Jxl), np.abs(Jxh))
     diag = np.arange(n)
     Mz[:, diag, diag] = Jxh[:, diag, diag]  # Metzler: the diagonal keeps its sign
