@@ -11,6 +11,8 @@ from designer.tuning import TAU_LOWER, TAU_UPPER
 
 from .pipeline import RunResult, paper_hand_choice
 
+PAPER_MODEL = "designer.examples:cascade"
+
 __all__ = ["write_outputs", "design_markdown"]
 
 
@@ -28,8 +30,9 @@ def _jsonable(o):
     return o
 
 
-def design_markdown(res: RunResult, hc: dict) -> str:
-    """Certificates, design and the paper's hand choice ``hc`` (from :func:`paper_hand_choice`)."""
+def design_markdown(res: RunResult, hc: dict | None) -> str:
+    """Certificates, design and (for the paper's example only) its hand choice ``hc``
+    (from :func:`paper_hand_choice`)."""
     cert, design = res.certification, res.design
     unit = design.time_unit
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
@@ -50,6 +53,8 @@ def design_markdown(res: RunResult, hc: dict) -> str:
         if st.get("tau_cap") is not None:
             how += f"; upper end lowered to tau_cap = {st['tau_cap']:.4g} {unit} (the retries below)"
         lines += [f"τ scanned over [{lo:.4g}, {hi:.4g}] {unit}, {how}.", ""]
+    if hc is None:
+        return "\n".join(lines)
     lines += ["## The paper's hand choice under the same sound bounds", "",
               f"τ = {hc['tau']} {unit}, ω = {hc['omega']}, ε = {hc['epsilon']} (Sec. VIII):", ""]
     for mode in ("grid", "robust"):
@@ -89,7 +94,9 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
     out.mkdir(parents=True, exist_ok=True)
     ctrls = res.controllers
     net = res.certification.network
-    hc = paper_hand_choice(res.certification, res.design)
+    # the paper's hand choice (Sec. VIII) only means something for the paper's own example
+    hc = (paper_hand_choice(res.certification, res.design)
+          if str(meta.get("model", "")).startswith(PAPER_MODEL) else None)
     rows = []
     if ctrls is not None:
         (out / "controllers").mkdir(exist_ok=True)

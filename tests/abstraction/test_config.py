@@ -88,6 +88,7 @@ def test_model_file_path_plain_progress_and_json_log(tmp_path):
     assert recs[0]["stage"] == "certify" and {"time", "done", "total"} <= set(recs[0])
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
     assert rep["meta"]["model"] == "models/plant.py:plant" and "p" in rep["design"]["subsystems"]
+    assert rep["paper_hand_choice"] is None and "hand choice" not in (tmp_path / "o" / "report.md").read_text()
     # the same log file may be rewritten by dbsynth (it wrote it), and the output replaced with --force
     r = _dbsynth("design", "models/plant.py:plant", "--out", "o", "--force", "--log-json", "p.jsonl",
                  "--max-inputs", "41", cwd=tmp_path)
