@@ -273,9 +273,11 @@ def _sets_of(spec):
     return getattr(spec, "safe", None), getattr(spec, "target", None)
 
 
-def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: Axes | None = None
-           ) -> tuple[int, ...]:
+def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: Axes | None = None,
+           labels=None) -> tuple[int, ...]:
     """Grey winning domain of a grid controller (any dimension), with the spec's obstacles and target.
+
+    ``labels``: the state names (default ``x0, x1, …``; :attr:`ControlSystem.state_labels`).
 
     Returns the drawn state components: ``axes`` (default ``(0, 1)``), or ``(0,)`` for a 1-D grid,
     which is drawn as a timeline (state on the vertical axis; time is left to the caller).
@@ -287,6 +289,7 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: A
     if n < 2:
         _no_timeline_axes(axes, f"the grid {grid!r}")
     comps = _components(axes, n, f"the grid {grid!r}")
+    names = list(labels) if labels is not None and len(labels) == n else [f"x{k}" for k in range(n)]
     share = _column_share(grid, winning, comps)
     view = (grid.lower, grid.upper)
     c = list(comps)
@@ -298,7 +301,7 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: A
             ax.axhspan(y0, y1, color="0.9", lw=0, zorder=0.5)
             ax.axhspan(y0, y1, xmin=0.0, xmax=0.035, color="0.45", lw=0, zorder=1.5, label="domain")
         ax.set_ylim(grid.lower[0], grid.upper[0])
-        ax.set_ylabel("x0")
+        ax.set_ylabel(names[0])
     else:
         shade = np.where(share > 0, 0.92 - 0.12 * share, 1.0).T
         ax.imshow(shade, origin="lower", extent=[lo_c[0], hi_c[0], lo_c[1], hi_c[1]], cmap="gray", vmin=0,
@@ -312,13 +315,13 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: A
         i, j = comps
         ax.set_xlim(grid.lower[i], grid.upper[i])
         ax.set_ylim(grid.lower[j], grid.upper[j])
-        ax.set_xlabel(f"x{i}")
-        ax.set_ylabel(f"x{j}")
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
         spans = grid.upper[c] - grid.lower[c]
         ratio = spans[1] / spans[0] if spans[0] > 0 else np.inf
         ax.set_aspect("equal" if 0.25 <= ratio <= 4 else "auto")
         if n > 2:
-            rest = ", ".join(f"x{k}" for k in range(n) if k not in comps)
+            rest = ", ".join(names[k] for k in range(n) if k not in comps)
             title = f"{title} (max over {rest})" if title else f"max over {rest}"
     if title:
         ax.set_title(title, fontsize=9)
@@ -387,6 +390,7 @@ def closed_loop(result, *, names=None, path=None, axes: Axes | None = None, max_
     for ax, name, i, n in zip(axs, names, idx, dims):
         local, off = result.locals[i], result.offsets[i]
         comps = domain(ax, local.grid, local.controller.winning, local.spec, title=name,
+                       labels=local.abstraction.params.get("state_labels"),
                        axes=axes if n > 1 else None)
         cols = [off + k for k in comps]
         for r in range(result.dense.shape[0]):
@@ -436,6 +440,7 @@ def all_trajectories(result, *, path=None, max_lines: int = 4000, axes: Axes | N
         local = result.locals[idx[0]]
         title = f"{kind}_* ({len(idx)} subsystem{'s' if len(idx) != 1 else ''}{f', {n}-D' if mixed else ''})"
         comps = domain(ax, local.grid, local.controller.winning, local.spec, title=title,
+                       labels=local.abstraction.params.get("state_labels"),
                        axes=axes if n > 1 else None)
         count = 0
         for i in idx:

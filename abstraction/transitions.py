@@ -357,7 +357,8 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
                               "first": states.first.tolist(), "shape": list(states.shape)},
               "inputs_grid": {"lower": inputs.lower.tolist(), "upper": inputs.upper.tolist(),
                               "first": inputs.first.tolist(), "shape": list(inputs.shape)},
-              "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method}
+              "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method,
+              "state_labels": list(system.state_labels), "input_labels": list(system.input_labels)}
     stats = {"seconds": time.perf_counter() - t0, **size}
     return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,
                        params, key, stats)

@@ -135,6 +135,9 @@ class ControlSystem:
     ``f`` is an SX expression of shape ``(n, 1)``.  ``fn`` is the compiled ``casadi.Function``
     ``f(x, u, w) -> xdot``; ``fn_batch(X, U, W)`` evaluates it on arrays of shape ``(k, n)``,
     ``(k, m)``, ``(k, p)`` and returns ``(k, n)``.
+
+    ``state_names`` / ``input_names``: optional labels with units for reports and plots, e.g.
+    ``("T [°C]",)``; the defaults are ``x0, x1, …`` and ``u0, …``.
     """
 
     name: str
@@ -144,7 +147,17 @@ class ControlSystem:
     f: ca.SX
     X: Box
     U: Box
+    state_names: Sequence[str] | None = None
+    input_names: Sequence[str] | None = None
     fn: ca.Function = field(init=False, repr=False)
+
+    @property
+    def state_labels(self) -> tuple[str, ...]:
+        return tuple(self.state_names) if self.state_names is not None else tuple(f"x{k}" for k in range(self.n))
+
+    @property
+    def input_labels(self) -> tuple[str, ...]:
+        return tuple(self.input_names) if self.input_names is not None else tuple(f"u{k}" for k in range(self.m))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "X", _as_box(self.X, f"system {self.name!r}: X"))
@@ -169,6 +182,13 @@ class ControlSystem:
         stray = [s.name() for s in free if s.name() not in known]
         if stray:
             raise ModelError(f"system {self.name!r}: f depends on unknown symbols {stray}")
+        for attr, dim in (("state_names", self.n), ("input_names", self.m)):
+            names = getattr(self, attr)
+            if names is None:
+                continue
+            if isinstance(names, str) or len(names) != dim or not all(isinstance(v, str) and v for v in names):
+                raise ModelError(f"system {self.name!r}: {attr} must be {dim} non-empty strings, got {names!r}")
+            object.__setattr__(self, attr, tuple(names))
         object.__setattr__(self, "fn", ca.Function(_fname(f"f_{self.name}"), [self.x, self.u, self.w], [f],
                                                    ["x", "u", "w"], ["xdot"]))
 

@@ -21,7 +21,7 @@ from matplotlib.patches import Ellipse, Polygon, Rectangle  # noqa: E402
 
 from abstraction import Grid, abstract, abstract_spec, plotting, solve_reach_avoid  # noqa: E402
 from abstraction.pipeline import RunOptions, run  # noqa: E402
-from designer import Box, ControlSystem, Network  # noqa: E402
+from designer import Box, ControlSystem, ModelError, Network  # noqa: E402
 from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid  # noqa: E402
 from designer.tuning import TuningOptions  # noqa: E402
 
@@ -303,3 +303,21 @@ def test_many_subsystems_are_capped(locals_, tmp_path):
     assert "first 6 of 40 kinds" in fig.get_suptitle()
     with pytest.raises(ValueError, match="max_panels"):
         plotting.closed_loop(res, max_panels=0)
+
+
+def test_named_states_label_the_axes(tmp_path):
+    """``ControlSystem(state_names=...)`` reaches the plots' axis labels through the abstraction."""
+    x, u = ca.SX.sym("xn", 2), ca.SX.sym("un")
+    s = ControlSystem("tank", x, u, ca.SX(0, 1), ca.vertcat(-x[0] + u, x[0] - x[1]), ([0, 0], [1, 1]), ([0], [1]),
+                      state_names=("level [m]", "outflow [m³/s]"), input_names=("valve",))
+    states = Grid.from_box(s.X.lower, s.X.upper, 0.05)
+    inputs = Grid.from_box(s.U.lower, s.U.upper, 0.25)
+    ab = abstract(s, states, inputs, tau=TAU)
+    assert ab.params["state_labels"] == ["level [m]", "outflow [m³/s]"] and ab.params["input_labels"] == ["valve"]
+    fig, ax = plt.subplots()
+    plotting.domain(ax, states, np.ones(states.size, bool), labels=ab.params["state_labels"])
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("level [m]", "outflow [m³/s]")
+    plt.close(fig)
+    with pytest.raises(ModelError, match="state_names must be 2 non-empty strings"):
+        ControlSystem("bad", x, u, ca.SX(0, 1), ca.vertcat(-x[0], -x[1]), ([0, 0], [1, 1]), ([0], [1]),
+                      state_names=("only one",))
