@@ -4,15 +4,21 @@ r"""Decentralized controllers for a network, refinement, and closed-loop verific
 subsystem of a :class:`designer.Design` (copies share them).  :func:`simulate` runs the real network
 in continuous time with every local controller refined as in Sec. VI-C: each controller keeps its
 abstract state q̂_i, applies û_i = C_i(q̂_i) for τ, then moves q̂_i to a stored successor of
-(q̂_i, û_i) related to the new real state (``V_i(q_i', q̂_i') ≤ α_i ε_i``); the candidate successors
-are the grid points nearest to the real state and to the abstract flow ``z`` under the neighbours'
-*abstract* states, clipped into the stored post.  The neighbours' continuous trajectories are the
-disturbances of the real integration (fixed-step RK4 on the whole network, vectorized per distinct
-subsystem and over runs).  Checked: the relation at every sample, the safe set at every sub-step
-(dense time), the target at samples, and that each subsystem reaches its target within the
-controller's worst-case step count.  Any violation is a bug in a bound, never noise.
+(q̂_i, û_i) related to the new real state (``V_i(q_i', q̂_i') ≤ α_i ε_i``).  The refinement allows
+*any* related stored successor, so the simulation does not pick the friendly one only: runs are
+split between the nearest, the farthest related and the worst (most steps to go / closest to the
+unsafe set) successor, and start adversarially (the relation's edge in the directions that push
+outward or towards the unsafe set; the domain's boundary, cells next to unsafe ones, the
+longest-reach cells) as well as at random.  The neighbours' continuous trajectories are the
+disturbances of the real integration (the exact flow of the network's affine ODE, or RK4; vectorized
+over runs).  Checked: the relation at every sample, the safe set on dense time with sub-samples fine
+enough that the speed bound times the sub-step stays below a tenth of the margin (refined per run
+and period where needed), the target at samples, that each subsystem reaches its target within the
+controller's worst-case step count, and that the abstract state stays in the domain; the horizon
+covers the safety phase (2× the longest reach bound).  The smallest distance to the unsafe set is
+reported, and the static check of every controlled pair (:mod:`abstraction.verification`) runs
+beside the simulation, which only demonstrates.  Any violation is a bug in a bound, never noise.
 """
-
 from __future__ import annotations
 
 import time
@@ -20,24 +26,28 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.linalg import expm
+from scipy.ndimage import maximum_filter
 
+from designer.errors import UserError
 from designer.linear import flow_operators
 from designer.model import Network
-from designer.spec import ReachAvoid
-from designer.tuning import Design
+from designer.spec import BoxSet, ReachAvoid
+from designer.tuning import Design, require_grid_convention
 
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
 from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
+from .verification import StaticCheck, _powers, margin, start_clearance, static_check
 
 __all__ = ["EmptyDomain", "LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
 
 Progress = Callable[[str, int, int], None]
 
 
-class EmptyDomain(ValueError):
+class EmptyDomain(UserError, ValueError):
     """A distinct subsystem's controller has an empty winning domain."""
 
     def __init__(self, name: str, message: str):
@@ -137,6 +147,7 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
     carry the content hash of the rebuilt abstraction and spec, else :class:`HashMismatch` is raised.
     """
     t0 = time.perf_counter()
+    require_grid_convention(design.certification, stage="synthesize_network")
     rows = design.distinct_rows()
     by_group: dict[int, LocalSolution] = {}
     for k, i in enumerate(rows):
@@ -172,9 +183,16 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
 class ClosedLoopResult:
     """Traces and verdicts of a closed-loop simulation.
 
-    ``dense (R, T·K+1, Σn_rec)``, ``samples`` / ``abstract (R, T+1, Σn_rec)``: continuous, sampled
-    and abstract states of the *recorded* subsystems (``names``), columns at ``offsets``.
-    ``reach_step (R, N)``: first sample in the target (−1 never); verdict counts are over all N.
+    ``dense (R_rec, T·K+1, Σn_rec)``, ``samples`` / ``abstract (R_rec, T+1, Σn_rec)``: continuous
+    (at the base resolution K), sampled and abstract states of the *recorded* runs and subsystems
+    (``names``), columns at ``offsets``.  ``reach_step (R, N)``: first sample in the target (−1 never);
+    verdict counts are over all runs and all N subsystems.  ``safety_violations`` counts (run,
+    subsystem, period) triples with an unsafe dense-time state; ``domain_violations`` (run,
+    subsystem) pairs whose abstract state left the controller's domain or used a disallowed pair.
+    ``min_margin``: the smallest ∞-distance of a dense-time state to the complement of the safe set
+    ∩ X' (``margin_at`` names the subsystem), ``margin_lower``: a bound below which no state between
+    the sub-samples went (sub-samples plus the speed bound).  ``static``: the static check of every
+    controlled pair (:func:`abstraction.verification.static_check`), None when skipped.
     """
 
     names: list[str]
@@ -190,26 +208,46 @@ class ClosedLoopResult:
     late: int
     max_relation_ratio: float
     stats: dict
+    domain_violations: int = 0
+    min_margin: float = float("inf")
+    margin_lower: float = float("inf")
+    margin_at: str = ""
+    static: StaticCheck | None = None
 
     @property
     def ok(self) -> bool:
-        return self.relation_violations == 0 and self.safety_violations == 0 and self.unreached == 0 and self.late == 0
+        return (self.relation_violations == 0 and self.safety_violations == 0 and self.unreached == 0
+                and self.late == 0 and self.domain_violations == 0 and (self.static is None or self.static.ok))
 
     @property
     def status(self) -> str:
         R, N = self.reach_step.shape
-        verdict = "all specs hold" if self.ok else "VIOLATIONS"
-        return (f"closed loop: {verdict} — {R} runs × {N} subsystems, relation violations "
-                f"{self.relation_violations}, safety violations (dense time) {self.safety_violations}, "
-                f"unreached {self.unreached}, late {self.late}, max V/(αε) = {self.max_relation_ratio:.4f}")
+        st = self.stats
+        verdict = "all specs hold" if self.ok else f"VIOLATIONS in {st.get('violating_runs', '?')} runs"
+        mix = st.get("mix", {})
+        rules = "/".join(str(v) for v in mix.get("rules", {}).values())
+        res = st.get("resolution", 0.0)
+        out = (f"closed loop: {verdict} — {R} runs × {N} subsystems ({mix.get('random', R)} random, "
+               f"{R - mix.get('random', R)} adversarial starts; successor rules nearest/farthest/worst {rules}; "
+               f"{st.get('steps', 0)} steps ≥ 2× the longest reach bound {st.get('longest_reach', 0)}), "
+               f"relation violations {self.relation_violations}, safety violations (dense time) "
+               f"{self.safety_violations}, unreached {self.unreached}, late {self.late}, domain violations "
+               f"{self.domain_violations}, max V/(αε) = {self.max_relation_ratio:.4f}, min distance to unsafe "
+               f"{self.min_margin:.4f} ({self.margin_at}; ≥ {self.margin_lower:.4f} between sub-samples, "
+               f"speed·h ≤ {res:.3g}·margin)")
+        if self.static is not None:
+            out += "; " + self.static.status
+        return out
 
     def to_dict(self) -> dict:
         rs = self.reach_step
         return {"ok": self.ok, "status": self.status, "relation_violations": self.relation_violations,
                 "safety_violations": self.safety_violations, "unreached": self.unreached, "late": self.late,
-                "max_relation_ratio": self.max_relation_ratio,
+                "domain_violations": self.domain_violations, "max_relation_ratio": self.max_relation_ratio,
+                "min_margin": self.min_margin, "margin_lower": self.margin_lower, "margin_at": self.margin_at,
                 "reach_time_mean": float(rs[rs >= 0].mean() * self.stats["tau"]) if (rs >= 0).any() else None,
-                "reach_time_max": float(rs.max() * self.stats["tau"]), "stats": self.stats}
+                "reach_time_max": float(rs.max() * self.stats["tau"]), "stats": self.stats,
+                "static": None if self.static is None else self.static.to_dict()}
 
 
 def _layout(net: Network):
@@ -220,9 +258,377 @@ def _layout(net: Network):
     return offsets, widx
 
 
-def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substeps: int = 20,
-             record: int = 256, progress: Progress | None = None) -> ClosedLoopResult:
-    """Run every local controller on the real network from ``runs`` random related initial states."""
+RULES = ("nearest", "farthest", "worst")
+POOLS = ("random", "boundary", "near-unsafe", "longest", "tight")
+OFFSETS = ("inside", "edge-field", "edge-expand", "edge-unsafe")
+
+
+def _near(mask: np.ndarray, shape) -> np.ndarray:
+    """States with a grid neighbour (3ⁿ window) in ``mask``; cells beyond the grid count as in it."""
+    m = np.pad(mask.reshape(shape), 1, constant_values=True)
+    return maximum_filter(m.view(np.uint8), size=3, mode="constant", cval=1)[
+        tuple(slice(1, -1) for _ in shape)].ravel().astype(bool)
+
+
+def _start_pools(loc: LocalSolution, clearance: np.ndarray) -> list[np.ndarray]:
+    """Abstract start pools (``POOLS``): the winning domain, its boundary, the winning states next to
+    unsafe cells, the longest-reach cells (top 5% of steps-to-go) and the tightest cells (lowest 2% of
+    the tube ``clearance`` of their first pair, lowest first); an empty pool falls back to the whole
+    domain."""
+    ctrl, shape = loc.controller, loc.grid.shape
+    win = ctrl.winning
+    allw = np.flatnonzero(win)
+    smax = int(ctrl.steps.max())
+    cw = clearance[allw]
+    tight = allw[np.argsort(cw, kind="stable")[:max(1, int(0.02 * allw.size))]]  # lowest first
+    pools = [allw,
+             np.flatnonzero(win & _near(~win, shape)),
+             np.flatnonzero(win & _near(~loc.abstract_spec.safe, shape)),
+             np.flatnonzero(win & (ctrl.steps >= smax - int(np.ceil(0.05 * smax)))),
+             tight]
+    return [p if p.size else allw for p in pools]
+
+
+def _mix(runs: int):
+    """Successor rule, start pool and real offset of every run: every 4th run starts at random (pool
+    and offset 0); the others walk through the (pool, offset) pairs, 20 consecutive adversarial runs
+    covering all of them, except that the tightest cells always start towards the unsafe set; the
+    rules cycle over all runs."""
+    r = np.arange(runs)
+    rule = r % len(RULES)
+    rand = r % 4 == 0
+    a = r - r // 4 - 1                                  # index among the adversarial runs
+    pool = np.where(rand, 0, a % len(POOLS))
+    off = np.where(rand, 0, (a // len(POOLS) + a) % len(OFFSETS))
+    off = np.where(pool == POOLS.index("tight"), OFFSETS.index("edge-unsafe"), off)  # press the tight tubes
+    return rule, pool, off, rand
+
+
+def _to_edge(v: np.ndarray, fallback: np.ndarray, cert, edge: float) -> np.ndarray:
+    """Scale the directions v (rows) onto the level set V = ``edge``; zero rows take ``fallback``."""
+    nv = cert.V(v, np.zeros_like(v))
+    zero = nv <= 0
+    v = np.where(zero[:, None], fallback, v)
+    nv = np.where(zero, cert.V(fallback, np.zeros_like(fallback)), nv)
+    return v * (edge / nv)[:, None]
+
+
+def _lookahead_margin(sysm, region, X, U, W_lo, W_hi, tau, steps: int = 10) -> np.ndarray:
+    """Smallest ∞-margin along one period of the subsystem alone (RK4, constant u), the worst over a
+    constant w at the centre and at the corners of W' (all in one batch)."""
+    p, k = sysm.p, X.shape[0]
+    ws = [0.5 * (W_lo + W_hi)]
+    if p:
+        bits = (np.arange(2 ** p)[:, None] >> np.arange(p)) & 1
+        ws += list(np.where(bits == 1, W_hi, W_lo))
+    nw = len(ws)
+    Y = np.tile(X, (nw, 1))
+    U = np.tile(U, (nw, 1))
+    W = np.repeat(np.array(ws).reshape(nw, p), k, axis=0)
+    h = tau / steps
+    f = sysm.fn_batch
+    worst = margin(region, Y)
+    for _ in range(steps):
+        k1 = f(Y, U, W)
+        k2 = f(Y + 0.5 * h * k1, U, W)
+        k3 = f(Y + 0.5 * h * k2, U, W)
+        k4 = f(Y + h * k3, U, W)
+        Y = Y + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+        worst = np.minimum(worst, margin(region, Y))
+    return worst.reshape(nw, k).min(axis=0)
+
+
+def _press(sysm, region, cert, pts, u0, wbox, tau, edge, rng):
+    """For each abstract start ``pts`` (input ``u0``): the real offset on the relation's edge (V = edge)
+    whose first period comes closest to the unsafe set, and that smallest margin.
+
+    Candidates: {−1, 0, 1}ⁿ and, for affine f, the support directions of every coordinate of the
+    relation set along the period (argmax e_kᵀΦ(t)d over dᵀPd ≤ c is d ∝ P⁻¹Φ(t)ᵀe_k), each tried with
+    a constant w at the centre and the corners of W' (:func:`_lookahead_margin`).
+    """
+    n = sysm.n
+    dirs = _unit_directions(n, rng)
+    if sysm.is_affine:
+        A = sysm.affine_matrices[0]
+        Pinv = np.linalg.inv(cert.P)
+        sup = (Pinv[None] @ _powers(expm(A * tau / 5), 5).transpose(0, 2, 1)).transpose(0, 2, 1).reshape(-1, n)
+        dirs = np.vstack([dirs, sup, -sup])
+    k = pts.shape[0]
+    fb = np.broadcast_to(np.eye(n)[0], (k, n))
+    cand = np.stack([_to_edge(np.broadcast_to(v, (k, n)), fb, cert, edge) for v in dirs], axis=1)
+    start = (pts[:, None, :] + cand).reshape(-1, n)
+    worst = _lookahead_margin(sysm, region, start, np.repeat(u0, len(dirs), axis=0), *wbox, tau).reshape(k, -1)
+    j = np.argmin(worst, axis=1)
+    return worst[np.arange(k), j], cand[np.arange(k), j]
+
+
+def _unit_directions(n: int, rng) -> np.ndarray:
+    """Candidate directions for the 'towards the unsafe set' start: {−1, 0, 1}ⁿ∖0 (n ≤ 4), else axes + random."""
+    if n <= 4:
+        d = np.stack(np.meshgrid(*[np.arange(-1, 2)] * n, indexing="ij"), -1).reshape(-1, n).astype(float)
+        return d[np.any(d != 0, axis=1)]
+    return np.vstack([np.eye(n), -np.eye(n), rng.standard_normal((32, n))])
+
+
+class _Integrator:
+    """Dense-time integration of the whole network over one sampling period.
+
+    All subsystems affine and ``Σn ≤ exact_max``: the exact flow of the network's affine ODE at K
+    sub-samples, and per sub-interval the speed bound ``e^{|A|h}|ẋ(t_j)|`` (ẋ obeys v̇ = Av while the
+    inputs are constant).  Otherwise fixed-step RK4, with the speed bound ``|ẋ_i(t_j)| + h‖[A_i E_i]‖∞
+    e^{‖A‖∞h}‖ẋ(t_j)‖∞`` when every subsystem is affine (the same v̇ = Av, in norms, without forming the
+    network's matrix), else χ_i = sup‖f_i‖∞ of the certificate.  Either way the margin between
+    sub-samples t_j, t_{j+1} is at least ``(m_j + m_{j+1} − L_j h)/2`` (the ∞-distance is 1-Lipschitz;
+    up to the integrator's error on the RK4 path).
+    """
+
+    def __init__(self, net, design, members, sysg, xcols, wcols, regions, ntot, mode: str = "auto",
+                 exact_max: int = 256):
+        self.net, self.members, self.sysg, self.xcols, self.wcols = net, members, sysg, xcols, wcols
+        self.regions = regions
+        self.ntot = ntot
+        self.tau = design.tau
+        self.offsets = np.cumsum([0] + [s.n for s in net.systems])
+        self.N = len(net)
+        affine = all(s.is_affine for s in sysg)
+        if mode not in ("auto", "exact", "rk4"):
+            raise ValueError(f"integrator must be 'auto', 'exact' or 'rk4', got {mode!r}")
+        if mode == "exact" and not affine:
+            raise ValueError("integrator='exact' needs every subsystem affine")
+        self.exact = mode == "exact" or (mode == "auto" and affine and ntot <= exact_max)
+        self.hermite = affine and not self.exact
+        self.chi = np.array([float(design.certification[nm].chi.upper) for nm in net.names])
+        self.group_of = np.asarray(design.groups)
+        self.interpolated = 0          # sub-intervals refined by interpolation (RK4 path, affine f)
+        self.affine = affine
+        if affine:  # per subsystem ‖[A_i E_i]‖∞ (row sums), for the RK4 path's local speed bound
+            self.a_row = np.zeros(self.N)
+            for g, m in enumerate(members):
+                Ai, _, Ei, _ = sysg[g].affine_matrices
+                self.a_row[m] = float((np.abs(Ai).sum(axis=1) + np.abs(Ei).sum(axis=1)).max())
+            self.a = float(self.a_row.max())
+        self._cache: dict[int, tuple] = {}
+        if self.exact:
+            A = np.zeros((ntot, ntot))
+            for g, m in enumerate(members):
+                Ai, Bi, Ei, ci = sysg[g].affine_matrices
+                for r in range(m.size):
+                    rows = xcols[g][r]
+                    A[np.ix_(rows, rows)] += Ai
+                    if sysg[g].p:
+                        np.add.at(A, (rows[:, None], wcols[g][r][None, :]), Ei)
+            self.A = A
+
+    def drift(self, u) -> np.ndarray:
+        """Constant part b (R, ntot) of ẋ = Ax + b for the period's inputs (exact mode)."""
+        R = u[0].shape[0]
+        b = np.zeros((R, self.ntot))
+        for g in range(len(self.members)):
+            _, Bi, _, ci = self.sysg[g].affine_matrices
+            b[:, self.xcols[g]] = u[g] @ Bi.T + ci
+        return b
+
+    def _ops(self, K: int, block: int):
+        key = (K, block)
+        if key not in self._cache:
+            h = self.tau / K
+            n = self.ntot
+            aug = np.zeros((2 * n, 2 * n))
+            aug[:n, :n] = self.A
+            aug[:n, n:] = np.eye(n)
+            F = _powers(expm(aug * h), block)[1:]
+            self._cache[key] = (F[:, :n, :n], F[:, :n, n:], expm(np.abs(self.A) * h))
+        return self._cache[key]
+
+    def margins(self, xs: np.ndarray):
+        """``(…, N)`` ∞-margins of the states ``xs (…, ntot)`` and whether each is actually unsafe."""
+        lead = xs.shape[:-1]
+        out = np.empty(lead + (self.N,))
+        unsafe = np.zeros(lead + (self.N,), bool)
+        for g, m in enumerate(self.members):
+            n = self.sysg[g].n
+            pts = xs[..., self.xcols[g]].reshape(-1, n)
+            mg = margin(self.regions[g], pts)
+            bad = np.zeros(mg.shape, bool)
+            sus = np.flatnonzero(mg <= 0)    # margin 0 is unsafe for an open complement only: ask the set
+            if sus.size:
+                bad[sus] = ~self.regions[g].contains(pts[sus])
+            out[..., m] = mg.reshape(lead + (m.size,))
+            unsafe[..., m] = bad.reshape(lead + (m.size,))
+        return out, unsafe
+
+    def _speed(self, v: np.ndarray) -> np.ndarray:
+        """Per subsystem max over its own components of |v| (``(…, ntot)`` → ``(…, N)``)."""
+        return np.maximum.reduceat(np.abs(v), self.offsets[:-1], axis=-1)
+
+    def period(self, x0, u, K: int, m0, deriv, keep=None, resolution: float = 0.1, max_virtual: int = 4096):
+        """Integrate one period from x0 (R, ntot) with K sub-samples; ``m0``: margins at x0.
+
+        Returns ``x_end`` and, per (run, subsystem), ``m_min`` (smallest sub-sample margin), ``ratio``
+        (largest ``L_j h / min(m_j, m_{j+1})`` over the sub-intervals whose margins are positive),
+        ``lower`` (the bound no state between sub-samples went below) and ``unsafe``; plus the
+        sub-sample states of the rows ``keep`` (``(K, len(keep), ntot)``, or None).  On the RK4 path
+        with affine f, sub-intervals whose ratio exceeds ``resolution`` are refined in place by cubic
+        Hermite interpolation (see :meth:`_hermite`) instead of integrating the network again.
+        """
+        R = x0.shape[0]
+        h = self.tau / K
+        m_min = np.full((R, self.N), np.inf)
+        ratio = np.zeros((R, self.N))
+        lower = np.full((R, self.N), np.inf)
+        unsafe = np.zeros((R, self.N), bool)
+        rec = [] if keep is not None else None
+        m_prev = m0
+        if self.exact:
+            b = self.drift(u)
+            block = int(min(K, 512, max(1, (1 << 24) // (4 * self.ntot ** 2))))
+            Phis, Psis, Eh = self._ops(K, block)
+            x = x0
+            j = 0
+            while j < K:
+                nb = min(block, K - j)
+                xs = np.einsum("jkl,rl->jrk", Phis[:nb], x) + np.einsum("jkl,rl->jrk", Psis[:nb], b)
+                starts = np.concatenate([x[None], xs[:-1]], axis=0)           # states at t_j of each sub-interval
+                L = self._speed(np.abs(starts @ self.A.T + b[None]) @ Eh.T)   # (nb, R, N)
+                mg, bad = self.margins(xs)
+                r_, lo_ = _pieces(np.concatenate([m_prev[None], mg[:-1]], axis=0), mg, L * h)
+                ratio = np.maximum(ratio, r_.max(axis=0))
+                lower = np.minimum(lower, lo_.min(axis=0))
+                m_min = np.minimum(m_min, mg.min(axis=0))
+                unsafe |= bad.any(axis=0)
+                if rec is not None:
+                    rec.append(xs[:, keep])
+                x = xs[-1]
+                m_prev = mg[-1]
+                j += nb
+            return x, m_min, ratio, lower, unsafe, (np.concatenate(rec, axis=0) if rec is not None else None)
+        x = x0
+        L = np.broadcast_to(self.chi, (R, self.N))
+        grow = h * self.a_row * np.exp(self.a * h) if self.affine else None
+        k1 = deriv(x, u)
+        for _ in range(K):
+            if grow is not None:  # |v_i(t)| ≤ |v_i(t_j)| + h‖[A_i E_i]‖∞ e^{‖A‖h}‖v(t_j)‖∞ on the sub-interval
+                vmax = np.abs(k1).max(axis=1, keepdims=True)
+                L = self._speed(k1) + grow[None] * vmax
+            k2 = deriv(x + 0.5 * h * k1, u)
+            k3 = deriv(x + 0.5 * h * k2, u)
+            k4 = deriv(x + h * k3, u)
+            x_new = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+            k1_new = deriv(x_new, u) if grow is not None else None   # ẋ at the end: next step's k1
+            mg, bad = self.margins(x_new)
+            unsafe |= bad
+            r_, lo_ = _pieces(m_prev, mg, L * h)
+            need = r_ > resolution
+            if grow is not None and need.any():
+                self.interpolated += int(need.sum())
+                eh = h ** 4 / 384 * self.a ** 3 * np.exp(self.a * h) * vmax[:, 0]   # interpolation error
+                r_v, lo_v, m_v, bad_v = self._hermite(need, x, x_new, k1, k1_new, L, h, m_prev, mg, eh,
+                                                      resolution, max_virtual)
+                r_, lo_ = np.where(need, r_v, r_), np.where(need, lo_v, lo_)
+                m_min = np.minimum(m_min, m_v)
+                unsafe |= bad_v
+            ratio = np.maximum(ratio, r_)
+            lower = np.minimum(lower, lo_)
+            m_min = np.minimum(m_min, mg)
+            m_prev = mg
+            if rec is not None:
+                rec.append(x_new[keep][None])
+            x = x_new
+            k1 = k1_new if grow is not None else None
+            if k1 is None:
+                k1 = deriv(x, u)
+        return x, m_min, ratio, lower, unsafe, (np.concatenate(rec, axis=0) if rec is not None else None)
+
+    def _hermite(self, need, x0, x1, v0, v1, L, h, m0, m1, eh, resolution, max_virtual):
+        """Virtual sub-samples of the (run, subsystem) sub-intervals in ``need``.
+
+        The cubic Hermite interpolant of a subsystem's own coordinates from x and ẋ at both ends is
+        within ``eh = h⁴/384·sup|x⁗|`` of the trajectory (x⁗ = A³ẋ for affine f, bounded through
+        ‖A‖∞); its margins, lowered by eh, at ``M`` equal pieces (M a power of two, enough for the
+        coarse ratio to fall below ``resolution``) replace the coarse sub-interval.  Returns
+        ``ratio, lower, m_min, unsafe`` of shape (R, N) (neutral where not refined).
+        """
+        rr, ii = np.nonzero(need)
+        ratio0 = L[rr, ii] * h / np.minimum(m0[rr, ii], m1[rr, ii])
+        M = int(min(max_virtual, 2 ** int(np.ceil(np.log2(max(2.0, ratio0.max() / resolution))))))
+        sv = np.arange(1, M) / M
+        hb = np.stack([2 * sv**3 - 3 * sv**2 + 1, sv**3 - 2 * sv**2 + sv, -2 * sv**3 + 3 * sv**2, sv**3 - sv**2])
+        mv = np.empty((M + 1, rr.size))
+        mv[0], mv[M] = m0[rr, ii], m1[rr, ii]
+        bad_v = np.zeros(need.shape, bool)
+        for g in range(len(self.members)):
+            sel = np.flatnonzero(self.group_of[ii] == g)
+            if not sel.size:
+                continue
+            n = self.sysg[g].n
+            cols = self.offsets[ii[sel]][:, None] + np.arange(n)[None]
+            r = rr[sel][:, None]
+            ends = np.stack([x0[r, cols], h * v0[r, cols], x1[r, cols], h * v1[r, cols]])   # (4, k, n)
+            pts = np.einsum("bs,bkn->skn", hb, ends).reshape(-1, n)
+            mg = margin(self.regions[g], pts)
+            sus = np.flatnonzero(mg <= 0)
+            if sus.size:
+                bad = np.zeros(mg.shape, bool)
+                bad[sus] = ~self.regions[g].contains(pts[sus])
+                hit = bad.reshape(M - 1, -1).any(axis=0)
+                bad_v[rr[sel][hit], ii[sel][hit]] = True
+            mv[1:M, sel] = mg.reshape(M - 1, -1) - eh[rr[sel]][None]
+        r_, lo_ = _pieces(mv[:-1], mv[1:], L[rr, ii][None] * (h / M))
+        ratio = np.zeros(need.shape)
+        lower = np.full(need.shape, np.inf)
+        m_min = np.full(need.shape, np.inf)
+        ratio[rr, ii] = r_.max(axis=0)
+        lower[rr, ii] = lo_.min(axis=0)
+        m_min[rr, ii] = mv.min(axis=0)
+        return ratio, lower, m_min, bad_v
+
+
+def _pieces(m_a, m_b, Lh):
+    """Per sub-interval with end margins m_a, m_b and speed bound × length Lh: the resolution ratio
+    ``Lh / min(m_a, m_b)`` (0 where a margin is ≤ 0 — a violation, reported as such) and the lower
+    bound ``(m_a + m_b − Lh)/2`` of the margin inside it."""
+    mm = np.minimum(m_a, m_b)
+    pos = mm > 0
+    return np.where(pos, Lh, 0) / np.where(pos, mm, 1), 0.5 * (m_a + m_b - Lh)
+
+
+def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, substeps: int = 20,
+             record: int = 256, record_runs: int = 16, resolution: float = 0.1, max_substeps: int = 1 << 14,
+             horizon_factor: float = 2.0, window_cap: int = 4096, static: bool = True,
+             integrator: str = "auto", progress: Progress | None = None) -> ClosedLoopResult:
+    """Run every local controller on the real network from ``runs`` initial states, adversarial ones mixed in.
+
+    Every 4th run starts at random (a random winning state, a real state uniform in its relation
+    set); the others combine an abstract start pool and a real offset (:func:`_mix`), and the runs
+    cycle through the successor rules ``RULES``:
+
+    * pools — a random winning state; the winning domain's boundary; winning states next to unsafe
+      cells; the longest-reach cells; the tightest cells (smallest tube clearance of the static check,
+      or of :func:`abstraction.verification.start_clearance`, re-ranked by :func:`_press`);
+    * offsets — uniform in the relation set {V ≤ αε}; on its edge (V = αε) along the vector field
+      f(x̂, û, w_c), along the least-contracted direction of the period's flow (affine f), or in the
+      edge direction whose first period (the subsystem alone under û, w constant at the centre or a
+      corner of W') comes closest to the unsafe set (:func:`_press`); tight cells always take the last;
+    * successor rules — every stored successor x̂' of (q̂, û) with V(q', x̂') ≤ αε is allowed by the
+      refinement: the nearest (smallest V), the farthest (largest V) or the worst (most steps to go
+      in the reach phase, the cell closest to the unsafe set in the safety phase).  The candidates
+      are all grid points of the stored post within the relation set's box around q' (a random
+      sample of ``window_cap`` of them where there are more).
+
+    The horizon is ``horizon_factor`` × the longest reach bound of the chosen starts (the safety
+    phase is simulated as long as the reach phase).  Dense time: ``substeps`` sub-samples per period;
+    wherever a sub-interval's speed bound L gives ``L·h > resolution · margin`` it is refined (the
+    run's period integrated again with 2ᵏ× the sub-steps, up to ``max_substeps``, or interpolated on
+    the RK4 path with affine f) — so no excursion between sub-samples can hide: the state stays
+    ≥ margin·(1 − resolution/2) from the unsafe set there.  This is the "sup‖f‖·h below a tenth of
+    the smallest margin" rule, applied locally with the local speed bound (where the margin is
+    larger the sub-steps may be), so the reported smallest margin is resolved to 5 % and a cheap
+    demo stays cheap.
+    ``static``: also run the static check of every controlled pair (``ClosedLoopResult.static``).
+    Traces are kept for the first ``record_runs`` runs and ``record`` subsystems (verdicts cover all).
+    ``integrator``: ``'exact'`` (the affine network's flow), ``'rk4'`` or ``'auto'`` (exact when every
+    subsystem is affine and the network has at most 256 states).
+    """
     t0 = time.perf_counter()
     net, design = ctrls.network, ctrls.design
     tau = design.tau
@@ -236,63 +642,122 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
     loc = [ctrls.locals[m[0]] for m in members]
     sysg = [net.systems[m[0]] for m in members]
     cert = [design.certification[net.names[m[0]]].certificate for m in members]
-    # index arrays per group: state columns (|g|, n), coupling columns (|g|, p)
+    aeps = [c.alpha_lo * lc.epsilon for c, lc in zip(cert, loc)]
+    regions = [lc.spec.safe & BoxSet(s.X.lower, s.X.upper) for lc, s in zip(loc, sysg)]
     xcols = [offsets[m][:, None] + np.arange(sysg[g].n)[None] for g, m in enumerate(members)]
     wcols = [np.stack([widx[i] for i in m]) if sysg[g].p else np.zeros((len(m), 0), np.int64)
              for g, m in enumerate(members)]
-    # initial states: a random winning abstract state per subsystem and run, real state related to it
-    qh = np.zeros((runs, N), np.int64)
-    x = np.zeros((runs, ntot))
-    for g, m in enumerate(members):
-        win = np.flatnonzero(loc[g].controller.winning)
-        pick = win[rng.integers(0, win.size, (runs, m.size))]
-        qh[:, m] = pick
-        pts = loc[g].grid.points(pick.ravel())
-        d = rng.standard_normal(pts.shape)
-        d /= cert[g].V(d, np.zeros_like(d))[:, None]
-        d *= (cert[g].alpha_lo * loc[g].epsilon * rng.uniform(0, 1, (pts.shape[0], 1)) ** (1 / sysg[g].n))
-        x[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
-    steps0 = np.stack([loc[groups[i]].controller.steps[qh[:, i]] for i in range(N)], axis=1)  # (R, N)
-    T = int(steps0.max()) + 1
-    # affine flows for the abstract successor candidate z (nonlinear: the real-state candidate only)
+    Ph = [c.P_half for c in cert]
+    Pih = [np.linalg.inv(p) for p in Ph]
+    # affine one-period flows: the least-contracted start direction
     flows = []
     for g in range(G):
         s = sysg[g]
         if s.is_affine:
             A, B, E, c0 = s.affine_matrices
-            Phi, Gm = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
-            flows.append((Phi, Gm[:, :s.m], Gm[:, s.m:s.m + s.p], Gm[:, -1]))
+            flows.append(flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)[0])
         else:
             flows.append(None)
-    rec = np.arange(min(N, record))
-    rec_cols = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in rec])
-    dense = np.zeros((runs, T * substeps + 1, rec_cols.size))
-    samples = np.zeros((runs, T + 1, rec_cols.size))
-    abstract_tr = np.zeros((runs, T + 1, rec_cols.size))
-    reach = np.full((runs, N), -1, np.int64)
-    rel_viol = safe_viol = 0
-    max_ratio = 0.0
+    wbox = [(net.W(net.names[m[0]]).lower, net.W(net.names[m[0]]).upper) if sysg[g].p else (np.zeros(0),) * 2
+            for g, m in enumerate(members)]
+    wcen = [0.5 * (lo + hi) for lo, hi in wbox]
 
-    def abstract_coords(qh_):
-        out = np.zeros((runs, ntot))
-        for g, m in enumerate(members):
-            out[:, xcols[g]] = loc[g].grid.points(qh_[:, m].ravel()).reshape(runs, m.size, -1)
-        return out
+    # -- starts ------------------------------------------------------------------------------------
+    stc = static_check(ctrls) if static else None
+    rule_of, pool_of, off_of, rand_of = _mix(runs)
+    clear_of = {} if stc is None else {sc.name: sc.clearance for sc in stc.subsystems}
+    qh = np.zeros((runs, N), np.int64)
+    x = np.zeros((runs, ntot))
+    for g, m in enumerate(members):
+        s, lc, c = sysg[g], loc[g], cert[g]
+        clear = clear_of.get(lc.name)
+        pools = _start_pools(lc, start_clearance(ctrls, lc) if clear is None else clear)
+        # the tightest cells, ranked by how close their first period can be pushed to the unsafe set
+        tp = pools[POOLS.index("tight")][:128]
+        if tp.size > 16 and np.any(pool_of == POOLS.index("tight")):
+            ctrl = lc.controller
+            ph0 = lc.abstract_spec.target[tp] & ctrl.invariant[tp]
+            u_t = lc.inputs.points(np.where(ph0, ctrl.safe_choice[tp], ctrl.choice[tp]))
+            worst_t = _press(s, regions[g], c, lc.grid.points(tp), u_t, wbox[g], tau, aeps[g] * (1 - 1e-9), rng)[0]
+            pools[POOLS.index("tight")] = tp[np.argsort(worst_t, kind="stable")[:16]]
+        pick = np.zeros((runs, m.size), np.int64)
+        for k, pool in enumerate(pools):
+            rows = np.flatnonzero(pool_of == k)
+            pick[rows] = pool[rng.integers(0, pool.size, (rows.size, m.size))]
+        qh[:, m] = pick
+        flat = pick.ravel()
+        pts = lc.grid.points(flat)
+        kind = np.repeat(off_of, m.size)
+        ctrl = lc.controller
+        in_phase = lc.abstract_spec.target[flat] & ctrl.invariant[flat]
+        u0 = lc.inputs.points(np.where(in_phase, ctrl.safe_choice[flat], ctrl.choice[flat]))
+        y = rng.standard_normal(pts.shape)
+        y /= np.linalg.norm(y, axis=1, keepdims=True)
+        d = (y * rng.uniform(0, 1, (pts.shape[0], 1)) ** (1 / s.n)) @ Pih[g].T * aeps[g]   # uniform inside
+        edge = aeps[g] * (1 - 1e-9)
+
+        sel = kind == 1                                                          # along the vector field
+        if sel.any():
+            W0 = np.broadcast_to(wcen[g], (int(sel.sum()), s.p))
+            d[sel] = _to_edge(s.fn_batch(pts[sel], u0[sel], W0), y[sel], c, edge)
+        sel = kind == 2                                                          # least-contracted direction
+        if sel.any():
+            if flows[g] is not None:
+                _, _, Vt = np.linalg.svd(Ph[g] @ flows[g] @ Pih[g])
+                top = Pih[g] @ Vt[0]
+                sign = np.where(rng.random(int(sel.sum())) < 0.5, -1.0, 1.0)[:, None]
+                d[sel] = _to_edge(sign * top[None], y[sel], c, edge)
+            else:
+                d[sel] = _to_edge(y[sel], y[sel], c, edge)
+        sel = np.flatnonzero(kind == 3)        # towards the unsafe set (once per distinct start state)
+        if sel.size:
+            _, first, back = np.unique(flat[sel], return_index=True, return_inverse=True)
+            d[sel] = _press(s, regions[g], c, pts[sel][first], u0[sel][first], wbox[g], tau, edge, rng)[1][back]
+        x[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
+    steps0 = np.stack([loc[groups[i]].controller.steps[qh[:, i]] for i in range(N)], axis=1)  # (R, N)
+    longest = int(steps0.max())
+    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, 2)
 
     def deriv(xv, u):
         dx = np.empty_like(xv)
+        R_ = xv.shape[0]
         for g, m in enumerate(members):
-            X = xv[:, xcols[g]].reshape(-1, sysg[g].n)
-            W = xv[:, wcols[g]].reshape(X.shape[0], sysg[g].p)
-            dx[:, xcols[g]] = sysg[g].fn_batch(X, u[g].reshape(-1, sysg[g].m), W).reshape(runs, m.size, -1)
+            Xg = xv[:, xcols[g]].reshape(-1, sysg[g].n)
+            Wg = xv[:, wcols[g]].reshape(Xg.shape[0], sysg[g].p)
+            dx[:, xcols[g]] = sysg[g].fn_batch(Xg, u[g].reshape(-1, sysg[g].m), Wg).reshape(R_, m.size, -1)
         return dx
 
-    def check_safe(xv):
-        bad = 0
-        for g in range(G):
-            pts = xv[:, xcols[g]].reshape(-1, sysg[g].n)
-            bad += int(np.sum(~loc[g].spec.safe.contains(pts)))
-        return bad
+    def abstract_coords(qh_):
+        out = np.zeros((qh_.shape[0], ntot))
+        for g, m in enumerate(members):
+            out[:, xcols[g]] = loc[g].grid.points(qh_[:, m].ravel()).reshape(qh_.shape[0], m.size, -1)
+        return out
+
+    integ = _Integrator(net, design, members, sysg, xcols, wcols, regions, ntot, integrator)
+    rec = np.arange(min(N, record))
+    rec_cols = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in rec])
+    keep = np.arange(min(runs, record_runs))
+    dense = np.zeros((keep.size, T * substeps + 1, rec_cols.size))
+    samples = np.zeros((keep.size, T + 1, rec_cols.size))
+    abstract_tr = np.zeros((keep.size, T + 1, rec_cols.size))
+    reach = np.full((runs, N), -1, np.int64)
+    rel_viol = 0
+    max_ratio = 0.0
+    # per (run, subsystem): has its abstract state left the domain (or used a disallowed pair)?
+    dead = np.zeros((runs, N), bool)
+    m_now, bad0 = integ.margins(x)
+    safe_viol = int(bad0.sum())
+    bad_run = bad0.any(axis=1)
+    m_min_all = m_now.min(axis=0)
+    lower_all = m_now.min(axis=0)
+    worst_res = 0.0
+    refined = 0
+    max_k = substeps
+    # related candidates lie in the stored post ∩ the relation set's box around q' (ρ₀ = αε√diag P⁻¹)
+    rho0s, cell_margin = [], []
+    for g in range(G):
+        rho0s.append(aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))))
+        cell_margin.append(margin(regions[g], loc[g].grid.points()))
 
     def check_reach(xv, k):
         for g, m in enumerate(members):
@@ -302,12 +767,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
             sub[(sub < 0) & inr] = k
             reach[:, m] = sub
 
-    samples[:, 0] = x[:, rec_cols]
-    abstract_tr[:, 0] = abstract_coords(qh)[:, rec_cols]
-    dense[:, 0] = x[:, rec_cols]
-    safe_viol += check_safe(x)
+    samples[:, 0] = x[keep][:, rec_cols]
+    abstract_tr[:, 0] = abstract_coords(qh[keep])[:, rec_cols]
+    dense[:, 0] = x[keep][:, rec_cols]
     check_reach(x, 0)
-    h = tau / substeps
     # one bit of controller memory per subsystem: has the abstract state reached the target?
     phase = np.zeros((runs, N), bool)
 
@@ -319,63 +782,128 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 5, seed: int = 0, substep
     for k in range(T):
         if progress:
             progress("simulation", k, T)
-        uidx = [np.where(phase[:, m], loc[g].controller.safe_choice[qh[:, m]], loc[g].controller.choice[qh[:, m]])
-                for g, m in enumerate(members)]
-        if any(np.any(ui < 0) for ui in uidx):
-            raise RuntimeError("refinement reached an abstract state outside the controller domain — "
-                               "a soundness bug; please report")
+        uidx = []
+        for g, m in enumerate(members):
+            ui = np.where(phase[:, m], loc[g].controller.safe_choice[qh[:, m]], loc[g].controller.choice[qh[:, m]])
+            out = ui < 0                           # outside the domain: a soundness bug, counted once
+            sub = dead[:, m]
+            sub |= out
+            dead[:, m] = sub
+            uidx.append(np.where(out, 0, ui))
         u = [loc[g].inputs.points(uidx[g].ravel()).reshape(runs, members[g].size, -1) for g in range(G)]
-        for j in range(substeps):  # RK4 on the whole network, neighbours' continuous states as w
-            k1 = deriv(x, u)
-            k2 = deriv(x + 0.5 * h * k1, u)
-            k3 = deriv(x + 0.5 * h * k2, u)
-            k4 = deriv(x + h * k3, u)
-            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-            dense[:, k * substeps + j + 1] = x[:, rec_cols]
-            safe_viol += check_safe(x)
-        # refinement: move every q̂_i to a related stored successor, using the neighbours' abstract ŵ
-        xa = abstract_coords(qh)
+        x_start = x
+        x, m_min, ratio, lower, unsafe, subs = integ.period(x_start, u, substeps, m_now, deriv, keep,
+                                                            resolution=resolution)
+        dense[:, k * substeps + 1:(k + 1) * substeps + 1] = np.moveaxis(subs[:, :, rec_cols], 0, 1)
+        # adaptive resolution: where a sub-interval's speed bound × length is not below `resolution` ×
+        # its margin, integrate the run's period again with 2ᵏ× more sub-steps (the RK4 path with
+        # affine f refines such sub-intervals itself, by interpolation)
+        Kr = np.full(runs, substeps)
+        cap = substeps if integ.hermite else (max_substeps if integ.exact else min(max_substeps, 1024))
+        for _ in range(16):
+            need = (m_min > 0) & (ratio > resolution)
+            rows = np.flatnonzero(need.any(axis=1) & (Kr < cap))
+            if rows.size == 0:
+                break
+            grow = np.maximum(1, np.ceil(np.log2(ratio[rows].max(axis=1) / resolution))).astype(np.int64)
+            Knew = np.minimum(cap, Kr[rows] * 2 ** grow)
+            for Kb in np.unique(Knew):
+                rb = rows[Knew == Kb]
+                _, m2, r2, lo2, un2, _ = integ.period(x_start[rb], [uu[rb] for uu in u], int(Kb), m_now[rb], deriv,
+                                                      resolution=resolution)
+                m_min[rb] = np.minimum(m_min[rb], m2)
+                ratio[rb] = r2
+                lower[rb] = np.maximum(lower[rb], lo2)     # both are valid lower bounds on the period's margin
+                unsafe[rb] |= un2
+                Kr[rb] = Kb
+                refined += rb.size
+        worst_res = max(worst_res, float(np.where(m_min > 0, ratio, 0).max()))
+        max_k = max(max_k, int(Kr.max()))
+        safe_viol += int(unsafe.sum())
+        bad_run |= unsafe.any(axis=1)
+        m_min_all = np.minimum(m_min_all, m_min.min(axis=0))
+        lower_all = np.minimum(lower_all, lower.min(axis=0))
+        m_now, _ = integ.margins(x)
+        # refinement: move every q̂_i to a related stored successor chosen by the run's rule
         new_qh = np.empty_like(qh)
         for g, m in enumerate(members):
-            s, grid, ab = sysg[g], loc[g].grid, loc[g].abstraction
+            s, grid, ab, lc = sysg[g], loc[g].grid, loc[g].abstraction, loc[g]
             q1 = x[:, xcols[g]].reshape(-1, s.n)
             src, ui = qh[:, m].ravel(), uidx[g].ravel()
             lo, hi, ok = ab.post_box(src, ui)
-            if not np.all(ok):
-                raise RuntimeError("controller chose a disallowed pair — a soundness bug; please report")
-            cands = [grid.nearest(q1)]
-            if flows[g] is not None:
-                Phi, Gu, Gw, gc = flows[g]
-                xh = grid.points(src)
-                wh = xa[:, wcols[g]].reshape(-1, s.p)
-                z = xh @ Phi.T + u[g].reshape(-1, s.m) @ Gu.T + wh @ Gw.T + gc
-                cands.append(grid.nearest(z))
-            base = cands[0]
-            offs = np.stack(np.meshgrid(*[np.arange(-1, 2)] * s.n, indexing="ij"), -1).reshape(-1, s.n)
-            cands += [base + o for o in offs]
-            best_v = np.full(src.size, np.inf)
-            best_i = np.zeros_like(lo)
-            for c in cands:
-                c = np.clip(c, lo, hi)
-                v = cert[g].V(q1, grid.first + grid.spacing * c)
-                better = v < best_v
-                best_v = np.where(better, v, best_v)
-                best_i = np.where(better[:, None], c, best_i)
-            bound = cert[g].alpha_lo * loc[g].epsilon
-            ratio = best_v / bound
-            max_ratio = max(max_ratio, float(ratio.max()))
-            rel_viol += int(np.sum(ratio > 1 + 1e-9))
-            new_qh[:, m] = grid.flat_index(best_i).reshape(runs, m.size)
+            sub = dead[:, m]
+            sub |= ~ok.reshape(runs, m.size)
+            dead[:, m] = sub
+            base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
+            clo = np.maximum(lo, np.ceil((q1 - rho0s[g] - grid.first) / grid.spacing - 1e-9).astype(np.int64))
+            chi_ = np.minimum(hi, np.floor((q1 + rho0s[g] - grid.first) / grid.spacing + 1e-9).astype(np.int64))
+            width = np.maximum(chi_ - clo + 1, 0)
+            wmax = width.max(axis=0)
+            if np.prod(wmax) <= window_cap:      # every point of the candidate box
+                offs = np.stack(np.meshgrid(*[np.arange(w) for w in wmax], indexing="ij"), -1).reshape(-1, s.n)
+                cand = clo[:, None, :] + offs[None]                                  # (Q, C, n)
+            else:                                # too many: a random sample of each row's box (any related
+                frac = rng.random((clo.shape[0], window_cap, s.n))               # successor is allowed)
+                cand = clo[:, None, :] + np.floor(frac * width[:, None, :]).astype(np.int64)
+                cand[:, 0] = np.clip(base, clo, chi_)
+            valid = np.all(cand <= chi_[:, None, :], axis=2) & np.all(width > 0, axis=1)[:, None]
+            e = q1[:, None, :] - (grid.first + grid.spacing * cand)
+            v = np.sqrt(np.sum((e @ cert[g].P) * e, axis=2))
+            vv = np.where(valid, v, np.inf)
+            near_i = np.argmin(vv, axis=1)
+            best_v = vv[np.arange(vv.shape[0]), near_i]
+            empty = ~np.isfinite(best_v)
+            if empty.any():                      # the post misses the relation box: measure V to its nearest point
+                best_v[empty] = cert[g].V(q1[empty], grid.first + grid.spacing * np.clip(base, lo, hi)[empty])
+            rel = best_v / aeps[g]               # the relation needs *some* related stored successor
+            max_ratio = max(max_ratio, float(rel.max()))
+            rel_viol += int(np.sum(rel > 1 + 1e-9))
+            bad_run |= (rel > 1 + 1e-9).reshape(runs, m.size).any(axis=1)
+            related = valid & (v <= aeps[g] * (1 + 1e-9))
+            flat = np.ravel_multi_index(tuple(np.clip(cand, 0, np.array(grid.shape) - 1).transpose(2, 0, 1)),
+                                        grid.shape)
+            rule = np.repeat(rule_of, m.size)
+            ph = phase[:, m].ravel()
+            ctrl = lc.controller
+            st = ctrl.steps[flat]
+            reach_score = np.where(st < 0, 1e9, st) + v / aeps[g] * 1e-3     # most steps, then largest V
+            safe_score = np.where(ctrl.invariant[flat], -cell_margin[g][flat], 1e9) + v * 1e-9
+            score = np.where(ph[:, None], safe_score, reach_score)
+            pick = np.where(rule[:, None] == 1, np.where(related, v, -np.inf),
+                            np.where(related, score, -np.inf)).argmax(axis=1)
+            use = (rule > 0) & related.any(axis=1)
+            choice = np.where(use, pick, near_i)
+            chosen = cand[np.arange(cand.shape[0]), choice]
+            fallback = empty                     # no post point in the relation box: a violation, go nearest
+            chosen = np.where(fallback[:, None], np.clip(base, lo, hi), chosen)
+            nq = grid.flat_index(np.clip(chosen, 0, np.array(grid.shape) - 1))
+            out = np.where(ph, ~ctrl.invariant[nq], ~ctrl.winning[nq])
+            sub = dead[:, m]
+            sub |= out.reshape(runs, m.size)
+            dead[:, m] = sub
+            new_qh[:, m] = nq.reshape(runs, m.size)
         qh = new_qh
         update_phase()
-        samples[:, k + 1] = x[:, rec_cols]
-        abstract_tr[:, k + 1] = abstract_coords(qh)[:, rec_cols]
+        samples[:, k + 1] = x[keep][:, rec_cols]
+        abstract_tr[:, k + 1] = abstract_coords(qh[keep])[:, rec_cols]
         check_reach(x, k + 1)
     unreached = int(np.sum(reach < 0))
     late = int(np.sum((reach > steps0)))
+    bad_run |= dead.any(axis=1) | (reach < 0).any(axis=1) | (reach > steps0).any(axis=1)
+    j = int(np.argmin(m_min_all))
     rec_off = list(np.cumsum([0] + [net.systems[i].n for i in rec])[:-1])
+    random_runs = int(rand_of.sum())
     stats = {"seconds": time.perf_counter() - t0, "tau": tau, "steps": T, "substeps": substeps, "runs": runs,
-             "subsystems": N, "states": ntot}
+             "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
+             "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
+             "interpolated_subintervals": integ.interpolated,
+             "exact_flow": integ.exact,
+             "mix": {"random": random_runs,
+                     "rules": {r: int(np.sum(rule_of == k)) for k, r in enumerate(RULES)},
+                     "pools": {p: int(np.sum(pool_of == k)) for k, p in enumerate(POOLS)},
+                     "offsets": {o: int(np.sum(off_of == k)) for k, o in enumerate(OFFSETS)}},
+             "static_s": None if stc is None else stc.seconds}
     return ClosedLoopResult([net.names[i] for i in rec], [int(o) for o in rec_off],
                             [ctrls.locals[i] for i in rec], dense, samples, abstract_tr, reach, rel_viol,
-                            safe_viol, unreached, late, max_ratio, stats)
+                            safe_viol, unreached, late, max_ratio, stats, int(dead.sum()),
+                            float(m_min_all.min()), float(lower_all.min()), net.names[j], stc)

@@ -1,5 +1,7 @@
 """Small models shared by the tests (not part of the library)."""
 
+import functools
+
 import casadi as ca
 import numpy as np
 
@@ -37,3 +39,44 @@ def in_post(grid, lo, hi, P, slack=1e-9):
     a = np.ceil((P - grid.first - grid.eta) / grid.spacing - slack)
     b = np.floor((P - grid.first + grid.eta) / grid.spacing + slack)
     return np.all((np.maximum(a, lo) <= np.minimum(b, hi)), axis=1)
+
+
+def small_pair(coupling: float = 0.2):
+    """Two identical cascade-like systems ``a``, ``b`` coupled through each other's x[1]: one shared,
+    small abstraction (≈ 5600 states × 39 inputs), so closed-loop and static-check tests stay fast."""
+    from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, ReachAvoid
+
+    A = ca.DM([[-1.0, 1.0], [-1.0, -1.0]])
+    X, U = Box([-2.0, -2.0], [2.0, 2.0]), Box([-3.0], [3.0])
+    obstacle = BoxSet([-0.6, -1.0], [0.2, 1.0])
+    systems, specs = [], {}
+    for name, target in (("a", [1.1, 0.0]), ("b", [-1.3, 0.0])):
+        x, u, w = ca.SX.sym(f"x{name}", 2), ca.SX.sym(f"u{name}"), ca.SX.sym(f"w{name}")
+        systems.append(ControlSystem(name, x, u, w, A @ x + ca.vertcat(0, u + coupling * w), X, U))
+        specs[name] = ReachAvoid(Ellipsoid.ball(target, 0.7),
+                                 Intersection((BoxSet(X.lower, X.upper), Complement(obstacle))))
+    return Network(tuple(systems), {"a": (("b", 1),), "b": (("a", 1),)}, specs)
+
+
+SMALL_TUNING = dict(tau_cap=0.3, max_inputs=41, tau_points=5, golden_steps=2)
+
+
+@functools.lru_cache(maxsize=None)
+def small_pair_controllers(tube_mask: bool = True):
+    """Synthesized controllers of :func:`small_pair` (cached per test process); ``tube_mask=False``
+    synthesizes the same design with the inter-sample tube mask removed (``allowed=None``), the
+    mutation that keeps safety at sampling instants only."""
+    from abstraction import closedloop
+    from abstraction.pipeline import RunOptions, run
+    from designer.tuning import TuningOptions
+
+    ctrls = run(small_pair(), options=RunOptions(tuning=TuningOptions(**SMALL_TUNING)),
+                stop_after="synthesize").controllers
+    if tube_mask:
+        return ctrls
+    orig = closedloop.intersample_allowed
+    closedloop.intersample_allowed = lambda system, states, inputs, **kw: np.ones((states.size, inputs.size), bool)
+    try:
+        return closedloop.synthesize_network(ctrls.network, ctrls.design)
+    finally:
+        closedloop.intersample_allowed = orig

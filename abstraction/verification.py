@@ -1,0 +1,815 @@
+r"""Static verification of a network's controllers over *every* controlled pair, and sampled falsification.
+
+Simulation only demonstrates; the guarantee is a property of each (state, input) pair the controllers
+can use (DESIGN.md, "Refinement and the closed loop").  :func:`static_check` tests, for every
+distinct subsystem, every pair ``(x̂, choice[x̂])`` on the winning domain (reach phase) and every pair
+``(x̂, safe_choice[x̂])`` on the invariant (safety phase):
+
+1. *combinatorics* — the stored post is valid and inside the grid; in the reach phase it lies in the
+   winning set with strictly fewer steps to go, in the safety phase in the invariant; a state with 0
+   steps (and every abstract target state of the invariant) has its relation set inside the target;
+2. *posts* — the stored post box contains every grid point within η of the abstract flow set,
+   computed here and not by :mod:`abstraction.transitions`:  for affine f the exact centre
+   ``Φx̂ + Γ_u û + Γ_w w_c + g_c`` from :func:`designer.linear.flow_operators` and the coupling's
+   spread — ``|Γ_w| w_r`` over the neighbours' grid hull (grid coupling) or a rigorous upper bound of
+   ``∫₀^τ|e^{As}E|ds · w_r`` over W' (robust coupling; per piece the exact integral where the
+   integrand provably keeps its sign, a tent bound where it may cross zero) — plus ``|Φ|η`` for the
+   growth relation.  For nonlinear f it is a necessary, sampled test (the centre's RK4 successors for
+   the corners and centre of the coupling box);
+3. *tubes* — the continuous trajectory between samples stays in the safe set ∩ X'.  Affine f: from any
+   real state in the relation set ``{V(x, x̂) ≤ αε}`` (its exact box hull, ``ρ_k(t) = αε‖P^{-1/2}
+   Φ(t)ᵀe_k‖``), under û and any measurable w(·) in W', the state at time t lies in the box
+   ``c(t) ± (ρ(t) + r_w(t))``.  Between sub-samples t_j, t_{j+1} each face of that box moves at most
+   ``L_j = e^{|A|h}(|Φ(t_j)f(x̂,û,w_c)| + |A|ρ(t_j) + |Φ(t_j)E|w_r)`` per unit time
+   (``|e^{Aσ}| ≤ e^{|A|σ}``, ``Φ(t) = Φ(σ)Φ(t_j)``), so the hull of the two boxes inflated by
+   ``L_j h/2`` encloses the tube on the sub-interval — a bound independent of
+   :mod:`abstraction.intersample` (which uses ``χ_û τ/K`` around each sub-sample box).  Sub-samples
+   start at 16 per period and are refined ×4 only for the pairs that fail, up to 4096.  Nonlinear f:
+   the paper's envelope, every used state's ``(ρ₀ + χτ/2)``-box in the safe set, with χ cross-checked
+   against a sampled lower bound of sup‖f‖∞;
+4. *relation* (affine, a check of the design rather than of a pair) — from a related pair the real and
+   the abstract flow keep ``V ≤ ‖P^{1/2}ΦP^{-1/2}‖₂ αε`` (plus, for grid coupling, the coupling
+   mismatch ``∫‖P^{1/2}e^{A(τ−s)}E diag(ε̃ + χ̃ s)‖_{∞→2} ds``), and the nearest grid point adds at most
+   ``max_{v∈{±1}ⁿ}‖P^{1/2}(η∘v)‖``; the sum must stay ≤ αε.  The real input is û itself in the closed
+   loop (no ω term).
+
+Everything is vectorized over pairs (chunks bound the memory); the only Python loops run over
+subsystems, step levels, sub-sample refinements and corners of an index box.
+
+:func:`falsify` samples the same guarantees on the real ODE: related real states (half on the
+relation's edge), controlled pairs (half next to the unsafe set), piecewise-constant neighbour
+signals in W' (half bang-bang); the successor must have a related stored post point, the abstract
+centre's successor must snap into the post, and dense-time states must be safe.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+from designer.linear import flow_operators
+from designer.spec import BoxSet, Complement, Intersection, Polytope, Set, Union
+
+from .grid import Grid
+
+__all__ = ["margin", "SubsystemCheck", "StaticCheck", "static_check", "start_clearance", "Falsification",
+           "falsify"]
+
+_TOL = 1e-9          # index units: a grid point this close to a post's bound counts as on the lenient side
+_MAX_FAIL = 8        # readable failure lines kept
+
+
+# ---------------------------------------------------------------------------------------------------
+# signed ∞-clearance of boxes with respect to a set
+def margin(s: Set, x, r=0.0) -> np.ndarray:
+    """Signed ∞-clearance of the boxes ``x ± r`` from the complement of ``s``, row-wise.
+
+    The largest δ with ``s.contains_ball(x, r + δ)`` (≥ 0: the box is inside with that room); negative:
+    the box sticks out.  Exact (w.r.t. the set's own ball tests) for boxes, polytopes and their
+    complements, intersections and unions; other sets by bisection on ``contains_ball``, which errs
+    low (never reports room that is not there).
+    """
+    x = np.atleast_2d(np.asarray(x, float))
+    r = np.broadcast_to(np.asarray(r, float), x.shape)
+    if isinstance(s, BoxSet):
+        return _rowmin(np.minimum(x - r - s.lower, s.upper - x - r))
+    if isinstance(s, Polytope):
+        nrm = np.abs(s.A).sum(axis=1)
+        return _rowmin((s.b - x @ s.A.T - r @ np.abs(s.A).T) / nrm)
+    if isinstance(s, Complement):
+        return _gap(s.inner, x, r)
+    if isinstance(s, Intersection):
+        return np.minimum.reduce([margin(p, x, r) for p in s.parts])
+    if isinstance(s, Union):
+        return np.maximum.reduce([margin(p, x, r) for p in s.parts])
+    return _bisect(lambda d: s.contains_ball(x, r + d[:, None]), x.shape[0], inside=s.contains_ball(x, r))
+
+
+def _rowmin(d: np.ndarray) -> np.ndarray:
+    """Row-wise min of a (k, n) array with small n (column by column: numpy's axis=1 reduction is slow
+    for short rows, and these run on every dense-time state of a simulation)."""
+    out = d[:, 0].copy()
+    for j in range(1, d.shape[1]):
+        np.minimum(out, d[:, j], out=out)
+    return out
+
+
+def _rowmax(d: np.ndarray) -> np.ndarray:
+    out = d[:, 0].copy()
+    for j in range(1, d.shape[1]):
+        np.maximum(out, d[:, j], out=out)
+    return out
+
+
+def _gap(s: Set, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Largest δ with ``not s.intersects_ball(x, r + δ)``: the ∞-distance from the box to ``s``."""
+    if isinstance(s, BoxSet):
+        return _rowmax(np.maximum(s.lower - x - r, x - r - s.upper))
+    if isinstance(s, Polytope):
+        nrm = np.abs(s.A).sum(axis=1)
+        return _rowmax((x @ s.A.T - r @ np.abs(s.A).T - s.b) / nrm)
+    if isinstance(s, Complement):
+        return margin(s.inner, x, r)
+    if isinstance(s, Intersection):   # intersects = AND of the parts' tests: apart as soon as one part is
+        return np.maximum.reduce([_gap(p, x, r) for p in s.parts])
+    if isinstance(s, Union):
+        return np.minimum.reduce([_gap(p, x, r) for p in s.parts])
+    return _bisect(lambda d: ~s.intersects_ball(x, r + d[:, None]), x.shape[0], inside=~s.intersects_ball(x, r))
+
+
+def _bisect(ok, k: int, *, inside: np.ndarray, iters: int = 48) -> np.ndarray:
+    """Largest δ ≥ 0 with ``ok(δ)`` where ``ok(0)`` holds (``inside``), else 0 (sign unknown: −0 room)."""
+    lo = np.zeros(k)
+    hi = np.ones(k)
+    for _ in range(60):                     # bracket: double until the test fails
+        grow = inside & ok(hi)
+        if not grow.any():
+            break
+        lo = np.where(grow, hi, lo)
+        hi = np.where(grow, 2 * hi, hi)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        g = ok(mid)
+        lo = np.where(g, mid, lo)
+        hi = np.where(g, hi, mid)
+    return np.where(inside, lo, -0.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# flows and integrals (independent of transitions.py / intersample.py)
+def _powers(F: np.ndarray, K: int) -> np.ndarray:
+    """``F^j`` for j = 0..K, by doubling (log K batched matmuls instead of K)."""
+    out = np.eye(F.shape[0])[None]
+    P = F
+    while out.shape[0] < K + 1:
+        out = np.concatenate([out, out @ P], axis=0)
+        P = P @ P
+    return out[:K + 1]
+
+
+def _abs_integral_upper(A: np.ndarray, E: np.ndarray, tau: float, pieces: int) -> np.ndarray:
+    """Rigorous upper bounds of ``∫₀^{s_i}|e^{As}E| ds`` at ``s_i = iτ/pieces``, shape ``(pieces+1, n, p)``.
+
+    On a piece [a, a+δ] with g(s) = e^{As}E: ``|g(s) − g(a)| ≤ D(s−a)``, ``D = |A|e^{|A|δ}|g(a)|``.
+    Where g(a) + g(a+δ) keeps its sign with room ``> Dδ`` the entry cannot vanish on the piece and
+    ``∫|g| = |∫g|``, exact from the matrix exponential; elsewhere the tent bound
+    ``δ(|g(a)| + |g(a+δ)|)/2 + Dδ²/4``.
+    """
+    n, p = E.shape
+    d = tau / pieces
+    Phi_d, Gam_d = flow_operators(A, np.eye(n), d)            # e^{Aδ}, ∫₀^δ e^{As}ds
+    stack = _powers(Phi_d, pieces)                              # e^{A s_i}
+    g = stack @ E                                               # (pieces+1, n, p)
+    exact = np.abs(stack[:-1] @ Gam_d @ E)                      # |∫_{s_i}^{s_i+δ} g|, (Gamma commutes with Phi)
+    D = (np.abs(A) @ expm(np.abs(A) * d)) @ np.abs(g[:-1])
+    ga, gb = g[:-1], g[1:]
+    sure = (np.sign(ga) == np.sign(gb)) & (np.abs(ga + gb) > D * d)
+    tent = d * (np.abs(ga) + np.abs(gb)) / 2 + D * d * d / 4
+    piece = np.where(sure, exact, tent)
+    return np.concatenate([np.zeros((1, n, p)), np.cumsum(piece, axis=0)], axis=0)
+
+
+def _coupling_boxes(net, design, members, name: str):
+    """Real w box W' (the neighbours' X') and the abstraction's ŵ box for the design's coupling mode.
+
+    Grid coupling: ŵ ranges over the neighbours' grid points on the coupled components, hull over every
+    member of the group (the members share one abstraction), recomputed here from the design's η.
+    """
+    s = net[name]
+    if not s.p:
+        z = np.zeros(0)
+        return z, z, z, z
+    W = net.W(name)
+    if design.coupling == "robust":
+        return W.lower, W.upper, W.lower, W.upper
+    lo = np.full(s.p, np.inf)
+    hi = np.full(s.p, -np.inf)
+    for i in members:
+        for k, (j, c) in enumerate(net.couplings[net.names[i]]):
+            jj = net.index(j)
+            g = Grid.from_box(net[j].X.lower, net[j].X.upper, design.eta[jj])
+            lo[k] = min(lo[k], g.first[c])
+            hi[k] = max(hi[k], g.last[c])
+    return W.lower, W.upper, lo, hi
+
+
+def _decode(ab, s: np.ndarray, u: np.ndarray):
+    """Absolute post index boxes of pairs (s, u) read from the stored arrays (not via Abstraction.post_box)."""
+    shape = np.array(ab.states.shape)
+    multi = np.stack(np.unravel_index(s, ab.states.shape), -1)
+    dep = ~ab.relative
+    if dep.any():
+        sl = np.ravel_multi_index(tuple(multi[:, dep].T), tuple(shape[dep]))
+    else:
+        sl = np.zeros(s.size, np.int64)
+    lo = ab.lo[sl, u].astype(np.int64)
+    hi = ab.hi[sl, u].astype(np.int64)
+    lo[:, ab.relative] += multi[:, ab.relative]
+    hi[:, ab.relative] += multi[:, ab.relative]
+    ok = ab.valid[sl, u] & np.all((lo >= 0) & (hi <= shape - 1) & (lo <= hi), axis=1)
+    return lo, hi, ok
+
+
+class _Table:
+    """Summed-area table of a mask on the grid: number of mask states in index boxes, 2ⁿ gathers each."""
+
+    def __init__(self, mask: np.ndarray, shape):
+        C = np.asarray(mask, np.int64).reshape(shape)
+        for k in range(len(shape)):
+            C = np.cumsum(C, axis=k)
+        self.T = np.pad(C, [(1, 0)] * len(shape)).ravel()
+        ps = np.array(shape) + 1
+        self.strides = np.array([int(np.prod(ps[k + 1:])) for k in range(len(shape))], np.int64)
+        self.n = len(shape)
+
+    def count(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        out = np.zeros(lo.shape[0], np.int64)
+        for b in range(2 ** self.n):
+            bits = (b >> np.arange(self.n)) & 1
+            corner = np.where(bits == 1, hi + 1, lo)
+            sign = -1 if (self.n - bits.sum()) % 2 else 1
+            out += sign * self.T[corner @ self.strides]
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class SubsystemCheck:
+    """Result of the static check of one distinct subsystem (its copies share it)."""
+
+    name: str
+    pairs_checked: int
+    pairs_ok: int
+    reach_pairs: int
+    safety_pairs: int
+    failed: dict                       # failure kind -> number of pairs
+    min_tube_clearance: float          # certified ∞-clearance of every tube from the unsafe set
+    relation_ratio: float | None       # worst V'/(αε) after one period and snapping (None: not checked)
+    methods: dict                      # how posts / tubes / relation were checked
+    failures: tuple[str, ...] = ()
+    clearance: np.ndarray | None = field(default=None, repr=False)  # per winning state: its first pair's
+
+    @property
+    def ok(self) -> bool:
+        return self.pairs_ok == self.pairs_checked and (self.relation_ratio is None or self.relation_ratio <= 1.0)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "ok": self.ok, "pairs_checked": self.pairs_checked, "pairs_ok": self.pairs_ok,
+                "reach_pairs": self.reach_pairs, "safety_pairs": self.safety_pairs, "failed": dict(self.failed),
+                "min_tube_clearance": self.min_tube_clearance, "relation_ratio": self.relation_ratio,
+                "methods": dict(self.methods), "failures": list(self.failures)}
+
+
+@dataclass(frozen=True, eq=False)
+class StaticCheck:
+    """Static verification of every controlled (state, input) pair of a network's controllers."""
+
+    ok: bool
+    pairs_checked: int
+    pairs_ok: int
+    subsystems: tuple[SubsystemCheck, ...]
+    failures: tuple[str, ...]          # the first failures, readable
+    min_tube_clearance: float
+    relation_ratio: float | None
+    seconds: float
+
+    @property
+    def status(self) -> str:
+        head = f"static check: {self.pairs_ok} of {self.pairs_checked} pairs"
+        rel = "" if self.relation_ratio is None else f", relation ≤ {self.relation_ratio:.4f}·αε"
+        if self.ok:
+            sampled = [sc.name for sc in self.subsystems if sc.methods.get("posts", "").startswith("sampled")]
+            how = f" (sampled for nonlinear {', '.join(sampled)})" if sampled else ""
+            return (f"{head} (posts winning with fewer steps / invariant and ⊇ the flow + η{how}, tubes safe "
+                    f"with clearance ≥ {self.min_tube_clearance:.4f}{rel})")
+        kinds: dict[str, int] = {}
+        for sc in self.subsystems:
+            for k, v in sc.failed.items():
+                kinds[k] = kinds.get(k, 0) + v
+        what = ", ".join(f"{k} {v}" for k, v in kinds.items() if v)
+        bad_rel = [sc.name for sc in self.subsystems if sc.relation_ratio is not None and sc.relation_ratio > 1]
+        if bad_rel:
+            what += (", " if what else "") + f"relation breaks for {', '.join(bad_rel)}"
+        first = f"; first: {self.failures[0]}" if self.failures else ""
+        return f"{head} — FAILED ({what}){first}"
+
+    def to_dict(self) -> dict:
+        return {"ok": self.ok, "status": self.status, "pairs_checked": self.pairs_checked, "pairs_ok": self.pairs_ok,
+                "min_tube_clearance": self.min_tube_clearance, "relation_ratio": self.relation_ratio,
+                "failures": list(self.failures), "seconds": self.seconds,
+                "subsystems": {sc.name: sc.to_dict() for sc in self.subsystems}}
+
+
+def _pairs(ctrl, M: int):
+    """The controlled pairs, deduplicated: states, inputs (−1: none), reach role, safety role."""
+    win, steps = ctrl.winning, ctrl.steps
+    rs = np.flatnonzero(win & (steps > 0))
+    inv = ctrl.invariant if ctrl.invariant is not None else win
+    sc = ctrl.safe_choice if ctrl.safe_choice is not None else ctrl.choice
+    ss = np.flatnonzero(inv | (win & (steps == 0)))
+    ui = np.concatenate([ctrl.choice[rs], sc[ss]]).astype(np.int64)
+    ui = np.where((ui < 0) | (ui >= M), -1, ui)          # keyed as M + 1 slots so that −1 cannot collide
+    keys = np.concatenate([rs, ss]).astype(np.int64) * (M + 1) + ui + 1
+    role = np.concatenate([np.ones(rs.size, np.int8), np.full(ss.size, 2, np.int8)])
+    uk, inv_idx = np.unique(keys, return_inverse=True)
+    flags = np.zeros(uk.size, np.int8)
+    np.bitwise_or.at(flags, inv_idx, role)
+    return uk // (M + 1), uk % (M + 1) - 1, (flags & 1) > 0, (flags & 2) > 0
+
+
+def _rho0(cert, eps: float) -> np.ndarray:
+    """Box hull radius of the relation set {V(x, x̂) ≤ αε}: αε·sqrt(diag P⁻¹)."""
+    return cert.alpha_lo * eps * np.sqrt(np.diag(np.linalg.inv(cert.P)))
+
+
+def _affine_posts(sysm, grid: Grid, ab, X: np.ndarray, U: np.ndarray, wbox, tau, robust_gain):
+    """Required index boxes (grid points within η of the exact flow set) for pairs (X, U)."""
+    A, B, E, c0 = sysm.affine_matrices
+    m, p = sysm.m, sysm.p
+    Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
+    wl, wu = wbox
+    wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
+    c = X @ Phi.T + U @ G[:, :m].T + G[:, m:m + p] @ wc + G[:, -1]
+    r = (robust_gain if robust_gain is not None else np.abs(G[:, m:m + p])) @ wr
+    if ab.relation == "growth":
+        r = r + np.abs(Phi) @ grid.eta
+    a = (c - r - grid.eta - grid.first) / grid.spacing
+    b = (c + r + grid.eta - grid.first) / grid.spacing
+    return np.ceil(a + _TOL).astype(np.int64), np.floor(b - _TOL).astype(np.int64)
+
+
+def _rk4(f, X, U, W, tau, steps):
+    h = tau / steps
+    for _ in range(steps):
+        k1 = f(X, U, W)
+        k2 = f(X + 0.5 * h * k1, U, W)
+        k3 = f(X + 0.5 * h * k2, U, W)
+        k4 = f(X + h * k3, U, W)
+        X = X + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return X
+
+
+def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
+    """Nonlinear f: index boxes that the post must contain, from RK4 successors of the centre (and of the
+    cell's corners for the growth relation) under constant w at the corners and centre of the ŵ box."""
+    wl, wu = wbox
+    p, n = sysm.p, sysm.n
+    wpts = [0.5 * (wl + wu)]
+    if p:
+        bits = (np.arange(2 ** p)[:, None] >> np.arange(p)) & 1
+        wpts += list(np.where(bits == 1, wu, wl))
+    offs = [np.zeros(n)]
+    if ab.relation == "growth":
+        bits = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1
+        offs += list(np.where(bits == 1, grid.eta, -grid.eta))
+    lo = np.full(X.shape, np.inf)
+    hi = np.full(X.shape, -np.inf)
+    for w in wpts:
+        for o in offs:
+            Y = _rk4(sysm.fn_batch, X + o, U, np.broadcast_to(w, (X.shape[0], p)), tau, 40)
+            lo = np.minimum(lo, Y)
+            hi = np.maximum(hi, Y)
+    a = (lo - grid.eta - grid.first) / grid.spacing
+    b = (hi + grid.eta - grid.first) / grid.spacing
+    # RK4 with 40 steps is accurate to far below 1e-6 of a cell: leave that much as numerical slack
+    return np.ceil(a + 1e-6).astype(np.int64), np.floor(b - 1e-6).astype(np.int64)
+
+
+class _AffineTube:
+    """Sub-sample constants of the tube enclosure for one affine subsystem, cached per resolution K."""
+
+    def __init__(self, sysm, U: np.ndarray, tau: float, cert, eps: float, W_lo, W_hi):
+        self.A, self.B, self.E, self.c0 = sysm.affine_matrices
+        self.n, self.m, self.p = sysm.n, sysm.m, sysm.p
+        self.U, self.tau = U, tau
+        self.Pinv = np.linalg.inv(cert.P)
+        self.aeps = cert.alpha_lo * eps
+        self.wc = 0.5 * (W_lo + W_hi)
+        self.wr = 0.5 * (W_hi - W_lo)
+        self._cache: dict[int, tuple] = {}
+
+    def constants(self, K: int):
+        if K in self._cache:
+            return self._cache[K]
+        A, B, E, c0, n, m, p = self.A, self.B, self.E, self.c0, self.n, self.m, self.p
+        h = self.tau / K
+        q = m + p + 1
+        aug = np.zeros((n + q, n + q))
+        aug[:n, :n] = A
+        aug[:n, n:] = np.hstack([B, E, c0[:, None]])
+        F = _powers(expm(aug * h), K)                                   # exact flows at t_j = jh
+        Phi, G = F[:, :n, :n], F[:, :n, n:]
+        rho = self.aeps * np.sqrt(np.einsum("jkl,lm,jkm->jk", Phi, self.Pinv, Phi))
+        Q = max(1, -(-256 // K))                                        # ≥ 256 integration pieces per period
+        rw = (_abs_integral_upper(A, E, self.tau, K * Q)[::Q] @ self.wr) if p else np.zeros((K + 1, n))
+        Eh = expm(np.abs(A) * h)
+        L_rest = rho[:-1] @ (np.abs(A) @ Eh).T
+        if p:
+            L_rest = L_rest + (np.abs(Phi[:-1] @ E) @ self.wr) @ Eh.T
+        uterm = (np.einsum("jkl,ml->mjk", G[:, :, :m], self.U) + (G[:, :, m:m + p] @ self.wc)[None]
+                 + G[:, :, -1][None])                                   # (M, K+1, n)
+        out = (Phi, rho + rw, Eh, L_rest, uterm, h)
+        self._cache[K] = out
+        return out
+
+    def check(self, region: Set, X: np.ndarray, ui: np.ndarray, K: int, chunk: int = 1 << 19):
+        """``ok (P,)`` and certified clearance ``(P,)`` of the tubes of pairs (X, U[ui]) at K sub-samples."""
+        Phi, R, Eh, L_rest, uterm, h = self.constants(K)
+        PhiM = Phi.transpose(2, 0, 1).reshape(self.n, -1)                  # x @ PhiM = (Φ(t_j)x)_j, one BLAS call
+        P = X.shape[0]
+        ok = np.zeros(P, bool)
+        clear = np.full(P, -np.inf)
+        step = max(1, chunk // (K + 1))
+        for a in range(0, P, step):
+            x, u = X[a:a + step], ui[a:a + step]
+            v0 = x @ self.A.T + self.U[u] @ self.B.T + self.E @ self.wc + self.c0
+            C = (x @ PhiM).reshape(-1, K + 1, self.n) + uterm[u]            # (P, K+1, n) centres
+            L = np.abs((v0 @ PhiM).reshape(-1, K + 1, self.n)[:, :-1]) @ Eh.T + L_rest[None]
+            lo = np.minimum(C[:, :-1] - R[:-1], C[:, 1:] - R[1:]) - 0.5 * h * L
+            hi = np.maximum(C[:, :-1] + R[:-1], C[:, 1:] + R[1:]) + 0.5 * h * L
+            mid, half = ((lo + hi) / 2).reshape(-1, self.n), ((hi - lo) / 2).reshape(-1, self.n)
+            mg = margin(region, mid, half)
+            inside = mg > 0                      # margin > 0 ⇒ inside; ask the set itself only at the edge
+            edge = np.flatnonzero(~inside)
+            if edge.size:
+                inside[edge] = region.contains_ball(mid[edge], half[edge])
+            ok[a:a + step] = inside.reshape(-1, K).all(axis=1)
+            clear[a:a + step] = mg.reshape(-1, K).min(axis=1)
+        return ok, clear
+
+
+def _relation_affine(sysm, cert, eps: float, eta: np.ndarray, tau: float, coupling: str, nb_terms) -> float:
+    """Worst V(q', x̂')/(αε) after one period from a related pair, with x̂' the grid point nearest the flow."""
+    A, _, E, _ = sysm.affine_matrices
+    Ph = cert.P_half
+    Phi = expm(A * tau)
+    kappa = np.linalg.norm(Ph @ Phi @ np.linalg.inv(Ph), 2)
+    n = sysm.n
+    bits = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1
+    snap = np.max(np.linalg.norm(np.where(bits == 1, 1.0, -1.0) * eta @ Ph.T, axis=1))
+    aeps = cert.alpha_lo * eps
+    extra = 0.0
+    if coupling == "grid" and sysm.p and nb_terms:
+        # |w(s) − ŵ| ≤ ε̃ + χ̃ s per coupled component (relation at the sample + the neighbour's speed);
+        # midpoint rule on a smooth integrand, 1e-6 relative slack for its error
+        pieces = 512
+        d = tau / pieces
+        sm = (np.arange(pieces) + 0.5) * d
+        Ms = Ph @ (_powers(expm(A * d), pieces)[:pieces][::-1] @ expm(A * d / 2)) @ E   # P^½e^{A(τ−s)}E at midpoints
+        p = sysm.p
+        V = np.where(((np.arange(2 ** p)[:, None] >> np.arange(p)) & 1) == 1, 1.0, -1.0)
+        rows = np.unique(np.array([np.concatenate([et, ch]) for et, ch in nb_terms]), axis=0)
+        for row in rows:                                      # distinct neighbour constants only
+            wgt = row[:p][None, :] + row[p:][None, :] * sm[:, None]             # (pieces, p)
+            vec = np.einsum("jkl,vl->jvk", Ms * wgt[:, None, :], V)
+            extra = max(extra, float(np.linalg.norm(vec, axis=2).max(axis=1).sum() * d * (1 + 1e-6)))
+    return float((kappa * aeps + snap + extra) / aeps)
+
+
+def _affine_sup(sysm, W_lo, W_hi) -> np.ndarray:
+    """Exact sup over X'×U'×W' of |f_k| for affine f, per component."""
+    A, B, E, c0 = sysm.affine_matrices
+    X, U = sysm.X, sysm.U
+    wc, wr = 0.5 * (W_lo + W_hi), 0.5 * (W_hi - W_lo)
+    mid = A @ X.center + B @ U.center + E @ wc + c0
+    return np.abs(mid) + np.abs(A) @ X.radius + np.abs(B) @ U.radius + np.abs(E) @ wr
+
+
+def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> SubsystemCheck:
+    net, design = ctrls.network, ctrls.design
+    i = int(members[0])
+    name = net.names[i]
+    sysm = net.systems[i]
+    grid, inputs, ab, ctrl = loc.grid, loc.inputs, loc.abstraction, loc.controller
+    cert = design.certification[name].certificate
+    eps = float(loc.epsilon)
+    tau = float(design.tau)
+    M = inputs.size
+    region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
+    s, u, reach, safe = _pairs(ctrl, M)
+    P = s.size
+    fail = {"input": np.zeros(P, bool), "post invalid": np.zeros(P, bool), "reach": np.zeros(P, bool),
+            "invariant": np.zeros(P, bool), "target": np.zeros(P, bool), "post too small": np.zeros(P, bool),
+            "tube": np.zeros(P, bool)}
+    methods: dict = {}
+    fail["input"] = u < 0
+    u = np.where(fail["input"], 0, u)
+    lo, hi, ok = _decode(ab, s, u)
+    fail["post invalid"] = ~ok
+    lo = np.where(ok[:, None], lo, 0)
+    hi = np.where(ok[:, None], hi, 0)
+    vol = np.prod(hi - lo + 1, axis=1)
+    # 1) combinatorics with my own summed-area tables
+    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+    t_inv = _Table(inv, grid.shape)
+    fail["invariant"] = safe & ok & (t_inv.count(lo, hi) != vol)
+    steps = ctrl.steps
+    lev = np.where(reach, steps[s], 0)
+    for L in np.unique(lev[reach]):
+        sel = np.flatnonzero(reach & (lev == L) & ok)
+        tab = _Table(ctrl.winning & (steps >= 0) & (steps < L), grid.shape)
+        fail["reach"][sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
+    X = grid.points(s)
+    rho0 = _rho0(cert, eps)
+    tmask = (ctrl.winning & (steps == 0)) | (loc.abstract_spec.target & inv)
+    tsel = np.flatnonzero(tmask[s])
+    fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
+    # 2) posts, computed independently
+    W = net.W(name) if sysm.p else None
+    Wl, Wu, wl, wu = _coupling_boxes(net, design, members, name)
+    gain = None
+    if sysm.is_affine:
+        A, B, E, c0 = sysm.affine_matrices
+        if design.coupling == "robust" and sysm.p:
+            gain = _abs_integral_upper(A, E, tau, 4096)[-1]
+        methods["posts"] = "exact affine flow" + (" + rigorous ∫|e^{As}E|ds" if gain is not None else "")
+    else:
+        methods["posts"] = "sampled RK4 successors (necessary test only)"
+    U = inputs.points(u)
+    for a in range(0, P, chunk):
+        sl = slice(a, a + chunk)
+        if sysm.is_affine:
+            rl, rh = _affine_posts(sysm, grid, ab, X[sl], U[sl], (wl, wu), tau, gain)
+        else:
+            rl, rh = _sampled_posts(sysm, grid, ab, X[sl], U[sl], (wl, wu), tau)
+        fail["post too small"][sl] = ok[sl] & ~np.all((lo[sl] <= rl) & (hi[sl] >= rh), axis=1)
+    # 3) tubes
+    if sysm.is_affine:
+        tube = _AffineTube(sysm, inputs.points(), tau, cert, eps, Wl, Wu)
+        K = 16
+        todo = np.arange(P)
+        clear = np.full(P, -np.inf)
+        passed = np.zeros(P, bool)
+        levels = []
+        while todo.size and K <= max_tube_substeps:
+            okk, cl = tube.check(region, X[todo], u[todo], K)
+            clear[todo] = cl
+            passed[todo[okk]] = True
+            levels.append(f"{K}:{todo.size}")
+            todo = todo[~okk]
+            K *= 4
+        fail["tube"] = ~passed
+        methods["tubes"] = ("exact affine flow, relation-set hull, Lipschitz remainder; sub-samples (pairs) "
+                            + " ".join(levels))
+    else:
+        chi = float(design.certification[name].chi.upper)
+        rng = np.random.default_rng(0)
+        Z = np.hstack([sysm.X.sample(rng, 4096), sysm.U.sample(rng, 4096),
+                       (W.sample(rng, 4096) if W is not None else np.zeros((4096, 0)))])
+        sampled = float(np.abs(sysm.fn_batch(Z[:, :sysm.n], Z[:, sysm.n:sysm.n + sysm.m],
+                                             Z[:, sysm.n + sysm.m:])).max())
+        rad = rho0 + chi * tau / 2
+        clear = margin(region, X, rad)
+        fail["tube"] = ~region.contains_ball(X, rad) | (sampled > chi * (1 + 1e-9))
+        methods["tubes"] = f"χτ/2 envelope, χ = {chi:.4g} (sampled sup‖f‖ = {sampled:.4g})"
+    # 4) relation (design-level)
+    rel = None
+    if sysm.is_affine:
+        nb = []
+        if design.coupling == "grid" and sysm.p:
+            for m_ in members:
+                et, ch = [], []
+                for j, c in net.couplings[net.names[m_]]:
+                    jj = net.index(j)
+                    sj = net[j]
+                    et.append(float(design.epsilon[jj]))
+                    if sj.is_affine:
+                        Wj = net.W(j) if sj.p else None
+                        rate = _affine_sup(sj, *(np.zeros(0), np.zeros(0)) if Wj is None else (Wj.lower, Wj.upper))
+                        ch.append(float(rate[c]))
+                    else:
+                        ch.append(float(design.certification[j].chi.upper))
+                nb.append((np.array(et), np.array(ch)))
+        rel = _relation_affine(sysm, cert, eps, grid.eta, tau, design.coupling, nb)
+        methods["relation"] = "‖P^½ΦP^-½‖αε + snap" + (" + coupling mismatch" if nb else "") + " (input = û)"
+    else:
+        methods["relation"] = "not checked (nonlinear f: rests on the certificate)"
+    bad = np.zeros(P, bool)
+    for v in fail.values():
+        bad |= v
+    lines = []
+    for k, v in fail.items():
+        for j in np.flatnonzero(v)[:2]:
+            lines.append(f"{name}: state {int(s[j])} x̂={np.round(X[j], 4).tolist()}, input {int(u[j])} "
+                         f"û={np.round(U[j], 4).tolist()} ({'reach' if reach[j] else 'safety'} phase): {_WHY[k]}")
+    if rel is not None and rel > 1.0:
+        lines.insert(0, f"{name}: the relation breaks: V after one period and snapping reaches {rel:.4f}·αε")
+    # per state, the clearance of the pair a run starting there uses first (reach pair; safety pair in
+    # the target): where a simulation should start to press the tube hardest
+    start = np.where(ctrl.steps[s] > 0, reach, safe) & ctrl.winning[s]
+    per_state = np.full(grid.size, np.inf)
+    np.minimum.at(per_state, s[start], np.where(bad, -np.inf, clear)[start])
+    return SubsystemCheck(name, int(P), int(P - bad.sum()), int(reach.sum()), int(safe.sum()),
+                          {k: int(v.sum()) for k, v in fail.items()},
+                          float(clear[~bad].min()) if (~bad).any() else float("nan"), rel, methods,
+                          tuple(lines[:_MAX_FAIL]), per_state)
+
+
+def start_clearance(ctrls, loc) -> np.ndarray:
+    """Per state: the certified tube clearance of the pair a run starting there uses first (affine f,
+    16 sub-samples; nonlinear f: the cell's clearance after the χτ/2 envelope) — the cheap part of
+    :func:`static_check` that tells a simulation where to start to press the tubes hardest."""
+    net, design = ctrls.network, ctrls.design
+    rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)
+    name, sysm = net.names[rep], net.systems[rep]
+    cert = design.certification[name].certificate
+    ctrl, grid = loc.controller, loc.grid
+    region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
+    s = np.flatnonzero(ctrl.winning)
+    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+    sc = ctrl.safe_choice if ctrl.safe_choice is not None else ctrl.choice
+    u = np.where(loc.abstract_spec.target[s] & inv[s], sc[s], ctrl.choice[s])
+    out = np.full(grid.size, np.inf)
+    X = grid.points(s)
+    if sysm.is_affine:
+        W = net.W(name) if sysm.p else None
+        Wl, Wu = (W.lower, W.upper) if W is not None else (np.zeros(0), np.zeros(0))
+        tube = _AffineTube(sysm, loc.inputs.points(), float(design.tau), cert, float(loc.epsilon), Wl, Wu)
+        ok, cl = tube.check(region, X, np.maximum(u, 0), 16)
+        out[s] = np.where(u >= 0, cl, -np.inf)
+    else:
+        chi = float(design.certification[name].chi.upper)
+        out[s] = margin(region, X, _rho0(cert, float(loc.epsilon)) + chi * design.tau / 2)
+    return out
+
+
+_WHY = {"input": "the controller has no valid input there",
+        "post invalid": "the stored post is invalid or leaves the grid",
+        "reach": "the post is not inside the winning set with fewer steps to go",
+        "invariant": "the post is not inside the invariant",
+        "target": "a target state's relation set is not inside the target",
+        "post too small": "the stored post misses grid points within η of the flow set",
+        "tube": "the inter-sample tube leaves the safe set"}
+
+
+def static_check(ctrls, *, chunk: int = 1 << 16, max_tube_substeps: int = 4096) -> StaticCheck:
+    """Check every controlled (state, input) pair of every distinct subsystem (see the module docstring).
+
+    ``ctrls``: a :class:`abstraction.closedloop.NetworkControllers`.
+    """
+    t0 = time.perf_counter()
+    groups = ctrls.design.groups
+    subs = []
+    for loc in ctrls.distinct:
+        rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)
+        members = np.flatnonzero(groups == groups[rep])
+        subs.append(_check_local(ctrls, loc, members, chunk=chunk, max_tube_substeps=max_tube_substeps))
+    pc = sum(sc.pairs_checked for sc in subs)
+    po = sum(sc.pairs_ok for sc in subs)
+    rels = [sc.relation_ratio for sc in subs if sc.relation_ratio is not None]
+    clears = [sc.min_tube_clearance for sc in subs if np.isfinite(sc.min_tube_clearance)]
+    fails = tuple(line for sc in subs for line in sc.failures)[:_MAX_FAIL]
+    return StaticCheck(all(sc.ok for sc in subs), pc, po, tuple(subs), fails,
+                       float(min(clears)) if clears else float("nan"), max(rels) if rels else None,
+                       time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Falsification:
+    """Sampled falsification of the guarantees on the real ODE, per distinct subsystem.
+
+    ``counts[name]``: ``post_samples`` (successors checked), ``post_fail`` (no related stored post point),
+    ``snap_fail`` (the abstract centre's successor does not snap into the post), ``tube_samples``
+    (trajectories), ``tube_points`` (dense-time states), ``tube_fail``, ``min_margin``.
+    """
+
+    counts: dict
+    seconds: float
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(c["post_fail"] == 0 and c["snap_fail"] == 0 and c["tube_fail"] == 0 for c in self.counts.values())
+
+    @property
+    def status(self) -> str:
+        ps = sum(c["post_samples"] for c in self.counts.values())
+        tp = sum(c["tube_points"] for c in self.counts.values())
+        bad = sum(c["post_fail"] + c["snap_fail"] + c["tube_fail"] for c in self.counts.values())
+        mm = min(c["min_margin"] for c in self.counts.values())
+        return (f"falsification: {ps} successors and {tp} dense-time states sampled, {bad} violations, "
+                f"min distance to unsafe {mm:.4f}")
+
+
+def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dense: int = 64,
+            chunk: int = 1 << 16) -> Falsification:
+    """Sample ``samples`` (pair, related real state, neighbour signal) triples per distinct subsystem.
+
+    Affine f is integrated exactly (piecewise-constant w, matrix exponentials); nonlinear f by RK4 with
+    ``dense`` steps per period.  ``pieces``: constant pieces of w(·) per period (values at W'
+    corners for half the samples, uniform for the rest); ``dense``: dense-time states per period.
+    """
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    net, design = ctrls.network, ctrls.design
+    tau = float(design.tau)
+    groups = design.groups
+    counts = {}
+    dense = max(pieces, dense - dense % pieces)
+    for loc in ctrls.distinct:
+        rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)
+        members = np.flatnonzero(groups == groups[rep])
+        name = net.names[rep]
+        sysm = net.systems[rep]
+        n, p = sysm.n, sysm.p
+        grid, inputs, ab, ctrl = loc.grid, loc.inputs, loc.abstraction, loc.controller
+        cert = design.certification[name].certificate
+        aeps = cert.alpha_lo * loc.epsilon
+        region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
+        s_all, u_all, _, _ = _pairs(ctrl, inputs.size)
+        keep = u_all >= 0
+        s_all, u_all = s_all[keep], u_all[keep]
+        pm = margin(region, grid.points(s_all))
+        near = np.flatnonzero(pm <= np.quantile(pm, 0.1))
+        Wl, Wu, wl, wu = _coupling_boxes(net, design, members, name)
+        robust = design.coupling == "robust"
+        nb_eps = np.array([float(design.epsilon[net.index(j)]) for j, _ in net.couplings[name]])
+        nb_chi = np.array([float(design.certification[j].chi.upper) for j, _ in net.couplings[name]])
+        Pinv_half = np.linalg.inv(cert.P_half)
+        rho0 = _rho0(cert, loc.epsilon)
+        if sysm.is_affine:
+            A, B, E, c0 = sysm.affine_matrices
+            d = tau / dense
+            Fd, Gd = flow_operators(A, np.hstack([B, E, c0[:, None]]), d)
+        c = {"post_samples": 0, "post_fail": 0, "snap_fail": 0, "tube_samples": 0, "tube_points": 0,
+             "tube_fail": 0, "min_margin": np.inf}
+        done = 0
+        while done < samples:
+            k = min(chunk, samples - done)
+            pick = np.where(rng.random(k) < 0.5, rng.integers(0, s_all.size, k), near[rng.integers(0, near.size, k)])
+            s, ui = s_all[pick], u_all[pick]
+            xh = grid.points(s)
+            uu = inputs.points(ui)
+            y = rng.standard_normal((k, n))
+            y /= np.linalg.norm(y, axis=1, keepdims=True)
+            rad = np.where(rng.random(k) < 0.5, 1.0, rng.random(k) ** (1 / n)) * aeps * (1 - 1e-12)
+            x = xh + (y * rad[:, None]) @ Pinv_half.T                 # V(x, x̂) = rad ≤ αε
+            # neighbour signal: `pieces` constant values per period
+            if p:
+                corner = np.where(rng.random((k, pieces, p)) < 0.5, Wl, Wu)
+                unif = Wl + (Wu - Wl) * rng.random((k, pieces, p))
+                wv = np.where((rng.random(k) < 0.5)[:, None, None], corner, unif)
+                if robust:
+                    what = wv                                        # the abstract flow sees the same w(·)
+                else:  # grid coupling: ŵ a neighbour grid value held over the period, and the real w(s)
+                    #     within ε̃ + χ̃ s of it (the neighbour's relation at the sample and its speed)
+                    what = np.broadcast_to((wl + (wu - wl) * rng.random((k, p)))[:, None, :], wv.shape)
+                    t_end = tau * (np.arange(pieces) + 1) / pieces
+                    spread = nb_eps[None, None, :] + nb_chi[None, None, :] * t_end[None, :, None]
+                    wv = np.clip(what + spread * (2 * rng.random(wv.shape) - 1), Wl, Wu)
+            else:
+                wv = what = np.zeros((k, pieces, 0))
+            z = xh.copy()
+            q = x.copy()
+            mm = margin(region, q)
+            bad = np.zeros(k, bool)
+            for j in range(dense + 1):
+                if j:
+                    wj = wv[:, (j - 1) * pieces // dense]
+                    zj = what[:, (j - 1) * pieces // dense]
+                    if sysm.is_affine:
+                        q = q @ Fd.T + np.hstack([uu, wj, np.ones((k, 1))]) @ Gd.T
+                        z = z @ Fd.T + np.hstack([uu, zj, np.ones((k, 1))]) @ Gd.T
+                    else:
+                        q = _rk4(sysm.fn_batch, q, uu, wj, tau / dense, 1)
+                        z = _rk4(sysm.fn_batch, z, uu, zj, tau / dense, 1)
+                    mj = margin(region, q)
+                    mm = np.minimum(mm, mj)
+                else:
+                    mj = mm
+                edge = np.flatnonzero(mj <= 0)       # margin 0 is unsafe only for an open part: ask the set
+                if edge.size:
+                    bad[edge] |= ~region.contains(q[edge])
+            lo, hi, ok = _decode(ab, s, ui)
+            # the abstract centre's successor must snap into the post (every grid point within η is in it)
+            a = np.ceil((z - grid.eta - grid.first) / grid.spacing + _TOL)
+            b = np.floor((z + grid.eta - grid.first) / grid.spacing - _TOL)
+            snap_bad = ~ok | ~np.all((lo <= a) & (hi >= b), axis=1)
+            # the real successor must have a related stored post point: search post ∩ the relation box of q
+            clo = np.maximum(lo, np.ceil((q - rho0 - grid.first) / grid.spacing - _TOL).astype(np.int64))
+            chi_ = np.minimum(hi, np.floor((q + rho0 - grid.first) / grid.spacing + _TOL).astype(np.int64))
+            width = np.maximum(chi_ - clo + 1, 0)
+            wmax = width.max(axis=0)
+            offs = np.stack(np.meshgrid(*[np.arange(w) for w in wmax], indexing="ij"), -1).reshape(-1, n)
+            best = np.full(k, np.inf)
+            for o in np.array_split(offs, max(1, offs.shape[0] // 32)):
+                cand = clo[:, None, :] + o[None]
+                inbox = np.all(cand <= chi_[:, None, :], axis=2)
+                e = q[:, None, :] - (grid.first + grid.spacing * cand)
+                v = np.sqrt(np.sum((e @ cert.P) * e, axis=2))
+                best = np.minimum(best, np.where(inbox, v, np.inf).min(axis=1))
+            post_bad = ~ok | (best > aeps * (1 + 1e-9))
+            c["post_samples"] += k
+            c["post_fail"] += int(post_bad.sum())
+            c["snap_fail"] += int(snap_bad.sum())
+            c["tube_samples"] += k
+            c["tube_points"] += k * (dense + 1)
+            c["tube_fail"] += int(bad.sum())
+            c["min_margin"] = float(min(c["min_margin"], mm.min()))
+            done += k
+        counts[name] = c
+    return Falsification(counts, time.perf_counter() - t0, {"samples": samples, "pieces": pieces, "dense": dense})

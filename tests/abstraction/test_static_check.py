@@ -1,0 +1,157 @@
+"""Static verification of every controlled pair (abstraction.verification), issue 7 §5.
+
+It must pass on sound controllers and fail on the mutations a weak simulation let through: the
+inter-sample tube mask removed from synthesis (safety only at sampling instants), one stored post
+shrunk (the synthesis' own inclusion test still holds — only an independent post catches it), one
+post grown into losing states.  The falsification samples the same guarantees on the real ODE; the
+million-sample version is slow-marked.
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from models import small_pair_controllers
+
+from abstraction.closedloop import NetworkControllers
+from abstraction.verification import _abs_integral_upper, falsify, margin, static_check
+from designer.linear import robust_input_gain
+from designer.spec import BoxSet, Ellipsoid, Intersection, Polytope, Union
+
+
+@pytest.fixture(scope="module")
+def ctrls():
+    return small_pair_controllers()
+
+
+def _with_abstraction(ctrls, loc, ab):
+    """The same controllers with the shared abstraction of ``loc`` replaced (copies share it)."""
+    new = dataclasses.replace(loc, abstraction=ab)
+    return NetworkControllers(ctrls.network, ctrls.design, tuple(new if lc is loc else lc for lc in ctrls.locals),
+                              ctrls.stats)
+
+
+def test_sound_controllers_pass_every_pair(ctrls):
+    st = static_check(ctrls)
+    assert st.ok, st.status
+    loc = ctrls.distinct[0]
+    c = loc.controller
+    sc = st.subsystems[0]
+    # every winning state's reach pair and every invariant state's safety pair, deduplicated
+    assert sc.reach_pairs == int((c.winning & (c.steps > 0)).sum())
+    assert sc.safety_pairs == int(c.invariant.sum())
+    assert max(sc.reach_pairs, sc.safety_pairs) <= st.pairs_checked == st.pairs_ok <= sc.reach_pairs + sc.safety_pairs
+    assert st.status.startswith(f"static check: {st.pairs_ok} of {st.pairs_checked} pairs (")
+    assert all(v == 0 for v in sc.failed.values()) and not st.failures
+    assert 0 < st.min_tube_clearance < 1 and 0 < st.relation_ratio <= 1
+    assert sc.methods["posts"].startswith("exact affine flow")
+    json.dumps(st.to_dict())
+
+
+def test_mutation_tube_mask_removed_fails(ctrls):
+    bad = small_pair_controllers(tube_mask=False)
+    st = static_check(bad)
+    assert not st.ok and st.pairs_ok < st.pairs_checked
+    failed = st.subsystems[0].failed
+    assert failed["tube"] > 0 and failed["tube"] == st.pairs_checked - st.pairs_ok
+    assert all(v == 0 for k, v in failed.items() if k != "tube")     # posts and combinatorics still hold
+    assert "FAILED" in st.status and "the inter-sample tube leaves the safe set" in st.failures[0]
+
+
+def _reach_pair(loc):
+    c, ab = loc.controller, loc.abstraction
+    s = np.flatnonzero(c.winning & (c.steps > 0))
+    u = c.choice[s]
+    lo, hi, _ = ab.post_box(s, u)
+    j = int(np.flatnonzero(np.any(hi > lo, axis=1))[0])
+    sl = int(ab.slice_of(ab.states.multi_index(s[j:j + 1]))[0])
+    return sl, int(u[j]), lo[j], hi[j]
+
+
+def test_mutation_one_post_shrunk_fails(ctrls):
+    loc = ctrls.distinct[0]
+    ab = loc.abstraction
+    sl, u, lo, hi = _reach_pair(loc)
+    k = int(np.argmax(hi - lo))
+    new_hi = ab.hi.copy()
+    new_hi[sl, u, k] -= 1                              # still inside the winning set: synthesis can't tell
+    st = static_check(_with_abstraction(ctrls, loc, dataclasses.replace(ab, hi=new_hi)))
+    assert not st.ok
+    failed = st.subsystems[0].failed
+    assert failed["post too small"] >= 1 and failed["reach"] == 0 and failed["tube"] == 0
+    assert any("misses grid points within η" in f for f in st.failures)
+
+
+def test_mutation_post_grown_into_losing_states_fails(ctrls):
+    loc = ctrls.distinct[0]
+    ab = loc.abstraction
+    sl, u, lo, hi = _reach_pair(loc)
+    new_lo = ab.lo.copy()
+    new_lo[sl, u, 0] = 0                               # down to the grid's edge: outside the domain
+    st = static_check(_with_abstraction(ctrls, loc, dataclasses.replace(ab, lo=new_lo)))
+    failed = st.subsystems[0].failed
+    assert not st.ok and failed["reach"] >= 1 and failed["post too small"] == 0
+
+
+def test_margin_is_the_exact_clearance(rng):
+    box = BoxSet([-1.0, -2.0], [2.0, 1.0])
+    obst = BoxSet([0.0, -0.5], [0.5, 0.5])
+    poly = Polytope([[1.0, 2.0], [-1.0, 0.5]], [1.5, 1.0])
+    for s in (box, ~obst, box & ~obst, Union((box & ~obst, obst)), poly, Intersection((poly, ~obst))):
+        x = rng.uniform(-3, 3, (400, 2))
+        r = rng.uniform(0, 0.3, (400, 2))
+        m = margin(s, x, r)
+        inside = m > 1e-9
+        assert inside.any() and (~inside).any()
+        assert np.all(s.contains_ball(x[inside], r[inside] + (m[inside] - 1e-9)[:, None]))
+        ok = np.all(r + m[:, None] + 1e-9 >= 0, axis=1)   # a larger box (radius still ≥ 0) is not inside
+        assert not np.any(s.contains_ball(x[ok], r[ok] + (m[ok] + 1e-9)[:, None])), s
+    e = Ellipsoid.ball([0.0, 0.0], 1.0)                 # bisection: errs low, never claims room that is not there
+    x = rng.uniform(-0.6, 0.6, (200, 2))
+    m = margin(e, x)
+    a, b = np.abs(x).T                                  # the box's far corner on the circle: (a+δ)² + (b+δ)² = 1
+    exact = (-(a + b) + np.sqrt((a + b) ** 2 - 2 * (a * a + b * b - 1))) / 2
+    assert np.all(m <= exact + 1e-12) and np.all(m >= exact - 1e-9)
+
+
+def test_abs_integral_bound_is_rigorous_and_tight():
+    A = np.array([[-1.0, 1.0], [-1.0, -1.0]])
+    E = np.array([[0.0], [0.3]])
+    tau = 0.15
+    s = (np.arange(20000) + 0.5) * tau / 20000         # midpoint reference of ∫|e^{As}E|ds, e^{As} = V e^{Λs} V⁻¹
+    lam, V = np.linalg.eig(A)
+    G = ((V[None] * np.exp(lam[None] * s[:, None])[:, None, :]) @ np.linalg.solve(V, E)).real
+    ref = np.abs(G).sum(axis=0) * tau / s.size
+    up = _abs_integral_upper(A, E, tau, 4096)[-1]
+    assert np.all(up >= ref * (1 - 1e-9)) and np.all(up <= ref * (1 + 1e-5) + 1e-12)
+    # the abstraction's own bound encloses it too (posts computed either way agree)
+    assert np.all(robust_input_gain(A, E, tau) >= ref * (1 - 1e-9))
+
+
+def test_falsification_small(ctrls):
+    f = falsify(ctrls, samples=20000, seed=1)
+    assert f.ok, f.status
+    c = f.counts["a"]
+    assert c["post_samples"] == c["tube_samples"] == 20000 and c["tube_points"] == 20000 * 65
+    assert 0 < c["min_margin"]
+    bad = falsify(small_pair_controllers(tube_mask=False), samples=20000, seed=1)
+    assert not bad.ok and bad.counts["a"]["tube_fail"] > 0 and bad.counts["a"]["post_fail"] == 0
+
+
+@pytest.mark.slow
+def test_falsification_million_samples_cascade():
+    """≥ 10⁶ samples per guarantee and distinct subsystem of the paper's cascade: related real
+    successors in the stored post (relation + post), the abstract centre's successor snapping into
+    it (post), and 65·10⁶ dense-time states in the safe set (tube)."""
+    from abstraction.pipeline import RunOptions, run
+    from designer import cascade
+
+    ctrls = run(cascade(1), options=RunOptions(), stop_after="synthesize").controllers
+    st = static_check(ctrls)
+    assert st.ok, st.status
+    f = falsify(ctrls, samples=10**6, seed=7)
+    print(f.status, f.counts)
+    assert f.ok, f.status
+    for c in f.counts.values():
+        assert c["post_samples"] >= 10**6 and c["tube_points"] >= 10**6 and c["min_margin"] > 0
