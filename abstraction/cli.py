@@ -416,7 +416,7 @@ def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth
 def verify_cmd(out: Path = typer.Argument(..., help="directory written by `dbsynth run`"),
                rebuild: bool = typer.Option(False, "--rebuild", help="also rebuild the abstractions from the model, "
                                             "compare the controllers' keys and re-simulate the closed loop"),
-               runs: int = typer.Option(5, help="random initial states per subsystem (with --rebuild)"),
+               runs: Optional[int] = typer.Option(None, help="closed-loop runs with --rebuild (default: as `run`)"),
                seed: int = typer.Option(1, help="random seed (with --rebuild, >= 0)")) -> None:
     """Check a saved output: file and array digests, model and design keys (< 1 s); --rebuild re-checks all."""
     _check_ranges(runs=(runs, 1), seed=(seed, 0))
@@ -497,7 +497,7 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     design = Design(tuple(net.names), float(d["tau"]), eps, om, eta, eb.eta, groups, cert,
                     {n: "" for n in net.names}, sizes, [], d["coupling"], {})
     loaded = synthesize_network(net, design, controllers=ctrls)
-    return simulate(loaded, runs=runs, seed=seed)
+    return simulate(loaded, seed=seed, **({} if runs is None else {"runs": runs}))
 
 
 def _version() -> str:

@@ -114,7 +114,7 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
         raise ValueError(f"subsystem {name!r}: no ReachAvoid spec in network.specs")
     members = np.flatnonzero(design.groups == design.groups[i])
     states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
-    inputs = Grid.from_box(sysm.U.lower, sysm.U.upper, design.omega[i])
+    inputs = Grid.spanning(sysm.U.lower, sysm.U.upper, design.omega[i])  # the bounds are inputs too
     W = network.W(name) if sysm.p else None
     if W is None:
         wl = wu = None
@@ -893,7 +893,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     j = int(np.argmin(m_min_all))
     rec_off = list(np.cumsum([0] + [net.systems[i].n for i in rec])[:-1])
     random_runs = int(rand_of.sum())
-    stats = {"seconds": time.perf_counter() - t0, "tau": tau, "steps": T, "substeps": substeps, "runs": runs,
+    stats = {"seconds": time.perf_counter() - t0, "tau": tau, "time_unit": design.time_unit,
+             "steps": T, "substeps": substeps, "runs": runs,
              "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
              "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
              "interpolated_subintervals": integ.interpolated,

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from designer.errors import UserError
-from designer.model import GRID_TOL, grid_index_range
+from designer.model import GRID_TOL, grid_index_range, spanning_counts
 
 __all__ = ["Grid", "SizeError"]
 
@@ -55,6 +55,20 @@ class Grid:
             )
         shape = tuple(int(v) for v in (k1 - k0 + 1))
         return cls(lo, hi, eta, k0 * h, shape)
+
+    @classmethod
+    def spanning(cls, lower, upper, radius) -> "Grid":
+        """The uniform grid from ``lower`` to ``upper`` with both bounds as grid points and covering
+        radius (its ``eta``) at most ``radius`` per axis — the input grids, so that every input
+        bound is usable (:func:`designer.model.spanning_counts` gives the counts)."""
+        lo = np.asarray(lower, float).reshape(-1)
+        hi = np.asarray(upper, float).reshape(-1)
+        r = np.broadcast_to(np.asarray(radius, float), lo.shape).copy()
+        if np.any(r <= 0) or not np.all(np.isfinite(r)):
+            raise ValueError(f"grid: the covering radius must be positive and finite on every axis, got {r}")
+        k = spanning_counts(lo, hi, r)
+        eta = np.where(k > 1, (hi - lo) / (2 * np.maximum(k - 1, 1)), r)
+        return cls(lo, hi, eta, lo.copy(), tuple(int(v) for v in k))
 
     # -- sizes -------------------------------------------------------------------------------------
     @property

@@ -31,10 +31,14 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import sys
 
 import matplotlib
 
-matplotlib.use("Agg")
+# files only, no windows — but leave a backend the user chose (Jupyter's inline one, MPLBACKEND) alone
+if not os.environ.get("MPLBACKEND") and "ipykernel" not in sys.modules:
+    matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -359,7 +363,7 @@ def _times(result):
     T = result.samples.shape[1] - 1
     step = float(tau) if tau else 1.0
     return (np.arange(T + 1) * step, np.linspace(0.0, T * step, result.dense.shape[1]),
-            "t [s]" if tau else "sample")
+            f"t [{stats.get('time_unit', 's')}]" if tau else "sample")
 
 
 def _check_max(max_panels: int) -> None:

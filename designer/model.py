@@ -24,7 +24,7 @@ import numpy as np
 from .errors import UserError
 from .npfun import NumpyFunction
 
-__all__ = ["Box", "ControlSystem", "Network", "ModelError", "grid_index_range"]
+__all__ = ["Box", "ControlSystem", "Network", "ModelError", "grid_index_range", "spanning_counts"]
 
 
 class ModelError(UserError, ValueError):
@@ -70,6 +70,14 @@ class Box:
         k0, k1 = grid_index_range(self.lower, self.upper, eta)
         return int(np.prod(np.maximum(k1 - k0 + 1, 0)))
 
+    def spanning_counts(self, radius) -> np.ndarray:
+        """Points per axis of the grid that spans the box bounds with covering radius ≤ ``radius``
+        (see :func:`spanning_counts`)."""
+        return spanning_counts(self.lower, self.upper, radius)
+
+    def spanning_size(self, radius) -> int:
+        return int(np.prod(self.spanning_counts(radius)))
+
     def sample(self, rng: np.random.Generator, k: int) -> np.ndarray:
         """``k`` uniform points, shape ``(k, d)``."""
         return rng.uniform(self.lower, self.upper, size=(k, self.dim))
@@ -101,6 +109,20 @@ def grid_index_range(lower, upper, eta) -> tuple[np.ndarray, np.ndarray]:
     hi = np.asarray(upper, float).reshape(-1)
     h = 2 * np.broadcast_to(np.asarray(eta, float), lo.shape)
     return np.ceil(lo / h - GRID_TOL), np.floor(hi / h + GRID_TOL)
+
+
+def spanning_counts(lower, upper, radius) -> np.ndarray:
+    """Points per axis of the uniform grid from ``lower`` to ``upper`` *including both bounds* whose
+    covering radius (half the spacing) is at most ``radius``: ``K = ⌈(upper − lower)/(2·radius)⌉ + 1``
+    (1 on a degenerate axis).  The input grids are of this kind, so a heater can use u = 1 exactly.
+    """
+    lo = np.asarray(lower, float).reshape(-1)
+    hi = np.asarray(upper, float).reshape(-1)
+    r = np.broadcast_to(np.asarray(radius, float), lo.shape)
+    width = hi - lo
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(width > 0, np.ceil(width / (2 * r) - GRID_TOL) + 1, 1)
+    return np.maximum(k, 1).astype(np.int64)
 
 
 def _fname(name: str) -> str:

@@ -318,13 +318,20 @@ def _edge(tau: float, rng: tuple[float, float], src: str, options: "TuningOption
 
 
 def _groups(cert: Certification) -> np.ndarray:
-    """Subsystems with the same structural key (model, X', U', W') share one parameter block.
+    """Subsystems with the same structural key (model, X', U', W') *and the same spec* share one
+    parameter block, one abstraction and one controller.
 
     Each block must satisfy Cor. 1 for *every* member, with ε̃ taken over all members' neighbour
-    blocks, so one abstraction and one controller serve all copies.
+    blocks.  The spec is part of the key because the controller is synthesized for it: two identical
+    rooms with different targets need two controllers (the certificate, which depends only on the
+    model, is still computed once).
     """
+    from .model import _fingerprint
+
+    net = cert.network
     uniq: dict = {}
-    return np.array([uniq.setdefault(s.key, len(uniq)) for s in cert.subsystems])
+    return np.array([uniq.setdefault((s.key, _fingerprint(net.specs.get(n))), len(uniq))
+                     for s, n in zip(cert.subsystems, net.names)])
 
 
 def _spread(cert: Certification, i: int, tau: float, coupling: str) -> np.ndarray:
@@ -572,7 +579,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     for gi, i in enumerate(rows):
         s = net.systems[i]
         n_states = s.X.grid_size(eta[i])
-        n_inputs = s.U.grid_size(om[i])
+        n_inputs = s.U.spanning_size(om[i])  # input grids include their bounds (closedloop)
         r = _spread(cert, i, tau, coupling)
         post = float(np.prod(r / eta[i] + 2))
         pairs = n_states * n_inputs

@@ -84,3 +84,24 @@ def test_inaccurate_infeasible_program_is_diagnosed_not_returned():
     assert "σ_u·ω is the largest" in msg and "enlarge the target" in msg and "[grid]" not in msg
     d = tune(cert, options=TuningOptions(max_inputs=101))
     assert d.sizes["a"]["pairs"] < 1e8 and d.eta[0] > 1e-3
+
+
+def test_identical_systems_with_different_specs_get_their_own_block():
+    """Grouping covers the spec: a shared controller would be built for the first member's spec only."""
+    import casadi as ca
+
+    from designer import BoxSet, ControlSystem, Network, ReachAvoid, certify
+    from designer.tuning import _groups
+
+    def room(name):
+        x, u = ca.SX.sym(f"x_{name}", 2), ca.SX.sym(f"u_{name}")
+        return ControlSystem(name, x, u, ca.SX(0, 1), ca.vertcat(-x[0] + x[1], -x[1] + u), ([-1, -1], [1, 1]),
+                             ([-1], [1]))
+
+    safe = BoxSet([-1, -1], [1, 1])
+    a, b, c = room("a"), room("b"), room("c")
+    specs = {"a": ReachAvoid(BoxSet([0, 0], [.6, .6]), safe), "b": ReachAvoid(BoxSet([-.6, -.6], [0, 0]), safe),
+             "c": ReachAvoid(BoxSet([0, 0], [.6, .6]), safe)}
+    cert = certify(Network((a, b, c), {}, specs))
+    assert _groups(cert).tolist() == [0, 1, 0]
+    assert cert.stats["distinct"] == 1          # the certificate itself is still shared
