@@ -357,80 +357,126 @@ def _target_room(net, name) -> float:
     return float(spec.room(X.lower, X.upper))
 
 
-def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling):
-    import cvxpy as cp
+class _FixedTauProgram:
+    """The geometric program of one coupling mode with τ as *parameters* (DPP): compiled once, then
+    re-solved per τ — the τ scan costs one canonicalization instead of one per point.
 
-    net = cert.network
-    G = int(groups.max()) + 1
-    eps = cp.Variable(G, pos=True)
-    om = cp.Variable(G, pos=True)
-    eta = cp.Variable(G, pos=True)
-    t = cp.Variable(G, pos=True)
-    cons = []
-    lam = arrays["lam"][rows]
-    g = -np.expm1(-lam * tau) / lam
-    I = intersample_factor(lam, tau, opts.intersample)
-    edges = net.edges()
-    nb_pairs = {(int(groups[i]), int(groups[j])) for i, j in edges}
-    if coupling == "grid":
-        for a, b in nb_pairs:
-            cons.append(t[a] >= eps[b])
-    terms = {}
-    obj = 0
-    for gi, i in enumerate(rows):
-        s = net.systems[i]
-        c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
-        # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint)
-        lhs = c["gamma"] * eta[gi] + g[gi] * c["sigma_u"] * om[gi]
-        if coupling == "grid" and c[opts.psi] > 0:
-            lhs = lhs + c[opts.psi] * I[gi]
-        if coupling == "grid" and c["sigma_d"] > 0 and any(a == gi for a, _ in nb_pairs):
-            lhs = lhs + g[gi] * c["sigma_d"] * t[gi]
-        terms[gi] = [lhs <= g[gi] * lam[gi] * c["alpha_lo"] * eps[gi],
-                     c["alpha_hi"] * eta[gi] <= c["alpha_lo"] * eps[gi]]
-        cons += terms[gi]
-        if math.isfinite(room[gi]):
-            cons.append(eps[gi] + eta[gi] <= opts.target_fraction * room[gi])
-        wU = 2 * s.U.radius
-        cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
-        if opts.epsilon_max is not None:
-            cons.append(eps[gi] <= opts.epsilon_max)
-        if opts.eta_max is not None:
-            cons.append(eta[gi] <= opts.eta_max)
-        # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
-        r = _spread(cert, i, tau, coupling)
-        coef = float(np.prod(s.X.radius) * np.prod(s.U.radius))
-        poly = np.array([1.0])  # coefficients of η^{-j}: Π_k (2 + r_k η^{-1})
-        for rk in r:
-            poly = np.convolve(poly, [2.0, rk])
-        n, m = s.n, s.m
-        for j, pj in enumerate(poly):
-            if pj > 0:
-                obj = obj + (coef * pj) * eta[gi] ** (-(n + j)) * om[gi] ** (-m)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    import warnings
+    Everything τ-dependent enters as a positive parameter: g = (1−e^{−λτ})/λ, the inter-sample
+    factor ψ·I(λ, τ), and the coefficients of the predicted-size posynomial (the spread r(τ) of the
+    posts).  Which monomials are present depends only on which r_k are positive, so the program is
+    rebuilt only when that pattern changes.
+    """
 
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below instead
-            prob.solve(gp=True, solver=opts.solver)
-    except (cp.error.SolverError, cp.error.DGPError):
-        return None
-    if prob.status not in ("optimal", "optimal_inaccurate") or eps.value is None:
-        return None
-    if prob.status == "optimal_inaccurate" and not _constraints_hold(cons):
-        # an infeasible program can come back "optimal_inaccurate" with garbage (η ≈ 1e-11): treat
-        # it as infeasible so that the diagnosis names the killing term, not a 10¹⁵ GiB abstraction
-        return None
-    binding = {}
-    for gi in range(G):
-        rel, sur = terms[gi]
-        slack_rel = float(rel.dual_value or 0)
-        slack_sur = float(sur.dual_value or 0)
-        binding[gi] = "η condition (Cor. 1)" if slack_rel >= slack_sur else "surjectivity η ≤ αε/ᾱ"
-        if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
-            binding[gi] += " + target room"
-    return float(prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
+    def __init__(self, cert, groups, opts, rows, room, arrays, coupling, pattern):
+        import cvxpy as cp
+
+        net = cert.network
+        G = int(groups.max()) + 1
+        self.G, self.rows, self.opts, self.room, self.arrays, self.coupling = G, rows, opts, room, arrays, coupling
+        self.cert = cert
+        self.pattern = pattern
+        self.eps = eps = cp.Variable(G, pos=True)
+        self.om = om = cp.Variable(G, pos=True)
+        self.eta = eta = cp.Variable(G, pos=True)
+        t = cp.Variable(G, pos=True)
+        self.g = cp.Parameter(G, pos=True)
+        self.psiI = cp.Parameter(G, pos=True)
+        self.cons = cons = []
+        nb_pairs = {(int(groups[i]), int(groups[j])) for i, j in net.edges()}
+        if coupling == "grid":
+            for a_, b_ in nb_pairs:
+                cons.append(t[a_] >= eps[b_])
+        self.terms, self.coef = {}, []
+        obj = 0
+        lam = arrays["lam"][rows]
+        for gi, i in enumerate(rows):
+            s = net.systems[i]
+            c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
+            # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint)
+            lhs = c["gamma"] * eta[gi] + c["sigma_u"] * self.g[gi] * om[gi]
+            if coupling == "grid" and c[opts.psi] > 0:
+                lhs = lhs + self.psiI[gi]
+            if coupling == "grid" and c["sigma_d"] > 0 and any(a_ == gi for a_, _ in nb_pairs):
+                lhs = lhs + c["sigma_d"] * self.g[gi] * t[gi]
+            self.terms[gi] = [lhs <= (float(lam[gi]) * c["alpha_lo"]) * self.g[gi] * eps[gi],
+                              c["alpha_hi"] * eta[gi] <= c["alpha_lo"] * eps[gi]]
+            cons += self.terms[gi]
+            if math.isfinite(room[gi]):
+                cons.append(eps[gi] + eta[gi] <= opts.target_fraction * room[gi])
+            wU = 2 * s.U.radius
+            cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
+            if opts.epsilon_max is not None:
+                cons.append(eps[gi] <= opts.epsilon_max)
+            if opts.eta_max is not None:
+                cons.append(eta[gi] <= opts.eta_max)
+            # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
+            n, m = s.n, s.m
+            for j in range(len(pattern[gi])):
+                if pattern[gi][j]:
+                    par = cp.Parameter(pos=True)
+                    self.coef.append((gi, j, par))
+                    obj = obj + par * eta[gi] ** (-(n + j)) * om[gi] ** (-m)
+        self.prob = cp.Problem(cp.Minimize(obj), cons)
+
+    @staticmethod
+    def poly(cert, rows, tau, coupling):
+        """Per group, the coefficients of η^{-j} in coef·Π_k (2 + r_k(τ) η^{-1})."""
+        out = []
+        for i in rows:
+            s = cert.network.systems[i]
+            r = _spread(cert, i, tau, coupling)
+            poly = np.array([1.0])
+            for rk in r:
+                poly = np.convolve(poly, [2.0, rk])
+            out.append(float(np.prod(s.X.radius) * np.prod(s.U.radius)) * poly)
+        return out
+
+    def solve(self, tau: float, polys):
+        import warnings
+
+        import cvxpy as cp
+
+        lam = self.arrays["lam"][self.rows]
+        g = -np.expm1(-lam * tau) / lam
+        self.g.value = g
+        psi = np.array([float(self.arrays[self.opts.psi][i]) for i in self.rows])
+        self.psiI.value = np.maximum(psi * intersample_factor(lam, tau, self.opts.intersample), 1e-300)
+        for gi, j, par in self.coef:
+            par.value = polys[gi][j]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below instead
+                self.prob.solve(gp=True, solver=self.opts.solver)
+        except (cp.error.SolverError, cp.error.DGPError):
+            return None
+        eps, om, eta = self.eps, self.om, self.eta
+        if self.prob.status not in ("optimal", "optimal_inaccurate") or eps.value is None:
+            return None
+        if self.prob.status == "optimal_inaccurate" and not _constraints_hold(self.cons):
+            # an infeasible program can come back "optimal_inaccurate" with garbage (η ≈ 1e-11): treat
+            # it as infeasible so that the diagnosis names the killing term, not a 10¹⁵ GiB abstraction
+            return None
+        binding, room, opts = {}, self.room, self.opts
+        for gi in range(self.G):
+            rel, sur = self.terms[gi]
+            slack_rel = float(rel.dual_value or 0)
+            slack_sur = float(sur.dual_value or 0)
+            binding[gi] = "η condition (Cor. 1)" if slack_rel >= slack_sur else "surjectivity η ≤ αε/ᾱ"
+            if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
+                binding[gi] += " + target room"
+        return float(self.prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
+
+
+def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling, programs: dict | None = None):
+    """Optimal (objective, ε, ω, η, binding) at this τ, or None if infeasible; ``programs`` caches the
+    compiled :class:`_FixedTauProgram` per monomial pattern across calls."""
+    polys = _FixedTauProgram.poly(cert, rows, tau, coupling)
+    pattern = tuple(tuple(bool(v > 0) for v in p) for p in polys)
+    programs = {} if programs is None else programs
+    prog = programs.get(pattern)
+    if prog is None:
+        prog = programs[pattern] = _FixedTauProgram(cert, groups, opts, rows, room, arrays, coupling, pattern)
+    return prog.solve(tau, polys)
 
 
 def _constraints_hold(cons, rel: float = 1e-6) -> bool:
@@ -486,11 +532,11 @@ def _search_tau(cert, groups, rows, options, room, arrays, coupling):
     """Log-grid scan of τ, then golden-section refinement; returns (best (τ, result) or None, scan)."""
     lo, hi = options.tau_range
     taus = np.geomspace(lo, hi, options.tau_points) if hi > lo else np.array([lo])
-    scan, cache = [], {}
+    scan, cache, programs = [], {}, {}
 
     def evaluate(tau):
         if tau not in cache:
-            cache[tau] = _solve_fixed_tau(cert, groups, float(tau), options, rows, room, arrays, coupling)
+            cache[tau] = _solve_fixed_tau(cert, groups, float(tau), options, rows, room, arrays, coupling, programs)
             scan.append((float(tau), cache[tau][0] if cache[tau] else float("inf")))
         return cache[tau]
 
