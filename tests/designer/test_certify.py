@@ -163,3 +163,14 @@ def test_strong_coupling_fails_small_gain_naming_rows():
 def test_identical_subsystems_cached():
     cert = certify(cascade(20))
     assert cert.stats["distinct"] == 3 and cert.stats["subsystems"] == 40
+
+
+@pytest.mark.slow
+def test_certificate_inequality_million_samples(rng):
+    """Slow: the δ-ISS inequality of the SDP certificates at 10⁶ samples each (linear and nonlinear)."""
+    _, net = _linear3(rng)
+    cert = certify(net)
+    _falsify_lyapunov(net["lin3"], net.W("lin3"), cert["lin3"], rng, k=1_000_000)
+    pend = _pendulum()
+    cp = certify(pend)
+    _falsify_lyapunov(pend["pend"], pend.W("pend"), cp["pend"], rng, k=1_000_000)

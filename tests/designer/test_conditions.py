@@ -97,3 +97,18 @@ def test_intersample_series_is_an_upper_bound_near_zero():
         got = Fraction(float(intersample_factor(lam, tau, "integrated")))
         assert got >= exact * (1 - Fraction(1, 10**15))  # float rounding of the last ulp only
         assert abs(got - exact) <= exact * Fraction(1, 10**14)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("intersample", ["integrated", "paper"])
+def test_eta_condition_million_samples(intersample, rng):
+    """Slow: Thm. 2's one-step inequality for 10⁶ samples per subsystem, η at its Cor. 1 bound."""
+    net = cascade(2)
+    cert = certify(net)
+    tau, eps, omega = 0.1, 0.7, 0.1
+    eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=tau, epsilon=eps, omega=omega,
+                   intersample=intersample)
+    for name in ("s1_2", "s2_2"):
+        eta = eb.eta[net.index(name)]
+        for _ in range(10):  # 10 × 10⁵ keeps the working set small
+            assert _one_step_violations(cert, net, name, tau=tau, eps=eps, omega=omega, eta=eta, rng=rng) == 0
