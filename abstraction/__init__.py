@@ -7,8 +7,9 @@ The public names are loaded lazily: each comes from its submodule on first acces
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
+
+from designer._lazy import lazy_attributes
 
 if TYPE_CHECKING:  # static analysers see the eager imports
     from designer.linear import flow_operators, robust_input_gain
@@ -49,16 +50,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    """Import the defining submodule on first use (PEP 562), so that e.g. ``import abstraction`` does
-    not pay for cvxpy, scipy.optimize or matplotlib unless a stage that needs them is used."""
-    mod = _WHERE.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(mod, __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)

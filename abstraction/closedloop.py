@@ -30,6 +30,7 @@ from scipy.linalg import expm
 from scipy.ndimage import maximum_filter
 
 from designer.errors import UserError
+from designer.integrate import rk4, rk4_step
 from designer.linear import flow_operators
 from designer.model import Network
 from designer.spec import BoxSet, ReachAvoid
@@ -325,16 +326,13 @@ def _lookahead_margin(sysm, region, X, U, W_lo, W_hi, tau, steps: int = 10) -> n
     Y = np.tile(X, (nw, 1))
     U = np.tile(U, (nw, 1))
     W = np.repeat(np.array(ws).reshape(nw, p), k, axis=0)
-    h = tau / steps
-    f = sysm.fn_batch
     worst = margin(region, Y)
-    for _ in range(steps):
-        k1 = f(Y, U, W)
-        k2 = f(Y + 0.5 * h * k1, U, W)
-        k3 = f(Y + 0.5 * h * k2, U, W)
-        k4 = f(Y + h * k3, U, W)
-        Y = Y + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-        worst = np.minimum(worst, margin(region, Y))
+
+    def track(Z):
+        nonlocal worst
+        worst = np.minimum(worst, margin(region, Z))
+
+    rk4(sysm.fn_batch, Y, U, W, tau, steps, each=track)
     return worst.reshape(nw, k).min(axis=0)
 
 
@@ -510,10 +508,7 @@ class _Integrator:
             if grow is not None:  # |v_i(t)| ≤ |v_i(t_j)| + h‖[A_i E_i]‖∞ e^{‖A‖h}‖v(t_j)‖∞ on the sub-interval
                 vmax = np.abs(k1).max(axis=1, keepdims=True)
                 L = self._speed(k1) + grow[None] * vmax
-            k2 = deriv(x + 0.5 * h * k1, u)
-            k3 = deriv(x + 0.5 * h * k2, u)
-            k4 = deriv(x + h * k3, u)
-            x_new = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+            x_new = rk4_step(lambda y, uu, _w: deriv(y, uu), x, u, None, h, k1=k1)
             k1_new = deriv(x_new, u) if grow is not None else None   # ẋ at the end: next step's k1
             mg, bad = self.margins(x_new)
             unsafe |= bad

@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 from designer.bounds import BoundOptions, enclose, interval_eval
+from designer.integrate import rk4
 from designer.linear import flow_operators, robust_input_gain
 from designer.model import ControlSystem
 
@@ -370,14 +371,7 @@ def _rk4_user_growth(system, X, U, wc, tau, eta, options):
     Xs = np.repeat(X, M, axis=0)
     Us = np.tile(U, (k, 1))
     W = np.broadcast_to(wc, (Xs.shape[0], system.p))
-    h = tau / options.substeps
-    f = system.fn_batch
-    for _ in range(options.substeps):
-        k1 = f(Xs, Us, W)
-        k2 = f(Xs + 0.5 * h * k1, Us, W)
-        k3 = f(Xs + 0.5 * h * k2, Us, W)
-        k4 = f(Xs + h * k3, Us, W)
-        Xs = Xs + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    Xs = rk4(system.fn_batch, Xs, Us, W, tau, options.substeps)
     r = options.growth_bound(np.broadcast_to(eta, Xs.shape).copy(), Us, tau)
     return Xs.reshape(k, M, -1), np.asarray(r).reshape(k, M, -1), np.ones((k, M), bool)
 

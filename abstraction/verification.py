@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from designer.integrate import rk4
 from designer.linear import flow_operators
 from designer.spec import BoxSet, Complement, Intersection, Polytope, Set, Union
 
@@ -342,14 +343,7 @@ def _affine_posts(sysm, grid: Grid, ab, X: np.ndarray, U: np.ndarray, wbox, tau,
 
 
 def _rk4(f, X, U, W, tau, steps):
-    h = tau / steps
-    for _ in range(steps):
-        k1 = f(X, U, W)
-        k2 = f(X + 0.5 * h * k1, U, W)
-        k3 = f(X + 0.5 * h * k2, U, W)
-        k4 = f(X + h * k3, U, W)
-        X = X + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-    return X
+    return rk4(f, X, U, W, tau, steps)
 
 
 def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):

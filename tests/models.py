@@ -42,8 +42,9 @@ def in_post(grid, lo, hi, P, slack=1e-9):
 
 
 def small_pair(coupling: float = 0.2):
-    """Two identical cascade-like systems ``a``, ``b`` coupled through each other's x[1]: one shared,
-    small abstraction (≈ 5600 states × 39 inputs), so closed-loop and static-check tests stay fast."""
+    """Two identical cascade-like systems ``a``, ``b`` coupled through each other's x[1], with different
+    targets (so two controllers, on one certificate); small abstractions (≈ 5600 states × 39 inputs)
+    keep the closed-loop and static-check tests fast."""
     from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, ReachAvoid
 
     A = ca.DM([[-1.0, 1.0], [-1.0, -1.0]])

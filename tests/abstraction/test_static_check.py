@@ -41,7 +41,11 @@ def test_sound_controllers_pass_every_pair(ctrls):
     # every winning state's reach pair and every invariant state's safety pair, deduplicated
     assert sc.reach_pairs == int((c.winning & (c.steps > 0)).sum())
     assert sc.safety_pairs == int(c.invariant.sum())
-    assert max(sc.reach_pairs, sc.safety_pairs) <= st.pairs_checked == st.pairs_ok <= sc.reach_pairs + sc.safety_pairs
+    # a and b have different targets, hence one controller each (the spec is part of the group key)
+    assert len(st.subsystems) == len(ctrls.distinct) == 2
+    lo = sum(max(x.reach_pairs, x.safety_pairs) for x in st.subsystems)
+    hi = sum(x.reach_pairs + x.safety_pairs for x in st.subsystems)
+    assert lo <= st.pairs_checked == st.pairs_ok <= hi
     assert st.status.startswith(f"static check: {st.pairs_ok} of {st.pairs_checked} pairs (")
     assert all(v == 0 for v in sc.failed.values()) and not st.failures
     assert 0 < st.min_tube_clearance < 1 and 0 < st.relation_ratio <= 1
@@ -53,9 +57,10 @@ def test_mutation_tube_mask_removed_fails(ctrls):
     bad = small_pair_controllers(tube_mask=False)
     st = static_check(bad)
     assert not st.ok and st.pairs_ok < st.pairs_checked
-    failed = st.subsystems[0].failed
-    assert failed["tube"] > 0 and failed["tube"] == st.pairs_checked - st.pairs_ok
-    assert all(v == 0 for k, v in failed.items() if k != "tube")     # posts and combinatorics still hold
+    tube = sum(x.failed["tube"] for x in st.subsystems)
+    assert all(x.failed["tube"] > 0 for x in st.subsystems) and tube == st.pairs_checked - st.pairs_ok
+    for x in st.subsystems:                                          # posts and combinatorics still hold
+        assert all(v == 0 for k, v in x.failed.items() if k != "tube")
     assert "FAILED" in st.status and "the inter-sample tube leaves the safe set" in st.failures[0]
 
 

@@ -60,9 +60,8 @@ def _one_step_violations(cert, net, name, *, tau, eps, omega, eta, rng, k=100_00
     return int(np.sum(V + c.gamma * eta > c.alpha_lo * eps * (1 + 1e-12)))
 
 
-@pytest.mark.parametrize("intersample", ["integrated", "paper"])
-def test_eta_bound_keeps_relation_on_real_flow(intersample, rng):
-    """Thm. 2: V(q', z) + γη ≤ αε for 10⁵ worst-case-style samples, with η at its bound."""
+def _check_eta_bound(intersample, rng, repeats):
+    """η at its Cor. 1 bound on the cascade (N = 2): no one-step violation in ``repeats`` × 10⁵ samples."""
     net = cascade(2)
     cert = certify(net)
     tau, eps, omega = 0.1, 0.7, 0.1
@@ -71,7 +70,14 @@ def test_eta_bound_keeps_relation_on_real_flow(intersample, rng):
     for name in ("s1_2", "s2_2"):
         eta = eb.eta[net.index(name)]
         assert eta > 0
-        assert _one_step_violations(cert, net, name, tau=tau, eps=eps, omega=omega, eta=eta, rng=rng) == 0
+        for _ in range(repeats):  # 10⁵ at a time keeps the working set small
+            assert _one_step_violations(cert, net, name, tau=tau, eps=eps, omega=omega, eta=eta, rng=rng) == 0
+
+
+@pytest.mark.parametrize("intersample", ["integrated", "paper"])
+def test_eta_bound_keeps_relation_on_real_flow(intersample, rng):
+    """Thm. 2: V(q', z) + γη ≤ αε for 10⁵ worst-case-style samples, with η at its bound."""
+    _check_eta_bound(intersample, rng, 1)
 
 
 def test_falsification_has_teeth(rng):
@@ -103,12 +109,4 @@ def test_intersample_series_is_an_upper_bound_near_zero():
 @pytest.mark.parametrize("intersample", ["integrated", "paper"])
 def test_eta_condition_million_samples(intersample, rng):
     """Slow: Thm. 2's one-step inequality for 10⁶ samples per subsystem, η at its Cor. 1 bound."""
-    net = cascade(2)
-    cert = certify(net)
-    tau, eps, omega = 0.1, 0.7, 0.1
-    eb = eta_bound(cert.arrays(), net.names, net.edges(), tau=tau, epsilon=eps, omega=omega,
-                   intersample=intersample)
-    for name in ("s1_2", "s2_2"):
-        eta = eb.eta[net.index(name)]
-        for _ in range(10):  # 10 × 10⁵ keeps the working set small
-            assert _one_step_violations(cert, net, name, tau=tau, eps=eps, omega=omega, eta=eta, rng=rng) == 0
+    _check_eta_bound(intersample, rng, 10)

@@ -1,0 +1,24 @@
+"""PEP 562 lazy attributes for a package's ``__init__``: each public name is imported from its
+submodule on first access, so ``import designer`` / ``import abstraction`` stay light."""
+
+from __future__ import annotations
+
+import importlib
+
+
+def lazy_attributes(package: str, where: dict[str, str], public: list[str]):
+    """``(__getattr__, __dir__)`` for ``package``: ``where`` maps a public name to its submodule."""
+
+    def __getattr__(name: str):
+        mod = where.get(name)
+        if mod is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        module = importlib.import_module(package)
+        value = getattr(importlib.import_module(mod, package), name)
+        setattr(module, name, value)
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted(set(vars(importlib.import_module(package))) | set(public))
+
+    return __getattr__, __dir__
