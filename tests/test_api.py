@@ -27,3 +27,14 @@ def test_loading_a_controller_imports_no_solver_stack():
             "print(sorted(m for m in ('cvxpy', 'matplotlib', 'numba', 'scipy.optimize') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_abstraction_path_stays_light():
+    """Issue 10: the abstraction/synthesis path imports no solver, plotting or CLI stack (≤ 120 MiB)."""
+    code = ("import sys, resource; from abstraction import abstract, solve_safety, solve_reach_avoid, Grid, "
+            "cell_mask, AbstractionOptions; import abstraction.transitions, abstraction.synthesis; "
+            "print(sorted(m for m in ('cvxpy', 'matplotlib', 'typer', 'rich', 'scipy.optimize') if m in sys.modules), "
+            "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("]")
+    assert out[0].strip() == "["
+    assert int(out[1]) <= 120
