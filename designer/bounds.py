@@ -488,9 +488,63 @@ def _rule(op, a_lo, a_hi, b_lo, b_hi, flags: _Flags):
         flags.add(possibly, surely, "pow of a base in {} to an exponent in {} ({q}a negative base to a "
                   "non-integer power)", a_lo, a_hi, b_lo, b_hi)
         return lo, hi
+    if op in _PIECEWISE:
+        return _piecewise(op, a_lo, a_hi, b_lo, b_hi)
     raise UnsupportedOperation(f"no interval rule for CasADi operation {_NAMES.get(op, op)}: dbsynth cannot bound "
                                "this model soundly — rewrite that part of f (or give P / a growth bound)")
 
+
+def _truth(lo, hi):
+    """(surely true, surely false) of a value in [lo, hi] used as a condition (true ⇔ ≠ 0)."""
+    return (lo > 0) | (hi < 0), (lo == 0) & (hi == 0)
+
+
+def _bool_iv(yes, no):
+    """[1, 1] where surely true, [0, 0] where surely false, [0, 1] otherwise."""
+    return np.where(yes, 1.0, 0.0), np.where(no, 0.0, 1.0)
+
+
+def _piecewise(op, a_lo, a_hi, b_lo, b_hi):
+    """Comparisons, logic, if_else_zero, floor, ceil and sign: exact images of intervals.
+
+    These are monotone (floor, ceil, sign) or two-valued, so the image of [lo, hi] is decided by the
+    endpoints; an undecided condition gives {0, 1}, hence the hull [0, 1] — and ``if_else_zero(c, x)``
+    with an undecided c gives the hull of 0 and x.  CasADi's switched models (``if_else(u == 1, f1,
+    f2)`` on U' = [1, 2]) get the hull of both modes, a sound common enclosure.
+    """
+    O = ca
+    if op == O.OP_FLOOR:
+        return np.floor(a_lo), np.floor(a_hi)
+    if op == O.OP_CEIL:
+        return np.ceil(a_lo), np.ceil(a_hi)
+    if op == O.OP_SIGN:
+        return np.sign(a_lo), np.sign(a_hi)
+    if op == O.OP_NOT:
+        yes, no = _truth(a_lo, a_hi)
+        return _bool_iv(no, yes)
+    if op == O.OP_LT:
+        return _bool_iv(a_hi < b_lo, a_lo >= b_hi)
+    if op == O.OP_LE:
+        return _bool_iv(a_hi <= b_lo, a_lo > b_hi)
+    if op in (O.OP_EQ, O.OP_NE):
+        same = (a_lo == a_hi) & (b_lo == b_hi) & (a_lo == b_lo)
+        apart = (a_hi < b_lo) | (b_hi < a_lo)
+        return _bool_iv(same, apart) if op == O.OP_EQ else _bool_iv(apart, same)
+    ya, na = _truth(a_lo, a_hi)
+    if op == O.OP_IF_ELSE_ZERO:   # a ? b : 0
+        lo = np.where(ya, b_lo, np.where(na, 0.0, np.minimum(b_lo, 0.0)))
+        hi = np.where(ya, b_hi, np.where(na, 0.0, np.maximum(b_hi, 0.0)))
+        return lo, hi
+    yb, nb = _truth(b_lo, b_hi)
+    if op == O.OP_AND:
+        return _bool_iv(ya & yb, na | nb)
+    if op == O.OP_OR:
+        return _bool_iv(ya | yb, na & nb)
+    raise AssertionError(op)  # pragma: no cover - _PIECEWISE lists exactly the cases above
+
+
+_PIECEWISE = {ca.OP_FLOOR, ca.OP_CEIL, ca.OP_SIGN, ca.OP_NOT, ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE,
+              ca.OP_IF_ELSE_ZERO, ca.OP_AND, ca.OP_OR}
 
 _BINARY = {ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_DIV, ca.OP_FMIN, ca.OP_FMAX, ca.OP_POW, ca.OP_CONSTPOW,
            ca.OP_ATAN2, ca.OP_HYPOT, ca.OP_FMOD, ca.OP_REMAINDER, ca.OP_COPYSIGN, ca.OP_LT, ca.OP_LE, ca.OP_EQ,

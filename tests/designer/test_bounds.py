@@ -67,8 +67,11 @@ def test_trig_extrema_detected():
 
 def test_unsupported_operation_is_named():
     x = ca.SX.sym("x")
-    with pytest.raises(UnsupportedOperation, match="OP_FLOOR"):
-        interval_eval(ca.Function("g", [x], [ca.floor(x)]), [0.0], [1.0])
+    with pytest.raises(UnsupportedOperation, match="OP_ERF"):
+        interval_eval(ca.Function("g", [x], [ca.erf(x)]), [0.0], [1.0])
+    # floor has an exact rule now: the image of [0, 1] is {0, 1}
+    lo, hi = interval_eval(ca.Function("g", [x], [ca.floor(x)]), [0.0], [1.0])
+    assert (float(np.ravel(lo)[0]), float(np.ravel(hi)[0])) == (0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -241,18 +241,39 @@ def test_tan_never_misses_a_pole(n):
 x = ca.SX.sym("x")
 y = ca.SX.sym("y")
 UNSUPPORTED = {
-    "OP_FLOOR": ca.floor(x), "OP_CEIL": ca.ceil(x), "OP_FMOD": ca.fmod(x, y), "OP_SIGN": ca.sign(x),
-    "OP_COPYSIGN": ca.copysign(x, y), "OP_ERF": ca.erf(x), "OP_ERFINV": ca.erfinv(x), "OP_ATAN2": ca.atan2(x, y),
-    "OP_LT": x < y, "OP_LE": x <= y, "OP_EQ": x == y, "OP_NE": x != y, "OP_NOT": ca.logic_not(x),
-    "OP_AND": ca.logic_and(x, y), "OP_OR": ca.logic_or(x, y), "OP_IF_ELSE_ZERO": ca.if_else(x, y, 0),
-    "OP_REMAINDER": ca.remainder(x, y),
+    "OP_FMOD": ca.fmod(x, y), "OP_COPYSIGN": ca.copysign(x, y), "OP_ERF": ca.erf(x), "OP_ERFINV": ca.erfinv(x),
+    "OP_ATAN2": ca.atan2(x, y), "OP_REMAINDER": ca.remainder(x, y),
 }
+# piecewise-constant and switching operations: exact interval images (comparisons give [0, 1] when
+# undecided, if_else the hull of its branches); checked against CasADi at every sample below
+PIECEWISE = {
+    "floor": ca.floor(3 * x), "ceil": ca.ceil(2 * x - y), "sign": ca.sign(x - 1) * y,
+    "lt": (x < y) + 0.5 * (x <= 2 * y), "eq": ca.if_else(y == 1, -x, 2 * x), "ne": (x != y) * x,
+    "logic": ca.logic_and(x > 0.9, ca.logic_or(y < 1.5, ca.logic_not(x - 1))),
+    "switched": ca.if_else(ca.floor(y) == 1, x * x - y, ca.sin(x) + y),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PIECEWISE))
+def test_piecewise_operations_enclose_every_value(name, rng):
+    fn = ca.Function("g", [ca.vertcat(x, y)], [PIECEWISE[name]])
+    for _ in range(300):
+        c = rng.uniform(-2, 3, 2)
+        w = rng.choice([0.0, 1e-9, 0.3, 1.0, 2.5], 2)
+        lo, hi = np.round(c - w, 1), np.round(c + w, 1)   # endpoints on round values hit the switches
+        blo, bhi = interval_eval(fn, lo, hi)
+        pts = np.vstack([rng.uniform(lo, hi, (60, 2)), lo, hi, [lo[0], hi[1]], [hi[0], lo[1]]])
+        vals = np.asarray(fn.map(pts.shape[0])(pts.T), float).ravel()
+        assert blo[0] <= blo[0] <= bhi[0]
+        assert np.all(vals >= blo[0]) and np.all(vals <= bhi[0]), (name, lo, hi, blo, bhi)
+        elo, ehi = enclose(fn, lo, hi)
+        assert np.all(vals >= elo[0]) and np.all(vals <= ehi[0]), (name, lo, hi, elo, ehi)
 
 
 @pytest.mark.parametrize("op", sorted(UNSUPPORTED))
 def test_operations_without_rule_are_rejected(op):
-    # enclose took these for affine (their Jacobian is structurally 0) and returned f(centre): floor on
-    # [0.5, 1.5] gave [1, 1] (CasADi: floor(0.5) = 0), sign and x < y on [−1, 1] gave [0, 0]
+    # no interval rule (yet): refused, never guessed (floor & co. were once taken for affine: their
+    # Jacobian is structurally 0, and f(centre) was returned)
     fn = ca.Function("g", [ca.vertcat(x, y)], [UNSUPPORTED[op]])
     with pytest.raises(UnsupportedOperation, match=op):
         interval_eval(fn, [0.5, 1.0], [1.5, 2.0])
