@@ -188,8 +188,17 @@ class _Progress:
         now = time.time()
         key = stage.split(" ")[0]
         if self.json is not None:
-            self.json.write(json.dumps({"time": round(now, 3), "stage": stage, "done": k + 1, "total": n}) + "\n")
+            rec = {"time": round(now, 3), "stage": stage, "done": k + 1, "total": n} if n else \
+                {"time": round(now, 3), "stage": "message", "message": stage}
+            self.json.write(json.dumps(rec) + "\n")
             self.json.flush()
+        if n == 0:  # a message (e.g. a retry), shown as it happens
+            stamp = time.strftime("%H:%M:%S", time.localtime(now))
+            if self.bar is not None:
+                self.bar.console.print(f"[{stamp}] {stage}", markup=False, highlight=False)
+            else:
+                print(f"[{stamp}] {stage}", file=sys.stderr, flush=True)
+            return
         if self.bar is not None:
             if key not in self.tasks:
                 self.tasks[key] = self.bar.add_task(stage, total=n)

@@ -30,7 +30,7 @@ from .spec import EmptySpecError
 
 __all__ = ["RunOptions", "RunResult", "check_specs", "design_network", "run", "paper_hand_choice"]
 
-Progress = Callable[[str, int, int], None]
+Progress = Callable[[str, int, int], None]  # (stage, done − 1, total); total 0: a one-off message
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,13 @@ class RunResult:
     times: dict
 
 
+def _note(log: list[str], progress: Progress | None, msg: str) -> None:
+    """A log line that is also shown as it happens (``progress(msg, 0, 0)``: a message, not a count)."""
+    log.append(msg)
+    if progress:
+        progress(msg, 0, 0)
+
+
 def check_specs(network: Network) -> None:
     """Every subsystem needs a spec the pipeline can synthesize for; refuse before any work otherwise."""
     missing = [n for n in network.names if not isinstance(network.specs.get(n), ReachAvoid)]
@@ -103,7 +110,7 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             last_error = exc
             empty_spec = exc
             topt = replace(topt, target_fraction=topt.target_fraction * 0.7)
-            log.append(f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
+            _note(log, progress, f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
             continue
         except EmptyDomain as exc:
             small = [f"{exc.name} (empty)"]
@@ -118,9 +125,9 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)
         new_hi = max(lo, design.tau * options.tau_shrink)
         unit = network.time_unit
-        log.append(f"retry: winning domain below {options.min_domain_fraction:.0%} of the safe set for "
-                   f"{', '.join(small)} at τ = {design.tau:.4g} {unit}; lowering τ's upper limit to "
-                   f"{new_hi:.4g} {unit}")
+        _note(log, progress, f"retry: winning domain below {options.min_domain_fraction:.0%} of the safe set for "
+                             f"{', '.join(small)} at τ = {design.tau:.4g} {unit}; lowering τ's upper limit to "
+                             f"{new_hi:.4g} {unit}")
         if new_hi <= lo * (1 + 1e-12) and design.tau <= lo * (1 + 1e-12):
             break
         topt = replace(topt, tau_cap=new_hi)

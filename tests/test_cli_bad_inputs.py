@@ -96,6 +96,8 @@ def real_output(tmp_path_factory):
     root = tmp_path_factory.mktemp("real")
     rc, _, err = _main(["run", "--pairs", "1", "--out", str(root / "out"), "--runs", "2"])
     assert rc == 0, err
+    # stderr is no terminal: timestamped progress, and the retry is shown when it happens
+    assert "] certify: 1/1" in err and "] retry: winning domain below 20% of the safe set" in err
     return root / "out"
 
 
