@@ -338,18 +338,25 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
             hi_arr[s:s + step] = np.clip(hi, np.iinfo(itype).min, np.iinfo(itype).max)
         method = "linear (exact flow, expm)"
     else:
-        X = states.first + states.spacing * sl_multi
         if options.growth_bound is not None:
-            c, r, ok = _rk4_user_growth(system, X, U, wc, tau, states.eta, options)
+            def post(X):
+                return _rk4_user_growth(system, X, U, wc, tau, states.eta, options)
             method = f"rk4 ({options.substeps} sub-steps) + user growth bound"
         else:
-            c, r, ok = _euler_enclosure(system, X, U, wl, wu, tau, states, growth, options, relative)
+            post = _euler_enclosure(system, U, wl, wu, tau, states, growth, options, relative)
             method = f"euler enclosure ({options.substeps} sub-steps, interval bounds)"
-        lo, hi = _index_box(states, c, r, relative, sl_multi[:, None, :])
+        # chunks of ≈ chunk_pairs pairs: the working set (centres, radii, the vector field's work
+        # arrays) is bounded by the chunk, not by the grid
         big = np.iinfo(itype).max
-        lo_arr[:] = np.clip(np.where(ok[..., None], lo, big), np.iinfo(itype).min, big)
-        hi_arr[:] = np.clip(np.where(ok[..., None], hi, big), np.iinfo(itype).min, big)
-        valid &= ok
+        # the vector field holds one work array per CasADi instruction: a smaller chunk than the affine path
+        step = max(1, min(options.chunk_pairs, 1 << 18) // max(M, 1))
+        for s in range(0, n_slices, step):
+            src = sl_multi[s:s + step]
+            c, r, ok = post(states.first + states.spacing * src)
+            lo, hi = _index_box(states, c, r, relative, src[:, None, :])
+            lo_arr[s:s + step] = np.clip(np.where(ok[..., None], lo, big), np.iinfo(itype).min, big)
+            hi_arr[s:s + step] = np.clip(np.where(ok[..., None], hi, big), np.iinfo(itype).min, big)
+            valid[s:s + step] &= ok
     key = _content_key(system, states, inputs, tau, options.relation, (wl, wu),
                        f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}|{options.coupling}")
     params = {"tau": tau, "eta": states.eta.tolist(), "omega": inputs.eta.tolist(), "relation": options.relation,
@@ -393,7 +400,9 @@ def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
     return olo, ohi
 
 
-def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
+def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
+    """Set up the derived enclosure once (a-priori box, Jacobian bounds per input); returns
+    ``post(X) -> (c, r, ok)`` for a chunk of source points ``X (k, n)``."""
     n = system.n
     z = ca.vertcat(system.x, system.u, system.w)
     Jx = ca.jacobian(system.f, system.x)
@@ -450,13 +459,7 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     IM = np.empty_like(Mz)
     for j in range(Mz.shape[0]):
         EM[j], IM[j] = flow_operators(Mz[j], np.eye(n), h)
-    k = X.shape[0]
-    c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
-    r = np.broadcast_to(states.eta if growth else 0.0, c.shape).astype(float).copy()
     add = np.einsum("mij,mj->mi", IM, np.einsum("mij,j->mi", Gw, 0.5 * (wu - wl))) + 0.5 * h * h * D  # (M, n)
-    Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
-    Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
-    ok = np.ones((k, Mi), bool)
     # Euler centres must stay where a true flow of length h from them remains inside K.  Along
     # translation-invariant axes f does not depend on the coordinate, so K is unbounded there (and
     # the slice's representative sits at index 0 — a bound there would wrongly depend on it).
@@ -467,10 +470,24 @@ def _euler_enclosure(system, X, U, wl, wu, tau, states: Grid, growth: bool, opti
     # too (⊕ h·F between sub-steps); pairs that leave it are not allowed.
     X_lo = np.where(relative, -np.inf, lo0)
     X_hi = np.where(relative, np.inf, hi0)
+    # the radius does not depend on the source point: one (M, n) recursion serves every chunk
+    r = np.broadcast_to(states.eta if growth else 0.0, (Mi, n)).astype(float).copy()
+    radii = []
     for _ in range(options.substeps):
-        c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
-        r = np.einsum("mij,kmj->kmi", EM, r) + add[None]
-        ok &= np.all((c >= Kin_lo) & (c <= Kin_hi), axis=-1)
-        if not growth:
-            ok &= np.all((c - r - h * F >= X_lo) & (c + r + h * F <= X_hi), axis=-1)
-    return c, r, ok
+        r = np.einsum("mij,mj->mi", EM, r) + add
+        radii.append(r)
+
+    def post(X):
+        k = X.shape[0]
+        c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
+        Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
+        Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
+        ok = np.ones((k, Mi), bool)
+        for rj in radii:
+            c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
+            ok &= np.all((c >= Kin_lo) & (c <= Kin_hi), axis=-1)
+            if not growth:
+                ok &= np.all((c - rj - h * F >= X_lo) & (c + rj + h * F <= X_hi), axis=-1)
+        return c, np.broadcast_to(radii[-1], c.shape), ok
+
+    return post
