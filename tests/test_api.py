@@ -31,10 +31,11 @@ def test_loading_a_controller_imports_no_solver_stack():
 
 def test_abstraction_path_stays_light():
     """Issue 10: the abstraction/synthesis path imports no solver, plotting or CLI stack (≤ 120 MiB)."""
-    code = ("import sys, resource; from abstraction import abstract, solve_safety, solve_reach_avoid, Grid, "
+    # VmHWM (this process's own peak; getrusage's ru_maxrss would carry the forking pytest's over exec)
+    code = ("import sys, re; from abstraction import abstract, solve_safety, solve_reach_avoid, Grid, "
             "cell_mask, AbstractionOptions; import abstraction.transitions, abstraction.synthesis; "
             "print(sorted(m for m in ('cvxpy', 'matplotlib', 'typer', 'rich', 'scipy.optimize') if m in sys.modules), "
-            "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)")
+            "int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1)) // 1024)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("]")
     assert out[0].strip() == "["
     assert int(out[1]) <= 120
