@@ -54,8 +54,9 @@ def _user_frame(tb) -> str:
     pick = None
     for fr in frames:
         f = str(Path(fr.filename).resolve()) if fr.filename and not fr.filename.startswith("<") else fr.filename
-        if f.startswith(ours) or "site-packages" in f or f.startswith(sys.prefix) or f.startswith(sys.base_prefix):
-            continue
+        if (f.startswith("<") or f.startswith(ours) or "site-packages" in f or f.startswith(sys.prefix)
+                or f.startswith(sys.base_prefix)):
+            continue  # generated code (dataclass __init__), dbsynth itself, installed packages
         pick = fr
     if pick is None:
         return ""
@@ -304,15 +305,21 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         _check_log_json(log_json, out_abs)
     t0 = time.perf_counter()
     net = load_model(model, pairs)
-    meta = {"model": model or DEFAULT_MODEL, "pairs": pairs, "runs": opts.runs, "seed": opts.seed,
+    meta = {"model": model or DEFAULT_MODEL, "model_cwd": os.getcwd(), "pairs": pairs, "runs": opts.runs,
+            "seed": opts.seed,
             "max_inputs": opts.tuning.max_inputs, "config": None if config is None else str(config),
             "command": "run" if stop_after == "verify" else "design", "model_key": net.content_key()}
     with staged_output(out, force=force, manifest={"command": meta["command"], "model": meta["model"]}) as stage:
+        import warnings
+
         from abstraction.pipeline import run
         from abstraction.report import write_outputs
 
-        with _Progress(json_log=log_json) as cb:
+        with warnings.catch_warnings(record=True) as caught, _Progress(json_log=log_json) as cb:
+            warnings.simplefilter("always", UserWarning)
             res = run(net, options=opts, progress=cb, stop_after=stop_after)
+        for w in {str(w.message): w for w in caught if issubclass(w.category, UserWarning)}.values():
+            typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)  # one line, no source dump
         meta["seconds"] = time.perf_counter() - t0
         failed = write_outputs(res, stage, meta=meta)
     for f, why, tb in failed:
@@ -472,7 +479,7 @@ def _verify_integrity(out: Path):
         if m.get("coupling") != design["coupling"]:
             raise IntegrityError(f"{path}: records coupling {m.get('coupling')!r}, report.json {design['coupling']!r}")
         ctrls[name] = c
-    net = load_model(meta["model"], meta["pairs"])
+    net = _load_recorded_model(meta)
     if net.content_key() != meta.get("model_key"):
         raise HashMismatch(f"{out}: model {meta['model']!r} has changed since this output was written (its content "
                            "key differs) — rerun `dbsynth run`")
@@ -480,6 +487,19 @@ def _verify_integrity(out: Path):
     summary = (f"integrity: {len(man['files'])} files and {sum(len(c.arrays()) for c in ctrls.values())} arrays of "
                f"{len(ctrls)} controllers match their sha256; model and design keys match ({dt:.2f} s)")
     return summary, rep, ctrls
+
+
+def _load_recorded_model(meta: dict):
+    """The model a saved output names, found as it was found when the output was written: relative
+    model files and modules resolve against the directory ``dbsynth run`` was started in."""
+    model, cwd = meta["model"], meta.get("model_cwd")
+    if cwd:
+        mod, _, fn = model.partition(":")
+        if mod.endswith(".py") and not os.path.isabs(mod):
+            model = f"{os.path.join(cwd, mod)}:{fn}"
+        if cwd not in sys.path:
+            sys.path.insert(0, cwd)
+    return load_model(model, meta["pairs"])
 
 
 def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
@@ -491,7 +511,7 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     from designer.tuning import Design, _groups
 
     meta, d = rep["meta"], rep["design"]
-    net = load_model(meta["model"], meta["pairs"])
+    net = _load_recorded_model(meta)
     cert = certify(net)
     groups = _groups(cert)
     par = d["subsystems"]

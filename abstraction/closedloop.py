@@ -230,7 +230,8 @@ class ClosedLoopResult:
         res = st.get("resolution", 0.0)
         out = (f"closed loop: {verdict} — {R} runs × {N} subsystems ({mix.get('random', R)} random, "
                f"{R - mix.get('random', R)} adversarial starts; successor rules nearest/farthest/worst {rules}; "
-               f"{st.get('steps', 0)} steps ≥ 2× the longest reach bound {st.get('longest_reach', 0)}), "
+               f"{st.get('steps', 0)} steps ≥ max(2× the longest reach bound {st.get('longest_reach', 0)}, "
+               f"{MIN_SAFETY_STEPS})), "
                f"relation violations {self.relation_violations}, safety violations (dense time) "
                f"{self.safety_violations}, unreached {self.unreached}, late {self.late}, domain violations "
                f"{self.domain_violations}, max V/(αε) = {self.max_relation_ratio:.4f}, min distance to unsafe "
@@ -261,6 +262,7 @@ def _layout(net: Network):
 
 RULES = ("nearest", "farthest", "worst")
 POOLS = ("random", "boundary", "near-unsafe", "longest", "tight")
+MIN_SAFETY_STEPS = 40  # periods simulated at least, whatever the reach bounds (the safety phase)
 OFFSETS = ("inside", "edge-field", "edge-expand", "edge-unsafe")
 
 
@@ -711,7 +713,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         x[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
     steps0 = np.stack([loc[groups[i]].controller.steps[qh[:, i]] for i in range(N)], axis=1)  # (R, N)
     longest = int(steps0.max())
-    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, 2)
+    # the safety phase needs a horizon of its own: a pure safety spec has reach bound 0, and "stay in B
+    # forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
+    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS)
 
     def deriv(xv, u):
         dx = np.empty_like(xv)

@@ -88,7 +88,7 @@ def check_manifest(out: Path, *, hashes: bool = True) -> dict:
             raise IntegrityError(f"{p}: listed in {MARKER} but missing — the output is incomplete; rerun `dbsynth run`")
         if hashes and file_sha256(p) != digest:
             raise IntegrityError(f"{p}: content differs from the sha256 recorded when dbsynth wrote it (modified "
-                                 "afterwards) — rerun `dbsynth run`, or `dbsynth verify --rebuild` to re-check it")
+                                 "afterwards) — rerun `dbsynth run`")
     return man
 
 

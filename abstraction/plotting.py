@@ -493,5 +493,5 @@ def design_sizes(design, *, path=None, axes: Axes | None = None):
         ax.semilogy(scan[:, 0], scan[:, 1], "o-")
         ax.axvline(design.tau, color="k", ls=":")
     ax.set_xlabel("τ")
-    ax.set_ylabel("predicted (state, input) pairs")
+    ax.set_ylabel("predicted transitions (the tuner's objective)")
     return _finish(fig, path)

@@ -640,8 +640,9 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         if bytes_ > options.memory_budget:
             raise DesignInfeasible(
                 f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
-                f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — allow fewer inputs "
-                "(max_inputs), a larger ε (epsilon_max) or more memory")
+                f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — enlarge the "
+                "targets (larger ε and η become admissible), shrink X'/U', or raise --memory-budget (fewer inputs "
+                "raise ω and so force a finer η)")
     alternatives = {m: results[m][0][1][0] for m in results}
     alternatives.update({m: reasons[m] for m in reasons})
     unit = getattr(net, "time_unit", "s")

@@ -93,3 +93,20 @@ def test_model_file_path_plain_progress_and_json_log(tmp_path):
     r = _dbsynth("design", "models/plant.py:plant", "--out", "o", "--force", "--log-json", "p.jsonl",
                  "--max-inputs", "41", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+
+
+def test_verify_resolves_the_model_from_where_run_started(tmp_path, monkeypatch):
+    """A relative ``path.py:function`` recorded by `run` is found by `verify` from any directory."""
+    from abstraction.cli import _load_recorded_model
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "tiny.py").write_text(
+        "import casadi as ca\nfrom designer import BoxSet, ControlSystem, Network, ReachAvoid\n"
+        "def net():\n    x, u = ca.SX.sym('x', 1), ca.SX.sym('u')\n"
+        "    s = ControlSystem('t', x, u, ca.SX(0, 1), -x + u, ([-1], [1]), ([-1], [1]))\n"
+        "    return Network((s,), {}, {'t': ReachAvoid(BoxSet([0], [.5]), BoxSet([-1], [1]))})\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    net = _load_recorded_model({"model": "models/tiny.py:net", "model_cwd": str(tmp_path), "pairs": None})
+    assert net.names == ("t",)
