@@ -37,6 +37,25 @@ except ImportError:  # pragma: no cover - numba is a dependency; the numpy engin
 __all__ = ["HAVE_NUMBA", "reach_watch", "reach_fixed_point", "safety_worklist", "safety_fixed_point"]
 
 
+def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
+    """Unravel flat state ``s`` into ``multi`` (in place, C order) and return its slice index (the raveled
+    multi-index on the non-translation-invariant axes)."""
+    r = s
+    for k in range(shape.size - 1, -1, -1):
+        multi[k] = r % shape[k]
+        r //= shape[k]
+    sl = 0
+    for j in range(dep_axes.size):
+        sl += multi[dep_axes[j]] * slice_strides[j]
+    return sl
+
+
+if HAVE_NUMBA:
+    _source_slice = numba.njit(cache=True, nogil=True, inline="always")(_source_slice_py)
+else:  # pragma: no cover
+    _source_slice = _source_slice_py
+
+
 def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, has_allowed,
                     target, within, M, nxt, wid, off):
     n = shape.size
@@ -56,13 +75,7 @@ def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, va
     for s in range(S):
         if not within[s] or target[s]:
             continue
-        r = s
-        for k in range(n - 1, -1, -1):
-            multi[k] = r % shape[k]
-            r //= shape[k]
-        sl = 0
-        for j in range(dep_axes.size):
-            sl += multi[dep_axes[j]] * slice_strides[j]
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
             if not valid[sl, u] or (has_allowed and not allowed[s, u]):
                 continue
@@ -172,13 +185,7 @@ def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_
     for s in range(S):
         if not Z[s]:
             continue
-        r = s
-        for k in range(n - 1, -1, -1):
-            multi[k] = r % shape[k]
-            r //= shape[k]
-        sl = 0
-        for j in range(dep_axes.size):
-            sl += multi[dep_axes[j]] * slice_strides[j]
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
             if not alive[s, u]:
                 continue

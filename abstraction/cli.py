@@ -26,12 +26,12 @@ from typing import Optional
 import typer
 
 from designer.errors import UserError
+from designer.examples import CASCADE_MODEL as DEFAULT_MODEL
 
 app = typer.Typer(add_completion=False, no_args_is_help=False, pretty_exceptions_enable=False,
                   context_settings={"help_option_names": ["-h", "--help"]},
                   help="Compositional abstraction-based controller synthesis with certificates (dbsynth).")
 
-DEFAULT_MODEL = "designer.examples:cascade"
 
 
 class CliError(UserError, ValueError):

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from designer.examples import CASCADE_MODEL as PAPER_MODEL
 from designer.tuning import TAU_LOWER, TAU_UPPER
 
 from .pipeline import RunResult, paper_hand_choice
-
-PAPER_MODEL = "designer.examples:cascade"
 
 __all__ = ["write_outputs", "design_markdown"]
 

@@ -342,10 +342,6 @@ def _affine_posts(sysm, grid: Grid, ab, X: np.ndarray, U: np.ndarray, wbox, tau,
     return np.ceil(a + _TOL).astype(np.int64), np.floor(b - _TOL).astype(np.int64)
 
 
-def _rk4(f, X, U, W, tau, steps):
-    return rk4(f, X, U, W, tau, steps)
-
-
 def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
     """Nonlinear f: index boxes that the post must contain, from RK4 successors of the centre (and of the
     cell's corners for the growth relation) under constant w at the corners and centre of the ŵ box."""
@@ -363,7 +359,7 @@ def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
     hi = np.full(X.shape, -np.inf)
     for w in wpts:
         for o in offs:
-            Y = _rk4(sysm.fn_batch, X + o, U, np.broadcast_to(w, (X.shape[0], p)), tau, 40)
+            Y = rk4(sysm.fn_batch, X + o, U, np.broadcast_to(w, (X.shape[0], p)), tau, 40)
             lo = np.minimum(lo, Y)
             hi = np.maximum(hi, Y)
     a = (lo - grid.eta - grid.first) / grid.spacing
@@ -769,8 +765,8 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
                         q = q @ Fd.T + np.hstack([uu, wj, np.ones((k, 1))]) @ Gd.T
                         z = z @ Fd.T + np.hstack([uu, zj, np.ones((k, 1))]) @ Gd.T
                     else:
-                        q = _rk4(sysm.fn_batch, q, uu, wj, tau / dense, 1)
-                        z = _rk4(sysm.fn_batch, z, uu, zj, tau / dense, 1)
+                        q = rk4(sysm.fn_batch, q, uu, wj, tau / dense, 1)
+                        z = rk4(sysm.fn_batch, z, uu, zj, tau / dense, 1)
                     mj = margin(region, q)
                     mm = np.minimum(mm, mj)
                 else:

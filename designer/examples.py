@@ -14,7 +14,10 @@ import numpy as np
 from .model import Box, ControlSystem, ModelError, Network
 from .spec import BoxSet, Complement, Ellipsoid, Intersection, ReachAvoid
 
-__all__ = ["cascade", "CASCADE_A"]
+__all__ = ["cascade", "CASCADE_A", "CASCADE_MODEL"]
+
+# how the CLI names this example (its default MODEL); the report recognizes the paper's own problem by it
+CASCADE_MODEL = "designer.examples:cascade"
 
 CASCADE_A = np.array([[-1.0, 1.0], [-1.0, -1.0]])
 X1 = Box([-3.2, -3.2], [3.2, 3.2])
