@@ -44,7 +44,8 @@ from designer.model import ControlSystem
 
 from .grid import Grid, SizeError
 
-__all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size"]
+__all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size", "EulerSetup", "euler_setup",
+           "euler_centres"]
 
 _TOL = 1e-9
 Relation = Literal["bisimulation", "growth"]
@@ -400,10 +401,54 @@ def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
     return olo, ohi
 
 
-def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
-    """Set up the derived enclosure once (a-priori box, Jacobian bounds per input); returns
-    ``post(X) -> (c, r, ok)`` for a chunk of source points ``X (k, n)``."""
+@dataclass(frozen=True, eq=False)
+class EulerSetup:
+    r"""The input-independent-of-x part of the derived Euler enclosure (set up once per abstraction).
+
+    ``K_lo, K_hi`` (n,): the a-priori box K = X' ⊕ δ containing every τ-trajectory piece from X'.
+    ``F`` (n,): per-axis sup|f| on K×U×W.  ``F_u_lo, F_u_hi`` (M, n): interval enclosure of f on
+    K×{û}×W per input row.  ``EM, IM`` (M, n, n): e^{Mh} and ∫₀^h e^{Ms}ds of the per-input Metzler
+    bound M.  ``add`` (M, n): the per-step additive error term (∫e^{Ms})G w_r + (h²/2) D.  ``h`` the
+    Euler step τ/substeps.  ``Kin_lo, Kin_hi`` (n,): where an Euler centre may be (a true flow of
+    length h from it stays in K; ±∞ along translation-invariant axes); ``X_lo, X_hi`` (n,): X' (±∞
+    along translation-invariant axes), for the bisimulation check.
+    """
+
+    K_lo: np.ndarray
+    K_hi: np.ndarray
+    F: np.ndarray
+    F_u_lo: np.ndarray
+    F_u_hi: np.ndarray
+    EM: np.ndarray
+    IM: np.ndarray
+    add: np.ndarray
+    h: float
+    substeps: int
+    Kin_lo: np.ndarray
+    Kin_hi: np.ndarray
+    X_lo: np.ndarray
+    X_hi: np.ndarray
+
+    def radii(self, r0) -> np.ndarray:
+        """Radii after each sub-step, ``(substeps, M, n)``, from ``|e_0| ≤ r0`` (η for cells, 0 for points):
+        r_{j+1} = e^{Mh} r_j + add.  They do not depend on the source point."""
+        Mi, n = self.add.shape
+        r = np.broadcast_to(np.asarray(r0, float), (Mi, n)).astype(float).copy()
+        out = np.empty((self.substeps, Mi, n))
+        for j in range(self.substeps):
+            r = np.einsum("mij,mj->mi", self.EM, r) + self.add
+            out[j] = r
+        return out
+
+
+def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.ndarray, tau: float,
+                lower: np.ndarray, upper: np.ndarray, options: AbstractionOptions,
+                relative: np.ndarray) -> EulerSetup:
+    """Set up the derived enclosure on X' = [lower, upper] for the input rows ``U (M, m)`` and the
+    coupling box [wl, wu]: a-priori box, per-input Jacobian bounds and step maps (see module doc)."""
     n = system.n
+    lower = np.asarray(lower, float)
+    upper = np.asarray(upper, float)
     z = ca.vertcat(system.x, system.u, system.w)
     Jx = ca.jacobian(system.f, system.x)
     F_all = ca.Function("enc", [z], [ca.vertcat(ca.vec(ca.densify(Jx)),
@@ -414,7 +459,7 @@ def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options
     # With F(δ) ≈ F₀ + Lδ the least such δ is τF₀/(1 − τL); plain iteration δ ← τF(δ) approaches it
     # only geometrically, so each step overshoots by 25 %: the iterates then pass the fixed point in
     # finitely many steps whenever 1.25·τL < 1, and the check below is exact (no tolerance).
-    lo0, hi0 = states.lower, states.upper
+    lo0, hi0 = lower, upper
     Ulo, Uhi = U.min(0), U.max(0)
     delta = np.zeros(n)
     fx = ca.Function("fz", [z], [system.f])
@@ -470,24 +515,39 @@ def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options
     # too (⊕ h·F between sub-steps); pairs that leave it are not allowed.
     X_lo = np.where(relative, -np.inf, lo0)
     X_hi = np.where(relative, np.inf, hi0)
-    # the radius does not depend on the source point: one (M, n) recursion serves every chunk
-    r = np.broadcast_to(states.eta if growth else 0.0, (Mi, n)).astype(float).copy()
-    radii = []
-    for _ in range(options.substeps):
-        r = np.einsum("mij,mj->mi", EM, r) + add
-        radii.append(r)
+    return EulerSetup(K_lo=Klo, K_hi=Khi, F=F, F_u_lo=olo[:, -n:].copy(), F_u_hi=ohi[:, -n:].copy(),
+                      EM=EM, IM=IM, add=add, h=h, substeps=options.substeps,
+                      Kin_lo=Kin_lo, Kin_hi=Kin_hi, X_lo=X_lo, X_hi=X_hi)
+
+
+def euler_centres(system: ControlSystem, X: np.ndarray, U: np.ndarray, wc: np.ndarray, h: float, substeps: int):
+    """Euler centres of every pair ``X (k, n) × U (M, m)`` with the coupling at ``wc``: yields the
+    centres ``(k, M, n)`` after each of the ``substeps`` steps c ← c + h·f(c, û, w_c)."""
+    n = system.n
+    k, Mi = X.shape[0], U.shape[0]
+    c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
+    Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
+    Wf = np.broadcast_to(np.asarray(wc, float), (k * Mi, system.p))
+    for _ in range(substeps):
+        c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
+        yield c
+
+
+def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
+    """Set up the derived enclosure once (:func:`euler_setup`); returns ``post(X) -> (c, r, ok)`` for a
+    chunk of source points ``X (k, n)``."""
+    es = euler_setup(system, U, wl, wu, tau, states.lower, states.upper, options, relative)
+    Mi = U.shape[0]
+    h, F = es.h, es.F
+    radii = es.radii(states.eta if growth else 0.0)
+    wc = 0.5 * (wl + wu)
 
     def post(X):
-        k = X.shape[0]
-        c = np.repeat(X[:, None, :], Mi, axis=1)           # (k, M, n)
-        Uf = np.broadcast_to(U[None], (k, Mi, U.shape[1])).reshape(-1, U.shape[1])
-        Wf = np.broadcast_to(0.5 * (wl + wu), (k * Mi, p))
-        ok = np.ones((k, Mi), bool)
-        for rj in radii:
-            c = c + h * system.fn_batch(c.reshape(-1, n), Uf, Wf).reshape(k, Mi, n)
-            ok &= np.all((c >= Kin_lo) & (c <= Kin_hi), axis=-1)
+        ok = np.ones((X.shape[0], Mi), bool)
+        for rj, c in zip(radii, euler_centres(system, X, U, wc, h, es.substeps)):
+            ok &= np.all((c >= es.Kin_lo) & (c <= es.Kin_hi), axis=-1)
             if not growth:
-                ok &= np.all((c - rj - h * F >= X_lo) & (c + rj + h * F <= X_hi), axis=-1)
+                ok &= np.all((c - rj - h * F >= es.X_lo) & (c + rj + h * F <= es.X_hi), axis=-1)
         return c, np.broadcast_to(radii[-1], c.shape), ok
 
     return post
