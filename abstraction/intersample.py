@@ -14,6 +14,22 @@ Between sub-samples, as long as the trajectory is in X', ``‖q̇‖ ≤ χ_û :
 component, so ``q(t) ∈ box_j ⊕ χ_û τ/K`` on ``[t_j, t_{j+1}]``.  If every ``box_j ⊕ χ_û τ/K`` lies in
 B ∩ X' (and ``box_K`` does), the trajectory cannot leave B during the period (induction on the first
 exit time).  Pairs that fail are not allowed; the sample-time safe set is then deflated by ε only.
+
+*Nonlinear f* (the same argument with the derived Euler enclosure of :mod:`abstraction.transitions`,
+replacing the paper's global χτ/2).  Let K ⊇ every τ-trajectory piece from X' (the a-priori box of
+:func:`abstraction.transitions.euler_setup`, built here for the *real* coupling box W'), and c_j the
+Euler centres of x̂ under û and w_c with step h = τ/K_s.  Every real trajectory from
+``q(0) ∈ B∞(x̂, ε)`` with any measurable w(·) in W' satisfies ``|q(t_j) − c_j| ≤ r_j`` componentwise,
+where ``r_0 = ε`` and ``r_{j+1} = e^{Mh} r_j + (∫₀^h e^{Ms}ds) G w_r + (h²/2) D`` (M the Metzler bound
+of ∂f/∂x, G ≥ |∂f/∂w|, D ≥ |(∂f/∂x) f| on K×{û}×W'; the error recursion of transitions.py with the
+cell radius replaced by ε), provided every centre stays where a flow of length h stays in K.  On
+``[t_j, t_{j+1}]``, ``q(t) − q(t_j) = ∫ f ∈ [0, h]·[f_lo(û), f_hi(û)]`` (the interval enclosure of f on
+K×{û}×W', per axis and with its sign), so the trajectory lies in the box
+``[c_j − r_j + h·min(0, f_lo), c_j + r_j + h·max(0, f_hi)]``.  If all K_s such boxes lie in B ∩ X', so
+does the whole period's trajectory — the same first-exit induction as above (q(0) ∈ X' holds because
+the j = 0 box, which contains the relation ball, is checked too).  A pair whose centre leaves the
+admissible part of K is not allowed.  Per pair this is as sharp as the post's enclosure and local in
+û: the tube of a slow input is thin even when sup‖f‖ over U' is large.
 """
 
 from __future__ import annotations
@@ -35,20 +51,20 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
     """``(states, inputs)`` bool: the whole inter-sample tube of the pair stays in ``safe ∩ X'``.
 
     ``w_lower, w_upper``: the box of the *real* coupling signal (the neighbours' X' on the coupled
-    components).  Affine systems only (raises ``NotImplementedError`` otherwise — use the χτ/2
-    deflation of :func:`abstraction.spec.abstract_spec` there).
+    components).  Affine f: exact flow operators; nonlinear f: the derived Euler enclosure (module
+    docstring; ``substeps`` Euler steps, the abstraction's default).
     """
-    if not system.is_affine:
-        raise NotImplementedError(f"system {system.name!r} is nonlinear: the tube check is implemented for "
-                                  "affine f; deflate the safe set by χτ/2 instead (abstract_spec(chi_tau_half=...))")
-    A, B, E, c0 = system.affine_matrices
-    n, m, p = system.n, system.m, system.p
+    n, p = system.n, system.p
     wl = np.zeros(p) if w_lower is None else np.asarray(w_lower, float).reshape(p)
     wu = np.zeros(p) if w_upper is None else np.asarray(w_upper, float).reshape(p)
-    wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
     eps = np.broadcast_to(np.asarray(epsilon, float), (n,))
     region = safe & BoxSet(system.X.lower, system.X.upper)
     U = inputs.points()
+    if not system.is_affine:
+        return _nonlinear_allowed(system, states, U, tau, eps, region, wl, wu, substeps, chunk_pairs)
+    A, B, E, c0 = system.affine_matrices
+    m = system.m
+    wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
     # χ_û per input and component: sup over X'×{û}×W' of |f| (exact for affine f)
     fc = U @ B.T + (system.X.center @ A.T + E @ wc + c0)[None]
     chi = np.abs(fc) + (np.abs(A) @ system.X.radius + np.abs(E) @ wr)[None]     # (M, n)
@@ -91,3 +107,54 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
             ok[redo] = good
         out[a:a + X.shape[0]] = ok.reshape(X.shape[0], Mi)
     return out
+
+
+def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: float, eps: np.ndarray,
+                       region: Set, wl: np.ndarray, wu: np.ndarray, substeps: int, chunk_pairs: int) -> np.ndarray:
+    """The nonlinear tube test of the module docstring, chunked over source states."""
+    from .transitions import AbstractionOptions, euler_centres, euler_setup
+
+    n, Mi = system.n, U.shape[0]
+    # no translation-invariant shortcut here: the safe set is not translation-invariant
+    es = euler_setup(system, U, wl, wu, tau, system.X.lower, system.X.upper,
+                     AbstractionOptions(substeps=substeps), np.zeros(n, bool))
+    radii = es.radii(eps)                                   # (K, M, n): r_1 … r_K
+    r_start = np.concatenate([np.broadcast_to(eps, (1, Mi, n)), radii[:-1]])   # r_0 … r_{K−1}
+    drift_lo = es.h * np.minimum(0.0, es.F_u_lo)            # (M, n): how far a sub-step may move down
+    drift_hi = es.h * np.maximum(0.0, es.F_u_hi)
+    wc = 0.5 * (wl + wu)
+    S = states.size
+    out = np.empty((S, Mi), bool)
+    step = max(1, min(chunk_pairs, 1 << 18) // Mi)          # the vector field keeps work arrays per instruction
+    for a in range(0, S, step):
+        X = states.points(np.arange(a, min(a + step, S)))
+        k = X.shape[0]
+        c = np.repeat(X[:, None, :], Mi, axis=1)            # c_0 = x̂
+        ok = np.ones((k, Mi), bool)
+        blo = np.empty((substeps, k, Mi, n))
+        bhi = np.empty_like(blo)
+        for j, nxt in enumerate(euler_centres(system, X, U, wc, es.h, substeps)):
+            blo[j] = c - r_start[j] + drift_lo               # box_j ⊕ the sub-step's drift, with c = c_j
+            bhi[j] = c + r_start[j] + drift_hi
+            c = nxt                                          # c_{j+1}: its error bound needs it in K's core
+            ok &= np.all((c >= es.Kin_lo) & (c <= es.Kin_hi), axis=-1)
+        # 1) the hull of the period's boxes: most pairs pass this one test
+        hlo, hhi = blo.min(0), bhi.max(0)
+        inside = region.contains_ball(((hlo + hhi) / 2).reshape(-1, n), ((hhi - hlo) / 2).reshape(-1, n))
+        inside = inside.reshape(k, Mi)
+        # 2) box by box for the pairs whose hull touches the boundary
+        redo = np.flatnonzero(ok & ~inside)
+        if redo.size:
+            si, ui = np.divmod(redo, Mi)
+            live = np.arange(redo.size)
+            for j in range(substeps - 1, -1, -1):  # the end of the period fails most often: test it first
+                lo_j, hi_j = blo[j, si[live], ui[live]], bhi[j, si[live], ui[live]]
+                live = live[region.contains_ball((lo_j + hi_j) / 2, (hi_j - lo_j) / 2)]
+                if live.size == 0:
+                    break
+            good = np.zeros(redo.size, bool)
+            good[live] = True
+            inside.reshape(-1)[redo] = good
+        out[a:a + k] = ok & inside
+    return out
+

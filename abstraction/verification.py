@@ -25,8 +25,9 @@ distinct subsystem, every pair ``(x̂, choice[x̂])`` on the winning domain (rea
    ``L_j h/2`` encloses the tube on the sub-interval — a bound independent of
    :mod:`abstraction.intersample` (which uses ``χ_û τ/K`` around each sub-sample box).  Sub-samples
    start at 16 per period and are refined ×4 only for the pairs that fail, up to 4096.  Nonlinear f:
-   the paper's envelope, every used state's ``(ρ₀ + χτ/2)``-box in the safe set, with χ cross-checked
-   against a sampled lower bound of sup‖f‖∞;
+   a necessary, sampled test independent of the Euler-enclosure tube that admitted the pair — RK4
+   trajectories from the centre and the axis extremes of the relation set's box under constant w at the
+   corners of W', every sub-step in the safe set ∩ X';
 4. *relation* (affine, a check of the design rather than of a pair) — from a related pair the real and
    the abstract flow keep ``V ≤ ‖P^{1/2}ΦP^{-1/2}‖₂ αε`` (plus, for grid coupling, the coupling
    mismatch ``∫‖P^{1/2}e^{A(τ−s)}E diag(ε̃ + χ̃ s)‖_{∞→2} ds``), and the nearest grid point adds at most
@@ -368,6 +369,44 @@ def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
     return np.ceil(a + 1e-6).astype(np.int64), np.floor(b - 1e-6).astype(np.int64)
 
 
+def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.ndarray, W_lo, W_hi, tau: float,
+                   steps: int = 32, chunk: int = 1 << 15):
+    """Nonlinear f: RK4 trajectories of every pair from the centre and the 2n axis extremes of the relation
+    set's box ``x̂ ± ρ₀``, under constant w at the corners of W' (at most 4, else the centre and the two
+    extreme corners), sampled at ``steps`` sub-steps.  Returns (fail, clearance): a pair fails when a
+    sampled state leaves ``region``; the clearance is the smallest sampled margin.  A necessary test —
+    the sound per-pair tube is :mod:`abstraction.intersample`'s; this one is computed independently of it
+    (RK4, no enclosure) and catches an enclosure that is too small."""
+    n, p = sysm.n, sysm.p
+    offs = [np.zeros(n)] + [sgn * rho0[k] * np.eye(n)[k] for k in range(n) for sgn in (-1.0, 1.0)]
+    if p and 2 ** p <= 4:
+        bits = (np.arange(2 ** p)[:, None] >> np.arange(p)) & 1
+        wpts = list(np.where(bits == 1, W_hi, W_lo))
+    elif p:
+        wpts = [0.5 * (W_lo + W_hi), W_lo, W_hi]
+    else:
+        wpts = [np.zeros(0)]
+    P = X.shape[0]
+    clear = np.full(P, np.inf)
+    for a in range(0, P, chunk):
+        sl = slice(a, a + chunk)
+        k = X[sl].shape[0]
+        starts = np.concatenate([X[sl] + o for o in offs])                     # (k·(2n+1), n)
+        Us = np.tile(U[sl], (len(offs), 1))
+        for w in wpts:
+            Ws = np.broadcast_to(w, (starts.shape[0], p))
+            low = margin(region, starts)
+
+            def track(Y, low=low):
+                np.minimum(low, margin(region, Y), out=low)
+
+            rk4(sysm.fn_batch, starts, Us, Ws, tau, steps, each=track)
+            per = low.reshape(len(offs), k).min(0)
+            clear[sl] = np.minimum(clear[sl], per)
+    fail = clear < 0
+    return fail, clear
+
+
 class _AffineTube:
     """Sub-sample constants of the tube enclosure for one affine subsystem, cached per resolution K."""
 
@@ -508,7 +547,6 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     tsel = np.flatnonzero(tmask[s])
     fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
     # 2) posts, computed independently
-    W = net.W(name) if sysm.p else None
     Wl, Wu, wl, wu = _coupling_boxes(net, design, members, name)
     gain = None
     if sysm.is_affine:
@@ -545,16 +583,9 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
         methods["tubes"] = ("exact affine flow, relation-set hull, Lipschitz remainder; sub-samples (pairs) "
                             + " ".join(levels))
     else:
-        chi = float(design.certification[name].chi.upper)
-        rng = np.random.default_rng(0)
-        Z = np.hstack([sysm.X.sample(rng, 4096), sysm.U.sample(rng, 4096),
-                       (W.sample(rng, 4096) if W is not None else np.zeros((4096, 0)))])
-        sampled = float(np.abs(sysm.fn_batch(Z[:, :sysm.n], Z[:, sysm.n:sysm.n + sysm.m],
-                                             Z[:, sysm.n + sysm.m:])).max())
-        rad = rho0 + chi * tau / 2
-        clear = margin(region, X, rad)
-        fail["tube"] = ~region.contains_ball(X, rad) | (sampled > chi * (1 + 1e-9))
-        methods["tubes"] = f"χτ/2 envelope, χ = {chi:.4g} (sampled sup‖f‖ = {sampled:.4g})"
+        fail["tube"], clear = _sampled_tubes(sysm, region, X, U, rho0, Wl, Wu, tau)
+        methods["tubes"] = ("sampled RK4 trajectories (necessary test only): centre and axis extremes of the "
+                            "relation set's box, constant w at the corners of W', 32 sub-steps")
     # 4) relation (design-level)
     rel = None
     if sysm.is_affine:
@@ -600,7 +631,7 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
 
 def start_clearance(ctrls, loc) -> np.ndarray:
     """Per state: the certified tube clearance of the pair a run starting there uses first (affine f,
-    16 sub-samples; nonlinear f: the cell's clearance after the χτ/2 envelope) — the cheap part of
+    16 sub-samples; nonlinear f: sampled RK4 trajectories, 8 sub-steps) — the cheap part of
     :func:`static_check` that tells a simulation where to start to press the tubes hardest."""
     net, design = ctrls.network, ctrls.design
     rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)
@@ -621,8 +652,11 @@ def start_clearance(ctrls, loc) -> np.ndarray:
         ok, cl = tube.check(region, X, np.maximum(u, 0), 16)
         out[s] = np.where(u >= 0, cl, -np.inf)
     else:
-        chi = float(design.certification[name].chi.upper)
-        out[s] = margin(region, X, _rho0(cert, float(loc.epsilon)) + chi * design.tau / 2)
+        W = net.W(name) if sysm.p else None
+        Wl, Wu = (W.lower, W.upper) if W is not None else (np.zeros(0), np.zeros(0))
+        _, cl = _sampled_tubes(sysm, region, X, loc.inputs.points(np.maximum(u, 0)),
+                               _rho0(cert, float(loc.epsilon)), Wl, Wu, float(design.tau), steps=8)
+        out[s] = np.where(u >= 0, cl, -np.inf)
     return out
 
 

@@ -44,7 +44,7 @@ def test_vehicle_benchmark_figures():
 
 @pytest.mark.slow
 def test_nonlinear_network_end_to_end():
-    """The damped pendulum driven by a nonlinear neighbour: Euler-enclosure posts, χτ/2 deflation."""
+    """The damped pendulum driven by a nonlinear neighbour: Euler-enclosure posts and tubes."""
     from models import pendulum_network
 
     from abstraction.pipeline import RunOptions, run

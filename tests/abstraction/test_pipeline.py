@@ -107,8 +107,8 @@ def tiny_target():
 
 
 def test_nonlinear_subsystem_end_to_end():
-    """A nonlinear system without coupling: interval-bound certificate, Euler-enclosure posts, χτ/2
-    deflation of the safe set, and the closed loop on the real ODE (the full nonlinear network is a
+    """A nonlinear system without coupling: interval-bound certificate, Euler-enclosure posts and
+    per-pair inter-sample tubes, and the closed loop on the real ODE (the full nonlinear network is a
     slow test)."""
     from models import pendulum_network
 

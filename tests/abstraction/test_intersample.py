@@ -1,0 +1,98 @@
+"""The per-pair inter-sample tube for nonlinear f (abstraction.intersample, Euler enclosure).
+
+Falsified on the real ODE: for admitted pairs, real starts anywhere in the relation ball B∞(x̂, ε)
+(corners included) under piecewise-constant and bang-bang neighbour signals in W' must stay in the
+safe set ∩ X' on dense time.  The same sampler, fed a tube built for ε = 0 but started at distance ε,
+finds violations — so the test can fail.
+"""
+
+import numpy as np
+import pytest
+from models import pendulum_network
+
+from abstraction.grid import Grid
+from abstraction.intersample import intersample_allowed
+from abstraction.spec import cell_mask
+from designer.spec import BoxSet, Complement
+
+TAU = 0.3
+
+
+def _setup():
+    net = pendulum_network(coupling=0.3)
+    pend = net["pend"]
+    W = net.W("pend")
+    safe = BoxSet(pend.X.lower, pend.X.upper) & Complement(BoxSet([0.0, 0.3], [0.4, 1.0]))
+    states = Grid.from_box(pend.X.lower, pend.X.upper, np.array([0.05, 0.075]))
+    inputs = Grid.spanning(pend.U.lower, pend.U.upper, np.array([0.5]))
+    return pend, W, safe, states, inputs
+
+
+def _dense_violations(sysm, region, X, U, eps, W, rng, *, pieces=4, steps_per_piece=50):
+    """Count pairs whose sampled dense-time trajectory (real RK4, fine steps) leaves ``region``."""
+    k, n = X.shape
+    corners = np.where(rng.random((k, n)) < 0.5, -1.0, 1.0)
+    inside = rng.uniform(-1, 1, (k, n))
+    off = np.where(rng.random((k, 1)) < 0.5, corners, inside) * eps
+    Q = X + off
+    bad = ~region.contains_ball(Q, 0.0)
+    h = TAU / (pieces * steps_per_piece)
+    for _ in range(pieces):
+        bang = rng.random((k, 1)) < 0.5
+        w = np.where(bang, np.where(rng.random((k, sysm.p)) < 0.5, W.lower, W.upper),
+                     rng.uniform(W.lower, W.upper, (k, sysm.p)))
+        for _ in range(steps_per_piece):
+            k1 = sysm.fn_batch(Q, U, w)
+            k2 = sysm.fn_batch(Q + 0.5 * h * k1, U, w)
+            k3 = sysm.fn_batch(Q + 0.5 * h * k2, U, w)
+            k4 = sysm.fn_batch(Q + h * k3, U, w)
+            Q = Q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            bad |= ~region.contains_ball(Q, 0.0)
+    return int(bad.sum())
+
+
+@pytest.mark.parametrize("samples", [20000])
+def test_nonlinear_tube_holds_on_the_real_ode(samples):
+    pend, W, safe, states, inputs = _setup()
+    eps = np.array([0.04, 0.06])
+    allowed = intersample_allowed(pend, states, inputs, tau=TAU, epsilon=eps, safe=safe,
+                                  w_lower=W.lower, w_upper=W.upper)
+    region = safe & BoxSet(pend.X.lower, pend.X.upper)
+    # only pairs whose relation ball starts inside the safe set are ever used (the ε-deflated safe set)
+    start_ok = region.contains_ball(states.points(), eps)
+    s, u = np.nonzero(allowed & start_ok[:, None])
+    assert 0.2 < s.size / allowed.size < 0.95      # neither everything nor nothing is admitted
+    rng = np.random.default_rng(7)
+    pick = rng.integers(0, s.size, samples)
+    X, U = states.points(s[pick]), inputs.points(u[pick])
+    assert _dense_violations(pend, region, X, U, eps, W, rng) == 0
+
+
+def test_the_sampler_has_teeth():
+    """A tube built for a quarter of the period admits pairs the real ODE breaks within τ: found."""
+    pend, W, safe, states, inputs = _setup()
+    eps = np.array([0.04, 0.06])
+    kw = dict(epsilon=eps, safe=safe, w_lower=W.lower, w_upper=W.upper)
+    short = intersample_allowed(pend, states, inputs, tau=TAU / 4, **kw)
+    allowed = intersample_allowed(pend, states, inputs, tau=TAU, **kw)
+    region = safe & BoxSet(pend.X.lower, pend.X.upper)
+    s, u = np.nonzero(short & ~allowed & region.contains_ball(states.points(), eps)[:, None])
+    assert s.size > 0
+    rng = np.random.default_rng(3)
+    pick = rng.integers(0, s.size, 4000)
+    assert _dense_violations(pend, region, states.points(s[pick]), inputs.points(u[pick]), eps, W, rng) > 0
+
+
+def test_sharper_than_the_chi_tau_half_envelope():
+    """The per-pair tube keeps more usable pairs than the paper's global χτ/2 deflation of the safe set."""
+    pend, W, safe, states, inputs = _setup()
+    eps, tau = 0.04, 0.1
+    allowed = intersample_allowed(pend, states, inputs, tau=tau, epsilon=eps, safe=safe,
+                                  w_lower=W.lower, w_upper=W.upper)
+    region = safe & BoxSet(pend.X.lower, pend.X.upper)
+    tube_states = cell_mask(states, region, mode="inside", radius=eps)
+    # χ = sup‖f‖∞ over X'×U'×W' for this model: |θ̇| ≤ 1.5, |ω̇| ≤ 2 + 1.5·1.5 + 1 + 0.3·1 = 5.55
+    env_states = cell_mask(states, region, mode="inside", radius=eps + 5.55 * tau / 2)
+    usable_tube = int((allowed & tube_states[:, None]).sum())
+    usable_env = int(env_states.sum()) * inputs.size
+    assert usable_env > 0 and usable_tube > 1.5 * usable_env
