@@ -38,6 +38,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     from .model import Box, ControlSystem, ModelError, Network
     from .smallgain import SmallGain, small_gain
     from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Spec, SpecError, Union
+    from .spec import LTL, Reach, ReachStay, Recurrence, Safety, spec_notation
     from .tuning import ConventionError, Design, DesignInfeasible, TauEdgeWarning, TuningOptions, time_scale, tune
 
 # `certify` is both a function and the submodule defining it: import it eagerly, else the first import
@@ -85,6 +86,12 @@ _WHERE = {
     'Spec': '.spec',
     'SpecError': '.spec',
     'Union': '.spec',
+    'Safety': '.spec',
+    'Reach': '.spec',
+    'ReachStay': '.spec',
+    'Recurrence': '.spec',
+    'LTL': '.spec',
+    'spec_notation': '.spec',
     'ConventionError': '.tuning',
     'Design': '.tuning',
     'DesignInfeasible': '.tuning',
@@ -102,6 +109,7 @@ __all__ = [
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
+    "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "spec_notation",
     "UserError",
     "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "TauEdgeWarning", "time_scale", "tune",
 ]

@@ -14,6 +14,7 @@ centre, so the same two calls serve points, cells and deflated sets.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,7 @@ import numpy as np
 from .errors import UserError
 
 __all__ = ["max_inradius", "SpecError", "Spec", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement",
-           "Intersection", "Union", "ReachAvoid"]
+           "Intersection", "Union", "ReachAvoid", "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "spec_notation"]
 
 
 class SpecError(UserError, ValueError):
@@ -345,3 +346,239 @@ class ReachAvoid(Spec):
     def room(self, lower, upper) -> float:
         """Certified ∞-inradius of ``target ∩ safe ∩ [lower, upper]``: how far the spec can be deflated."""
         return max_inradius(self.target & self.safe & BoxSet(lower, upper), lower, upper)[0]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Specification types beyond reach-avoid (issue 9).  Each validates at construction, names its sets
+# for ``check_dim``, and prints itself in its own notation (□ always, ◇ eventually, the LTL formula).
+
+def _need_set(owner: str, role: str, v, optional: bool = False) -> None:
+    if v is None and optional:
+        return
+    if not isinstance(v, Set):
+        raise SpecError(f"{owner}: {role} must be a designer.spec.Set (BoxSet, Ellipsoid, Polytope or a "
+                        f"combination){' or None' if optional else ''}, got {type(v).__name__}")
+
+
+def _same_dim(owner: str, sets: dict) -> None:
+    dims = {role: s.dim for role, s in sets.items()}
+    if len(set(dims.values())) > 1:
+        raise SpecError(f"{owner}: its sets live in different dimensions {dims} — give every set in the "
+                        "system's own coordinates")
+
+
+def _room(sets, safe, lower, upper) -> float:
+    box = BoxSet(lower, upper)
+    r = [max_inradius(s & safe & box if safe is not None else s & box, lower, upper)[0] for s in sets]
+    return float(min(r)) if r else float("inf")
+
+
+class _Typed(Spec):
+    """Shared behaviour of the typed specs: ``notation``, ``__str__``, ``check_inside``."""
+
+    kind: str = ""
+
+    @property
+    def notation(self) -> str:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _needs_room(self) -> dict[str, Set]:
+        """The sets that must contain a ball (targets and regions a run has to enter)."""
+        return {}
+
+    def check_inside(self, lower, upper, owner: str) -> None:
+        """Raise :class:`SpecError` if a set the spec must enter has no interior point in X' = [lower, upper]."""
+        box = BoxSet(lower, upper)
+        for role, s in self._needs_room().items():
+            if max_inradius(s & box, lower, upper)[0] <= 0.0:
+                raise SpecError(f"spec of {owner!r}: {role} {s!r} has no interior point inside X' = {box!r} — "
+                                "move the set into X' or enlarge X'")
+
+    def room(self, lower, upper) -> float:
+        """Certified ∞-inradius of the tightest needed set ∩ safe ∩ X' (how far ε may deflate it)."""
+        return _room(list(self._needs_room().values()), self.sets().get("safe"), lower, upper)
+
+    def __str__(self) -> str:
+        where = ", ".join(f"{role} = {s!r}" for role, s in self.sets().items())
+        return f"{self.notation}   where {where}" if where else self.notation
+
+
+@dataclass(frozen=True, eq=False)
+class Safety(_Typed):
+    """``□ B``: stay in ``safe`` (∩ X') forever, from the largest set of initial states."""
+
+    safe: Set
+    name: str = "safety"
+    kind = "safety"
+
+    def __post_init__(self) -> None:
+        _need_set("Safety", "safe", self.safe)
+
+    def sets(self) -> dict[str, Set]:
+        return {"safe": self.safe}
+
+    def room(self, lower, upper) -> float:
+        return _room([self.safe], None, lower, upper)
+
+    @property
+    def notation(self) -> str:
+        return "□B"
+
+
+@dataclass(frozen=True, eq=False)
+class Reach(_Typed):
+    """``◇ R`` (and ``□ B`` until then, if ``safe`` is given; X' always bounds the run)."""
+
+    target: Set
+    safe: Set | None = None
+    name: str = "reach"
+    kind = "reach"
+
+    def __post_init__(self) -> None:
+        _need_set("Reach", "target", self.target)
+        _need_set("Reach", "safe", self.safe, optional=True)
+        _same_dim("Reach", self.sets())
+
+    def sets(self) -> dict[str, Set]:
+        return {"target": self.target} | ({} if self.safe is None else {"safe": self.safe})
+
+    def _needs_room(self):
+        return {"target": self.target}
+
+    @property
+    def notation(self) -> str:
+        return "◇R" if self.safe is None else "◇R ∧ □B"
+
+
+@dataclass(frozen=True, eq=False)
+class ReachStay(_Typed):
+    """``◇□ R ∧ □ B``: eventually enter ``target`` and stay there, never leaving ``safe``."""
+
+    target: Set
+    safe: Set
+    name: str = "reach-stay"
+    kind = "reach-stay"
+
+    def __post_init__(self) -> None:
+        _need_set("ReachStay", "target", self.target)
+        _need_set("ReachStay", "safe", self.safe)
+        _same_dim("ReachStay", self.sets())
+
+    def sets(self) -> dict[str, Set]:
+        return {"target": self.target, "safe": self.safe}
+
+    def _needs_room(self):
+        return {"target": self.target}
+
+    @property
+    def notation(self) -> str:
+        return "◇□R ∧ □B"
+
+
+_SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
+
+
+@dataclass(frozen=True, eq=False)
+class Recurrence(_Typed):
+    """``□ B ∧ ⋀ₖ □◇ Rₖ`` (patrolling; generalized Büchi): visit every target infinitely often."""
+
+    targets: tuple
+    safe: Set
+    name: str = "recurrence"
+    kind = "recurrence"
+
+    def __post_init__(self) -> None:
+        t = self.targets
+        if isinstance(t, Set) or not isinstance(t, (list, tuple)) or len(t) == 0:
+            raise SpecError("Recurrence: targets must be a non-empty list/tuple of designer.spec.Set (one per "
+                            f"region to visit infinitely often), got {type(t).__name__}")
+        object.__setattr__(self, "targets", tuple(t))
+        for k, s in enumerate(self.targets, 1):
+            _need_set("Recurrence", f"targets[{k - 1}]", s)
+        _need_set("Recurrence", "safe", self.safe)
+        _same_dim("Recurrence", self.sets())
+
+    def sets(self) -> dict[str, Set]:
+        return {f"target {k}": s for k, s in enumerate(self.targets, 1)} | {"safe": self.safe}
+
+    def _needs_room(self):
+        return {f"target {k}": s for k, s in enumerate(self.targets, 1)}
+
+    @property
+    def notation(self) -> str:
+        return "□B ∧ " + " ∧ ".join(f"□◇R{str(k).translate(_SUB)}" for k in range(1, len(self.targets) + 1))
+
+
+_RESERVED = {"true", "false", "last", "end"}
+
+
+@dataclass(frozen=True, eq=False)
+class LTL(_Typed):
+    """A co-safe LTL ``formula`` over named ``regions`` (∧ ``□ safe`` if given), e.g.
+    ``LTL("F (a & F b)", regions={"a": A, "b": B}, safe=obstacle_free)``.
+
+    The fragment and its semantics are in :mod:`designer.ltl` (negation normal form with only atoms,
+    ¬atom, ∧, ∨, X, F, U; translated to a DFA by ``flloat``).  At construction: an unknown region name,
+    a formula outside the fragment and an unsatisfiable formula are :class:`SpecError`.  An atom is
+    true at a sampled state when that state lies in the region; the abstraction labels a grid point
+    only by what holds for its whole relation ball (see :mod:`abstraction.automata`).
+    """
+
+    formula: str
+    regions: dict
+    safe: Set | None = None
+    name: str = "ltl"
+    kind = "ltl"
+
+    def __post_init__(self) -> None:
+        from .ltl import formula_dfa, parse_cosafe, reachable_accepting
+
+        if not isinstance(self.regions, dict) or not self.regions:
+            raise SpecError("LTL: regions must be a non-empty dict {name: designer.spec.Set}, got "
+                            f"{type(self.regions).__name__}")
+        for nm, s in self.regions.items():
+            if not isinstance(nm, str) or not re.fullmatch(r"[a-z][a-z0-9_]*", nm) or nm in _RESERVED:
+                raise SpecError(f"LTL: region name {nm!r} is not usable in a formula — use lower-case "
+                                "[a-z][a-z0-9_]* other than true/false/last/end")
+            _need_set("LTL", f"regions[{nm!r}]", s)
+        _need_set("LTL", "safe", self.safe, optional=True)
+        object.__setattr__(self, "regions", dict(self.regions))
+        _same_dim("LTL", self.sets())
+        parsed = parse_cosafe(self.formula, self.regions, where="LTL")
+        table, q0, acc = formula_dfa(parsed)
+        if not reachable_accepting(table, q0, acc):
+            raise SpecError(f"LTL: formula {self.formula!r} is unsatisfiable (its automaton has no reachable "
+                            "accepting state) — no controller can meet it; fix the formula")
+        object.__setattr__(self, "_parsed", parsed)
+
+    @property
+    def atoms(self) -> tuple[str, ...]:
+        """The regions the formula uses, in the DFA's letter-bit order."""
+        return self._parsed.atoms
+
+    @property
+    def parsed(self):
+        """The :class:`designer.ltl.CoSafeFormula` (text, NNF, atoms)."""
+        return self._parsed
+
+    def sets(self) -> dict[str, Set]:
+        return {f"region {k}": s for k, s in self.regions.items()} | ({} if self.safe is None else
+                                                                        {"safe": self.safe})
+
+    def _needs_room(self):
+        from .ltl import positive_atoms
+
+        pos = positive_atoms(self._parsed)
+        return {f"region {k}": s for k, s in self.regions.items() if k in pos}
+
+    @property
+    def notation(self) -> str:
+        return f"({self.formula.strip()})" + ("" if self.safe is None else " ∧ □B")
+
+
+def spec_notation(spec: Spec) -> str:
+    """A spec in its own notation: the typed specs' ``notation``; ``ReachAvoid`` as ``◇R ∧ □B``."""
+    if isinstance(spec, ReachAvoid):
+        return "◇R ∧ □B"
+    note = getattr(spec, "notation", None)
+    return note if isinstance(note, str) else type(spec).__name__
