@@ -17,6 +17,28 @@ Bounds (DESIGN.md, ∞-norm):
 
 Each bound is reported beside a sampled lower bound of the same supremum.  Identical subsystems
 (same f up to renaming, same X', U', W') are certified once (content-hash cache).
+
+*Which relation each subsystem gets* (``CertifyOptions.relation``, issue 8 §5).  ``'bisimulation'``:
+the paper's disturbance bisimulation; a subsystem without a quadratic δ-ISS certificate (best λ ≤ 0)
+raises :class:`CertificateNotFound`.  ``'growth'``: every subsystem gets the growth-bound
+(feedback-refinement) relation, SCOTS' relation — the abstract state is the grid cell containing the
+real state, posts cover the successors of the whole cell (``AbstractionOptions(relation='growth')``),
+no certificate is searched.  ``'auto'`` (default): bisimulation where the SDP finds λ > 0, else growth,
+with the SDP's best λ as the recorded reason.  ``SubsystemCertificate.relation`` and ``.reason`` say
+which and why; a growth subsystem has ``certificate=None`` (χ, the rates and the Jacobian enclosure are
+still computed: the closed loop and the time scale use them).
+
+*Why growth subsystems need no small-gain term.*  The small-gain test (Thm. 3) runs over the certified
+subsystems only (the rows and edges among them).  A growth subsystem's state enters its neighbours as a
+bounded disturbance: each of its neighbours is abstracted with the robust coupling, whose posts cover
+every measurable signal with values in W' = the neighbours' X' (:mod:`designer.conditions`); and the
+growth subsystem's own posts cover every signal in its own W'.  This is the assume–guarantee closure of
+:mod:`designer.conditions` with W'_i = the neighbours' X': every local guarantee assumes only that the
+neighbours stay in their X'_j, and every controller — bisimulation or growth — keeps its own state in its
+safe set B_j ⊆ X'_j on dense time, so the clipped-coupling argument there closes without any gain
+condition (no ε̃ of a neighbour enters any η condition).  The grid coupling of Cor. 1 needs ε̃_j and the
+small-gain test for every coupled pair, which a growth subsystem cannot provide; :func:`designer.tune`
+therefore uses the robust coupling for the whole design as soon as one subsystem is growth.
 """
 
 from __future__ import annotations
@@ -31,6 +53,7 @@ import numpy as np
 from .bounds import Bound, BoundOptions, enclose, sup_abs
 from .lyapunov import (
     Certificate,
+    CertificateNotFound,
     JacobianEnclosure,
     LyapunovOptions,
     certificate_from_P,
@@ -48,6 +71,9 @@ class CertifyOptions:
     """Options of :func:`certify`.
 
     ``norm``: ``'inf'`` (sound default) or ``'paper'`` (Euclidean, reproduces Table I's K∞ values);
+    ``relation``: ``'auto'`` (bisimulation where a certificate with λ > 0 exists, else the growth-bound
+    relation), ``'bisimulation'`` (raise :class:`CertificateNotFound` where none exists) or ``'growth'``
+    (every subsystem, no SDP) — see the module docstring;
     ``P``: a fixed matrix per system name (skips the SDP for those); ``c_alpha``: ``'alpha'`` (c_α,i =
     α_i, the paper's remark (b)) or a positive number (the paper's N = 3 figure uses 1).
     """
@@ -58,8 +84,13 @@ class CertifyOptions:
     P: dict = field(default_factory=dict)
     c_alpha: str | float = "alpha"
     validate: bool = True
+    relation: Literal["auto", "bisimulation", "growth"] = "auto"
 
     def __post_init__(self) -> None:
+        if self.relation not in ("auto", "bisimulation", "growth"):
+            raise ValueError(f"CertifyOptions.relation must be 'auto', 'bisimulation' or 'growth', got "
+                             f"{self.relation!r} — 'auto' uses the growth-bound relation where no δ-ISS "
+                             "certificate exists")
         if self.norm not in ("inf", "paper"):
             raise ValueError(f"CertifyOptions.norm must be 'inf' or 'paper', got {self.norm!r}")
         if not (self.c_alpha == "alpha" or (isinstance(self.c_alpha, (int, float)) and self.c_alpha > 0)):
@@ -68,19 +99,33 @@ class CertifyOptions:
 
 @dataclass(frozen=True, eq=False)
 class SubsystemCertificate:
-    """Certificate plus the sound bounds of one subsystem (each Bound: proven upper and sampled)."""
+    """Certificate plus the sound bounds of one subsystem (each Bound: proven upper and sampled).
+
+    ``relation``: ``'bisimulation'`` (``certificate`` is its δ-ISS certificate) or ``'growth'``
+    (``certificate`` is None; ψ is 0, unused); ``reason``: why, one line (e.g. ``"growth: no quadratic
+    δ-ISS certificate, best λ = −0.034"``); ``best_lambda``: the SDP's best λ (None when not searched).
+    """
 
     name: str
-    certificate: Certificate
+    certificate: Certificate | None
     enclosure: JacobianEnclosure
     chi: Bound
     rates: tuple[Bound, ...]          # sup |f_k| per state component
     psi: Bound                        # sigma_d · max_k r_k (paper/DESIGN form)
     psi_cw: Bound                     # componentwise form, ≤ psi
     key: str
+    relation: str = "bisimulation"
+    reason: str = "bisimulation: δ-ISS certificate"
+    best_lambda: float | None = None
+
+    @property
+    def growth(self) -> bool:
+        return self.relation == "growth"
 
     def to_dict(self) -> dict:
-        c = self.certificate.to_dict()
+        c = (self.certificate.to_dict() if self.certificate is not None
+             else {"name": self.name, "lambda": self.best_lambda})
+        c.update({"relation": self.relation, "reason": self.reason})
         c.update({"chi": self.chi.upper, "chi_sampled": self.chi.sampled, "psi": self.psi.upper,
                   "psi_sampled": self.psi.sampled, "psi_cw": self.psi_cw.upper,
                   "psi_cw_sampled": self.psi_cw.sampled})
@@ -98,18 +143,33 @@ class Certification:
 
     @property
     def status(self) -> str:
-        return self.smallgain.status
+        g = self.growth_names
+        return self.smallgain.status + (f"; growth-bound relation for {', '.join(g[:6])}"
+                                        + (" …" if len(g) > 6 else "") if g else "")
+
+    @property
+    def relations(self) -> tuple[str, ...]:
+        """``'bisimulation'`` or ``'growth'`` per subsystem, in network order."""
+        return tuple(s.relation for s in self.subsystems)
+
+    @property
+    def growth_names(self) -> list[str]:
+        return [s.name for s in self.subsystems if s.growth]
 
     def __getitem__(self, name: str) -> SubsystemCertificate:
         return self.subsystems[self.network.index(name)]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Vectorized constants over the network, each shape ``(N,)``."""
+        """Vectorized constants over the network, each shape ``(N,)``; NaN in the certificate's
+        constants of growth subsystems (they have none)."""
         c = [s.certificate for s in self.subsystems]
+
+        def col(k):
+            return np.array([getattr(x, k) if x is not None else np.nan for x in c], float)
+
         return {
-            "lam": np.array([x.lam for x in c]), "alpha_lo": np.array([x.alpha_lo for x in c]),
-            "alpha_hi": np.array([x.alpha_hi for x in c]), "gamma": np.array([x.gamma for x in c]),
-            "sigma_u": np.array([x.sigma_u for x in c]), "sigma_d": np.array([x.sigma_d for x in c]),
+            "lam": col("lam"), "alpha_lo": col("alpha_lo"), "alpha_hi": col("alpha_hi"), "gamma": col("gamma"),
+            "sigma_u": col("sigma_u"), "sigma_d": col("sigma_d"),
             "psi": np.array([s.psi.upper for s in self.subsystems]),
             "psi_cw": np.array([s.psi_cw.upper for s in self.subsystems]),
             "chi": np.array([s.chi.upper for s in self.subsystems]),
@@ -134,19 +194,30 @@ class Certification:
         if names is None:
             names = list(self.representatives().values())
         hdr = (f"{'system':>10} {'λ':>7} {'α':>7} {'ᾱ=γ':>7} {'σ_u':>7} {'σ_d':>7} "
-               f"{'χ (sampled)':>17} {'ψ (sampled)':>17} {'ψ_cw (sampled)':>17}")
+               f"{'χ (sampled)':>17} {'ψ (sampled)':>17} {'ψ_cw (sampled)':>17}  relation")
         rows = [hdr, "-" * len(hdr)]
         for n in names:
             s = self[n]
             c = s.certificate
-            rows.append(f"{n:>10} {c.lam:7.4f} {c.alpha_lo:7.4f} {c.alpha_hi:7.4f} {c.sigma_u:7.4f} "
-                        f"{c.sigma_d:7.4f} {s.chi.upper:8.4f} ({s.chi.sampled:6.3f}) "
-                        f"{s.psi.upper:8.4f} ({s.psi.sampled:6.3f}) {s.psi_cw.upper:8.4f} ({s.psi_cw.sampled:6.3f})")
+            if c is None:
+                lam = f"{s.best_lambda:7.4f}" if s.best_lambda is not None else f"{'—':>7}"
+                head = f"{n:>10} {lam} {'—':>7} {'—':>7} {'—':>7} {'—':>7}"
+            else:
+                head = (f"{n:>10} {c.lam:7.4f} {c.alpha_lo:7.4f} {c.alpha_hi:7.4f} {c.sigma_u:7.4f} "
+                        f"{c.sigma_d:7.4f}")
+            rows.append(f"{head} {s.chi.upper:8.4f} ({s.chi.sampled:6.3f}) "
+                        f"{s.psi.upper:8.4f} ({s.psi.sampled:6.3f}) {s.psi_cw.upper:8.4f} ({s.psi_cw.sampled:6.3f})"
+                        f"  {s.reason}")
         return "\n".join(rows)
+
+    @property
+    def norm(self) -> str:
+        """The certificates' norm convention (``'inf'`` when no subsystem has a certificate)."""
+        return next((s.certificate.norm for s in self.subsystems if s.certificate is not None), "inf")
 
     def __repr__(self) -> str:
         return (f"Certification({len(self.subsystems)} subsystems, "
-                f"{self.stats.get('distinct', '?')} distinct, norm={self.subsystems[0].certificate.norm})\n"
+                f"{self.stats.get('distinct', '?')} distinct, norm={self.norm})\n"
                 f"{self.table()}\n{self.smallgain!r}")
 
 
@@ -194,22 +265,29 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
         if options.validate:  # identical subsystems (same key) are checked once
             s.check_finite(W)
         enc = jacobian_enclosure(s, W, options=options.bounds)
-        if s.name in options.P:
+        cert, best, reason = None, None, "growth: forced (CertifyOptions(relation='growth'))"
+        if s.name in options.P:  # a user-given P is a request for its certificate, whatever the relation
             cert = certificate_from_P(s.name, np.asarray(options.P[s.name], float), enc, norm=options.norm,
                                       max_vertices=options.lyapunov.max_vertices, stats={"method": "given P"})
-        else:
-            cert = certify_quadratic(s.name, enc, options=options.lyapunov, norm=options.norm)
-        cache[key] = (enc, cert, _rates(s, W, options.bounds))
+        elif options.relation != "growth":
+            try:
+                cert = certify_quadratic(s.name, enc, options=options.lyapunov, norm=options.norm)
+            except CertificateNotFound as exc:
+                if options.relation == "bisimulation":
+                    raise
+                best = float(exc.best_lambda)
+                reason = "growth: no quadratic δ-ISS certificate, best λ = " + f"{best:.2g}".replace("-", "−")
+        cache[key] = (enc, cert, _rates(s, W, options.bounds), best, reason)
     t_cert = time.perf_counter() - t0
     # ψ needs the neighbours' rates on the coupled components
     rates = {s.name: cache[k][2] for s, k in zip(network.systems, keys)}
     subs = []
     for s, key in zip(network.systems, keys):
-        enc, cert, rt = cache[key]
+        enc, cert, rt, best, reason = cache[key]
         cpl = network.couplings[s.name]
         r_up = np.array([rates[j][c].upper for j, c in cpl])
         r_sm = np.array([rates[j][c].sampled for j, c in cpl])
-        if cpl:
+        if cpl and cert is not None:
             # sup ‖ẇ‖ in the certificate's norm: max_k r_k (∞) or ‖r‖₂ (paper's Euclidean convention)
             nrm = (lambda r: float(r.max())) if cert.norm == "inf" else (lambda r: float(np.linalg.norm(r)))
             psi = Bound(cert.sigma_d * nrm(r_up), cert.sigma_d * nrm(r_sm))
@@ -223,18 +301,37 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
         else:
             psi = psi_cw = Bound(0.0, 0.0)
         chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
+        if cert is None:
+            subs.append(SubsystemCertificate(s.name, None, enc, chi, rt, psi, psi_cw, key, "growth", reason, best))
+            continue
+        lam_best = cert.stats.get("lambda_max", cert.lam)
         subs.append(SubsystemCertificate(s.name, cert if cert.name == s.name else _renamed(cert, s.name),
-                                         enc, chi, rt, psi, psi_cw, key))
-    c = [x.certificate for x in subs]
-    lam = np.array([x.lam for x in c])
+                                         enc, chi, rt, psi, psi_cw, key, "bisimulation",
+                                         f"bisimulation: δ-ISS certificate, λ = {cert.lam:.3g}", float(lam_best)))
+    sg = _small_gain_certified(network, subs, options)
+    stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "distinct": len(cache),
+             "subsystems": len(subs), "growth": sum(x.growth for x in subs)}
+    return Certification(network, tuple(subs), sg, stats)
+
+
+def _small_gain_certified(network: Network, subs, options: CertifyOptions) -> SmallGain:
+    """Thm. 3 over the certified subsystems and the edges among them (module docstring: a growth
+    subsystem's state is a bounded disturbance over its X' to its neighbours, robust coupling)."""
+    keep = np.array([x.certificate is not None for x in subs], bool)
+    idx = np.flatnonzero(keep)
+    c = [subs[i].certificate for i in idx]
+    lam = np.array([x.lam for x in c], float)
     if options.c_alpha == "alpha":
-        ca_ = np.array([x.alpha_lo for x in c])
+        ca_ = np.array([x.alpha_lo for x in c], float)
     else:
         ca_ = np.full(len(c), float(options.c_alpha))
-    sg = small_gain(network.names, lam, ca_, np.array([x.sigma_d for x in c]), network.edges())
-    stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "distinct": len(cache),
-             "subsystems": len(subs)}
-    return Certification(network, tuple(subs), sg, stats)
+    edges = network.edges()
+    new = np.full(len(subs), -1, np.int64)
+    new[idx] = np.arange(idx.size)
+    if edges.size:
+        edges = edges[keep[edges[:, 0]] & keep[edges[:, 1]]]
+        edges = new[edges]
+    return small_gain([network.names[i] for i in idx], lam, ca_, np.array([x.sigma_d for x in c], float), edges)
 
 
 def _renamed(cert: Certificate, name: str) -> Certificate:

@@ -5,6 +5,11 @@ the spectral test ρ(A⁻¹B) < 1 (Remark 3) computed per strongly connected com
 graph — ρ of a reducible matrix is the max over its irreducible diagonal blocks, and a feed-forward
 cascade is mostly 1×1 blocks with ρ = 0 — and, on failure, name the components (rows) whose ρ ≥ 1.
 
+Only certified (bisimulation) subsystems take part: :func:`designer.certify` passes the rows and
+edges among them, a growth-bound subsystem being a bounded disturbance over its X' to its neighbours
+(robust coupling, no gain term; see :mod:`designer.certify`).  With no row at all the test holds
+vacuously.
+
 For linear K∞ bounds the paper (Sec. V-C, remark (b)) takes ``c_α,i = α_i``, ``c_σ,i = σ_d,i`` and
 ϑ(r) = r; its N = 3 figure ρ = 0.4606 uses ``c_α = 1``.  Both are available (``c_alpha``).
 """
@@ -71,6 +76,9 @@ def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
     N = len(names)
     lam, c_alpha, c_sigma = (np.asarray(v, float).reshape(N) for v in (lam, c_alpha, c_sigma))
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
+    if N == 0:  # no certified subsystem (every one has the growth-bound relation): nothing to test
+        return SmallGain(names, np.zeros(0), sp.csr_matrix((0, 0)), 0.0, np.zeros(0), 1.0, (),
+                         "small-gain: no certified subsystem (every subsystem has the growth-bound relation)")
     a = lam * c_alpha
     B = sp.csr_matrix((c_sigma[edges[:, 0]], (edges[:, 0], edges[:, 1])), shape=(N, N))
     B.sum_duplicates()

@@ -100,7 +100,7 @@ def require_grid_convention(cert: Certification, *, stage: str) -> None:
     resulting design breaks the relation (``tests/designer/test_tuning.py`` keeps a counterexample).
     Converting would mean recertifying, so refuse and say how.
     """
-    bad = [s.name for s in cert.subsystems if s.certificate.norm != "inf"]
+    bad = [s.name for s in cert.subsystems if s.certificate is not None and s.certificate.norm != "inf"]
     if bad:
         more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
         raise ConventionError(
@@ -125,7 +125,9 @@ class TuningOptions:
     ``coupling``: ``'grid'`` (the
     paper's Cor. 1), ``'robust'`` (posts for every coupling signal in W', no coupling term) or
     ``'auto'`` (both, keep the smaller);
-    ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond).
+    ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond);
+    ``growth_pairs`` / ``growth_inputs``: the size target in (state, input) pairs and the input points
+    per axis of a growth-bound subsystem (no Cor. 1 condition sets its η and ω; :func:`_growth_grid`).
     """
 
     tau_range: tuple[float, float] | None = None
@@ -141,6 +143,8 @@ class TuningOptions:
     coupling: str = "auto"
     memory_budget: int = 12 << 30
     solver: str = "CLARABEL"
+    growth_pairs: int = 1 << 21
+    growth_inputs: int = 11
 
     def __post_init__(self) -> None:
         if self.tau_range is not None:
@@ -164,6 +168,12 @@ class TuningOptions:
             raise ValueError(f"TuningOptions.coupling must be 'auto', 'grid' or 'robust', got {self.coupling!r}")
         if self.intersample not in ("integrated", "paper") or self.psi not in ("psi", "psi_cw"):
             raise ValueError("TuningOptions.intersample must be 'integrated'|'paper' and psi 'psi'|'psi_cw'")
+        if self.growth_pairs < 1:
+            raise ValueError(f"TuningOptions.growth_pairs must be >= 1 (pairs of a growth-bound abstraction), got "
+                             f"{self.growth_pairs}")
+        if self.growth_inputs < 2:
+            raise ValueError(f"TuningOptions.growth_inputs must be >= 2 (input points per axis of a growth-bound "
+                             f"subsystem), got {self.growth_inputs}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,15 +209,27 @@ class Design:
         return getattr(self.certification.network, "time_unit", "s")
 
     @property
+    def relations(self) -> tuple[str, ...]:
+        """Per subsystem ``'bisimulation'`` or ``'growth'`` (from the certification, :mod:`designer.certify`)."""
+        return self.certification.relations
+
+    def relation(self, name: str) -> str:
+        return self.certification[name].relation
+
+    @property
     def status(self) -> str:
         rows = [self.sizes[self.names[i]] for i in self.distinct_rows()]
         tot = sum(v["pairs"] for v in rows)
         cap = self.stats.get("tau_at_cap")
         at = {"time scale": " (the time-scale cap T/2)", "tau_cap": " (at tau_cap)"}.get(cap, "")
         edge = self.stats.get("tau_edge")
-        return (f"design ({self.coupling} coupling): τ = {self.tau:.4g} {self.time_unit}{at}, {len(rows)} distinct "
-                f"abstractions, {tot:.3g} (state, input) "
-                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted"
+        rel = self.relations
+        ng = sum(r == "growth" for r in rel)
+        mix = (f", relations: {len(rel) - ng} bisimulation, {ng} growth-bound" if ng else "")
+        forced = " (forced: growth-bound subsystems)" if ng and self.coupling == "robust" else ""
+        return (f"design ({self.coupling} coupling{forced}): τ = {self.tau:.4g} {self.time_unit}{at}, {len(rows)} "
+                f"distinct abstractions, {tot:.3g} (state, input) "
+                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted{mix}"
                 + (f"; warning: {edge}" if edge else ""))
 
     def distinct_rows(self) -> list[int]:
@@ -221,19 +243,26 @@ class Design:
         return {"tau": self.tau, "time_unit": self.time_unit, "coupling": self.coupling, "status": self.status,
                 "subsystems": {self.names[i]: {"epsilon": float(self.epsilon[i]), "omega": float(self.omega[i]),
                                                "eta": float(self.eta[i]), "eta_bound": float(self.eta_bound[i]),
-                                               "binding": self.binding[self.names[i]], **self.sizes[self.names[i]]}
+                                               "binding": self.binding[self.names[i]],
+                                               "relation": self.relations[i],
+                                               "relation_reason": self.certification.subsystems[i].reason,
+                                               **self.sizes[self.names[i]]}
                                for i in rows},
                 "smallgain": self.certification.smallgain.to_dict(), "scan": self.scan, "stats": self.stats}
 
     def table(self) -> str:
-        hdr = (f"{'subsystem':>10} {'ε':>8} {'ω':>8} {'η':>9} {'η bound':>9} {'states':>9} {'inputs':>7} "
-               f"{'pairs':>10} {'transitions':>12}  binding")
+        hdr = (f"{'subsystem':>10} {'relation':>12} {'ε':>8} {'ω':>8} {'η':>9} {'η bound':>9} {'states':>9} "
+               f"{'inputs':>7} {'pairs':>10} {'transitions':>12}  binding")
         out = [hdr, "-" * len(hdr)]
+        rel = self.relations
         for i in self.distinct_rows():
             n = self.names[i]
             z = self.sizes[n]
-            out.append(f"{n:>10} {self.epsilon[i]:8.4f} {self.omega[i]:8.4f} {self.eta[i]:9.5f} "
-                       f"{self.eta_bound[i]:9.5f} {z['states']:9d} {z['inputs']:7d} {z['pairs']:10.3g} "
+            g = rel[i] == "growth"   # no ε (the relation is the cell) and no Cor. 1 bound
+            eps = f"{'—':>8}" if g else f"{self.epsilon[i]:8.4f}"
+            eb = f"{'—':>9}" if g else f"{self.eta_bound[i]:9.5f}"
+            out.append(f"{n:>10} {rel[i]:>12} {eps} {self.omega[i]:8.4f} {self.eta[i]:9.5f} "
+                       f"{eb} {z['states']:9d} {z['inputs']:7d} {z['pairs']:10.3g} "
                        f"{z['transitions']:12.3g}  {self.binding[n]}")
         return "\n".join(out)
 
@@ -258,7 +287,7 @@ def time_scale(cert: Certification) -> dict:
         if s.key in seen:
             continue
         seen.add(s.key)
-        lam = float(s.certificate.lam)
+        lam = float(s.certificate.lam) if s.certificate is not None else math.nan   # growth: no λ
         cands = [(1 / lam, "1/λ")] if 0 < lam < math.inf else []
         enc = s.enclosure
         L = float(np.max(np.sum(np.maximum(np.abs(enc.Jx_lo), np.abs(enc.Jx_hi)), axis=1), initial=0.0))
@@ -576,6 +605,16 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     ``options.coupling='auto'`` tunes both the paper's grid coupling (Cor. 1 with ε̃ and ψ, small-gain
     required) and the robust coupling (no coupling term), and keeps the smaller predicted abstraction;
     the other's objective is reported in ``stats['alternatives']``.
+
+    *Growth-bound subsystems* (``SubsystemCertificate.relation == 'growth'``, no δ-ISS certificate) have
+    no ε and no Cor. 1 condition: their relation is the cell itself (``ε_i := η_i`` is stored, the
+    ∞-radius of the cell), their η and ω are set by :func:`_growth_grid` (the spec's room, the size
+    target ``growth_pairs``, the memory budget), and they take no part in the geometric program.  When
+    any subsystem is growth the whole design uses the robust coupling (a growth neighbour has no ε̃ for
+    Cor. 1's coupling term and no small-gain row; :mod:`designer.certify`), ``coupling='grid'`` is
+    refused.  With no certified subsystem at all τ is the upper end of the scanned range (the time-scale
+    cap T/2: within one period no component moves more than half its box); the pipeline's retry lowers
+    it like any other τ.
     """
     t0 = time.perf_counter()
     require_grid_convention(cert, stage="tune")
@@ -592,15 +631,36 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         if room[gi] <= 0:
             raise DesignInfeasible(f"subsystem {net.names[i]!r}: the target has no interior inside the safe set "
                                    "(∞-inradius 0) — no ε > 0 leaves it non-empty after deflation")
-    modes = ("grid", "robust") if options.coupling == "auto" else (options.coupling,)
+    is_growth = np.array([s.growth for s in cert.subsystems], bool)
+    crow = [gi for gi, i in enumerate(rows) if not is_growth[i]]     # groups in the geometric program
+    grow = [gi for gi, i in enumerate(rows) if is_growth[i]]
+    # the program sees the certified groups only, renumbered 0..len(crow)−1 (growth members: −1, unused:
+    # their coupling terms exist only in grid mode, which a growth subsystem rules out)
+    renum = np.full(G, -1, np.int64)
+    renum[crow] = np.arange(len(crow))
+    groups_c = renum[groups]
+    rows_c = [rows[gi] for gi in crow]
+    room_c = [room[gi] for gi in crow]
+    if grow:
+        shown = ", ".join(repr(net.names[rows[gi]]) for gi in grow[:3]) + (" …" if len(grow) > 3 else "")
+        if options.coupling == "grid":
+            raise DesignInfeasible(
+                f"coupling='grid' (Cor. 1) needs ε̃ and a small-gain row for every coupled subsystem, but {shown} "
+                "use the growth-bound relation (no δ-ISS certificate) — use coupling='robust' or 'auto'")
+        modes: tuple[str, ...] = ("robust",)
+    else:
+        modes = ("grid", "robust") if options.coupling == "auto" else (options.coupling,)
     results, reasons = {}, {}
     for mode in modes:
+        if not crow:  # nothing to tune by Cor. 1: τ at the scanned range's upper end (docstring)
+            results[mode] = ((scanned[1], (0.0, np.zeros(0), np.zeros(0), np.zeros(0), {})), [])
+            continue
         if mode == "grid" and not cert.smallgain.ok:
             reasons[mode] = cert.smallgain.status
             continue
-        best, scan = _search_tau(cert, groups, rows, options, room, arrays, mode)
+        best, scan = _search_tau(cert, groups_c, rows_c, options, room_c, arrays, mode)
         if best is None:
-            reasons[mode] = _diagnose(cert, groups, rows, options, room, arrays, mode)
+            reasons[mode] = _diagnose(cert, groups_c, rows_c, options, room_c, arrays, mode)
         else:
             results[mode] = (best, scan)
     if not results:
@@ -609,16 +669,28 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
             raise DesignInfeasible(texts[0])
         raise DesignInfeasible("; ".join(f"[{m}] {r}" for m, r in reasons.items()))
     coupling = min(results, key=lambda m: results[m][0][1][0])
-    (tau, (objv, eps_g, om_g, eta_g, binding_g)), scan = results[coupling]
+    (tau, (objv, eps_c, om_c, eta_c, binding_c)), scan = results[coupling]
     tau = float(tau)
+    eps_g, om_g, eta_g = np.ones(G), np.ones(G), np.ones(G)
+    binding_g = {}
+    for k, gi in enumerate(crow):
+        eps_g[gi], om_g[gi], eta_g[gi] = eps_c[k], om_c[k], eta_c[k]
+        binding_g[gi] = binding_c[k]
+    for gi in grow:
+        eta_g[gi], om_g[gi], binding_g[gi] = _growth_grid(net.systems[rows[gi]], room[gi], options)
+        eps_g[gi] = eta_g[gi]          # the growth relation is the cell: ‖x − x̂‖∞ ≤ η
     eps, om = eps_g[groups], om_g[groups]
     # η: a hair below the bound so rounding cannot cross it, then re-checked by the same formula
     eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
                    intersample=options.intersample, psi_key=options.psi, coupling=coupling)
+    bound = np.where(is_growth, eta_g[groups], eb.eta)       # growth rows: no Cor. 1 bound (NaN there)
     # one η per group (the copies share one grid): the smallest of its members' bounds
-    eta_grp = np.minimum(eta_g, [eb.eta[groups == g].min() for g in range(G)]) * (1 - 1e-9)
+    eta_grp = eta_g.copy()
+    for gi in crow:
+        eta_grp[gi] = min(eta_g[gi], bound[groups == gi].min()) * (1 - 1e-9)
     eta = eta_grp[groups]
-    if np.any(eta <= 0) or np.any(eta > eb.eta):
+    cert_rows = ~is_growth
+    if np.any(eta <= 0) or np.any(eta[cert_rows] > eb.eta[cert_rows]):
         raise DesignInfeasible("tuning produced η outside the Cor. 1 bound (numerical failure); "
                                "narrow TuningOptions.tau_range")
     sizes, binding = {}, {}
@@ -627,12 +699,11 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         n_states = s.X.grid_size(eta[i])
         n_inputs = s.U.spanning_size(om[i])  # input grids include their bounds (closedloop)
         r = _spread(cert, i, tau, coupling)
+        if is_growth[i]:  # the post of the whole cell: + |Φ|η (affine), ≈ e^{Lτ}η (nonlinear)
+            r = r + _cell_growth(cert, i, tau) * eta[i]
         post = float(np.prod(r / eta[i] + 2))
         pairs = n_states * n_inputs
-        # the memory model of abstraction.predict_size for per-state posts (affine f): int16 post boxes
-        # and a validity mask, summed-area corners/volumes/mask, and per pair the inter-sample mask and
-        # the worklist arrays
-        bytes_ = pairs * ((2 * s.n * 2 + 1) + (4 * 2 ** s.n + 4 + 1) + (1 + 4 + 2 * s.n * 2))
+        bytes_ = _predicted_bytes(s.n, pairs)
         for j in np.flatnonzero(groups == gi):
             sizes[net.names[j]] = {"states": n_states, "inputs": n_inputs, "pairs": pairs,
                                    "transitions": pairs * post, "bytes": bytes_}
@@ -643,6 +714,9 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
                 f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — enlarge the "
                 "targets (larger ε and η become admissible), shrink X'/U', or raise --memory-budget (fewer inputs "
                 "raise ω and so force a finer η)")
+    if not crow:
+        objv = float(sum(sizes[net.names[rows[gi]]]["transitions"] for gi in grow))
+        results[coupling] = ((tau, (objv,) + results[coupling][0][1][1:]), scan)
     alternatives = {m: results[m][0][1][0] for m in results}
     alternatives.update({m: reasons[m] for m in reasons})
     unit = getattr(net, "time_unit", "s")
@@ -654,7 +728,66 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     stats = {"seconds": time.perf_counter() - t0, "objective_transitions": objv, "distinct": G,
              "programs": sum(len(results[m][1]) for m in results), "alternatives": alternatives,
              "tau_range": scanned, "tau_range_source": src, "tau_cap": given.tau_cap, "time_scale": ts,
-             "tau_edge": edge, "tau_at_cap": at_cap}
+             "tau_edge": edge, "tau_at_cap": at_cap, "growth": [net.names[rows[gi]] for gi in grow],
+             "coupling_forced": "robust (growth-bound subsystems present)" if grow else None}
     if edge:
         warnings.warn(edge, TauEdgeWarning, stacklevel=2)
-    return Design(tuple(net.names), tau, eps, om, eta, eb.eta, groups, cert, binding, sizes, scan, coupling, stats)
+    return Design(tuple(net.names), tau, eps, om, eta, bound, groups, cert, binding, sizes, scan, coupling, stats)
+
+
+def _predicted_bytes(n: int, pairs: int) -> int:
+    """The memory model of ``abstraction.predict_size`` for per-state posts (affine f): int16 post boxes
+    and a validity mask, summed-area corners/volumes/mask, and per pair the inter-sample mask and the
+    worklist arrays."""
+    return pairs * ((2 * n * 2 + 1) + (4 * 2 ** n + 4 + 1) + (1 + 4 + 2 * n * 2))
+
+
+def _cell_growth(cert: Certification, i: int, tau: float) -> np.ndarray:
+    """Per axis, the factor g with post radius ≈ g·η from the cell alone: ``|Φ|·1`` (affine, exact) or
+    ``e^{Lτ}`` with L = max‖∂f/∂x‖∞ over the Jacobian enclosure (nonlinear; a size estimate only)."""
+    s = cert.network.systems[i]
+    if s.is_affine:
+        A = s.affine_matrices[0]
+        Phi, _ = flow_operators(A, np.zeros((s.n, 0)), tau)
+        return np.abs(Phi).sum(axis=1)
+    enc = cert.subsystems[i].enclosure
+    L = float(np.max(np.sum(np.maximum(np.abs(enc.Jx_lo), np.abs(enc.Jx_hi)), axis=1), initial=0.0))
+    return np.full(s.n, math.exp(min(L * tau, 50.0)))
+
+
+def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float, str]:
+    """(η, ω, binding) of a growth-bound subsystem: no ε and no Cor. 1 condition, so the grid is set by
+
+    * ω: ``min(growth_inputs, max_inputs)`` input points on the widest input axis (the bounds included);
+    * η: the cubic cell that gives ``growth_pairs`` (state, input) pairs, refined where the spec needs
+      it — the target must keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
+      (then the η-deflated target contains a grid point) — and coarsened to fit ``memory_budget``;
+      a target too small for the budget is refused here, naming both.
+    """
+    k = max(2, min(options.growth_inputs, options.max_inputs))
+    wU = 2 * s.U.radius
+    om = float(wU.max()) / (2 * (k - 1)) if wU.max() > 0 else 1.0
+    n_in = s.U.spanning_size(om)
+    width = 2 * s.X.radius
+    live = width > 0
+    states = max(1.0, options.growth_pairs / n_in)
+    eta = 0.5 * float(np.prod(width[live]) / states) ** (1 / max(1, int(live.sum()))) if live.any() else 1.0
+    why = f"growth: η from the size target growth_pairs = {options.growth_pairs:.3g}"
+    cap = options.target_fraction * room if math.isfinite(room) else math.inf
+    if eta > cap:
+        eta, why = cap, f"growth: η ≤ {options.target_fraction:g}·inradius of the target (cells inside it)"
+    if options.eta_max is not None and eta > options.eta_max:
+        eta, why = options.eta_max, "growth: η ≤ eta_max"
+    # the memory model grows like η^{-n}: coarsen until it fits, or refuse if the spec forbids that
+    for _ in range(200):
+        if _predicted_bytes(s.n, s.X.grid_size(eta) * n_in) <= options.memory_budget:
+            break
+        if eta * 1.05 > cap:
+            raise DesignInfeasible(
+                f"subsystem {s.name!r} (growth-bound relation): cells small enough for its target (η ≤ {cap:.3g}) "
+                f"need {_predicted_bytes(s.n, s.X.grid_size(eta) * n_in) / 2**30:.1f} GiB > memory_budget "
+                f"{options.memory_budget / 2**30:.1f} GiB — enlarge the target, shrink X', use fewer inputs "
+                "(growth_inputs) or raise --memory-budget")
+        eta *= 1.05
+        why = "growth: η coarsened to fit memory_budget"
+    return float(eta), float(om), why

@@ -147,8 +147,12 @@ def test_unstable_subsystem_names_best_lambda():
     s = ControlSystem("pump_3", x, u, ca.SX.sym("wu", 0), ca.vertcat(0.21 * x[0] + x[1], -x[1] + u),
                       Box([-1, -1], [1, 1]), Box([-1], [1]))
     with pytest.raises(CertificateNotFound, match=r"'pump_3'.*best λ = -0\.21") as exc:
-        certify(Network((s,), {}))
+        certify(Network((s,), {}), options=CertifyOptions(relation="bisimulation"))
     assert exc.value.best_lambda == pytest.approx(-0.21, abs=1e-3)
+    # the default ('auto') gives it the growth-bound relation instead, with the same λ as the reason
+    sc = certify(Network((s,), {}))["pump_3"]
+    assert sc.relation == "growth" and sc.certificate is None
+    assert sc.best_lambda == pytest.approx(-0.21, abs=1e-3) and sc.reason.endswith("best λ = −0.21")
 
 
 def test_strong_coupling_fails_small_gain_naming_rows():
