@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 from designer.bounds import BoundOptions, enclose, interval_eval
+from designer.errors import UserError
 from designer.integrate import rk4
 from designer.linear import flow_operators, robust_input_gain
 from designer.model import ControlSystem
@@ -50,6 +51,10 @@ __all__ = ["AbstractionOptions", "Abstraction", "abstract", "predict_size", "Eul
 _TOL = 1e-9
 Relation = Literal["bisimulation", "growth"]
 GrowthBound = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
+
+
+class AbstractionOptionError(UserError, ValueError):
+    """An invalid :class:`AbstractionOptions` value."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,12 @@ class AbstractionOptions:
     reference; *its* soundness is the user's claim).  Without it the derived enclosure above is used
     (``integrator='euler-enclosure'``, sound).  ``memory_budget``: bytes the post arrays and the
     synthesis work arrays may take together (predicted by :func:`predict_size` before anything is built).
+    The user growth bound is evaluated once per input row (``r = η`` for every source, and it does not
+    see x).  ``engine``: how nonlinear posts are computed — ``'numba'`` (a fused kernel generated from
+    f's CasADi graph, :mod:`abstraction._codegen`), ``'numpy'`` (vectorized over chunks), ``'auto'``
+    (numba when installed and f has no operation without a compiled form; else numpy, warned).  Both
+    give the same boxes (see :mod:`abstraction._codegen` for the last-bit caveat of transcendental
+    functions).
     """
 
     relation: Relation = "bisimulation"
@@ -75,8 +86,12 @@ class AbstractionOptions:
     memory_budget: int = 8 << 30
     chunk_pairs: int = 1 << 21
     bound_splits: int = 4
+    engine: Literal["auto", "numba", "numpy"] = "auto"
 
     def __post_init__(self) -> None:
+        if self.engine not in ("auto", "numba", "numpy"):
+            raise AbstractionOptionError(f"AbstractionOptions.engine must be 'auto', 'numba' or 'numpy', got "
+                                         f"{self.engine!r} — 'auto' compiles the posts with numba when available")
         if self.relation not in ("bisimulation", "growth"):
             raise ValueError(f"AbstractionOptions.relation must be 'bisimulation' or 'growth', got {self.relation!r}")
         if self.substeps < 1:
@@ -308,20 +323,24 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
             f"{size['pairs']:.3g} (state, input) pairs > memory_budget {options.memory_budget / 2**30:.2f} GiB — "
             "coarsen eta/omega or raise the budget"
         )
-    dep = ~relative
-    slice_shape = tuple(s for s, r in zip(states.shape, relative) if not r)
     n_slices = size["slices"]
-    # one representative state per slice: index 0 along relative axes
-    sl_multi = np.zeros((n_slices, states.dim), np.int64)
-    if dep.any():
-        sl_multi[:, dep] = np.stack(np.unravel_index(np.arange(n_slices), slice_shape), -1)
+    # one representative state per slice: index 0 along relative axes.  Slice s is the C-order ravel of
+    # the multi-index over shp1 (the grid shape with 1 on relative axes); computed per chunk, so the
+    # working set stays bounded by the chunk.
+    shp1 = np.where(relative, 1, np.array(states.shape)).astype(np.int64)
+
+    def sources(s0: int, s1: int) -> np.ndarray:
+        return np.stack(np.unravel_index(np.arange(s0, s1), tuple(shp1)), -1).astype(np.int64)
+
     U = inputs.points()
     M = U.shape[0]
     itype = np.int16 if size["itemsize"] == 2 else np.int32
+    imin, imax = int(np.iinfo(itype).min), int(np.iinfo(itype).max)
     lo_arr = np.empty((n_slices, M, states.dim), itype)
     hi_arr = np.empty_like(lo_arr)
     valid = np.ones((n_slices, M), bool)
     growth = options.relation == "growth"
+    engine = "numpy"
     if system.is_affine:
         A, B, E, c0 = system.affine_matrices
         Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
@@ -331,33 +350,61 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
         uterm = U @ Gu.T + Gw @ wc + gc  # (M, n)
         step = max(1, options.chunk_pairs // max(M, 1))
         for s in range(0, n_slices, step):
-            src = sl_multi[s:s + step]
+            src = sources(s, min(s + step, n_slices))
             X = states.first + states.spacing * src
             c = (X @ Phi.T)[:, None, :] + uterm[None]
             lo, hi = _index_box(states, c, r_const, relative, src[:, None, :])
-            lo_arr[s:s + step] = np.clip(lo, np.iinfo(itype).min, np.iinfo(itype).max)
-            hi_arr[s:s + step] = np.clip(hi, np.iinfo(itype).min, np.iinfo(itype).max)
+            lo_arr[s:s + step] = np.clip(lo, imin, imax)
+            hi_arr[s:s + step] = np.clip(hi, imin, imax)
         method = "linear (exact flow, expm)"
     else:
-        if options.growth_bound is not None:
-            def post(X):
-                return _rk4_user_growth(system, X, U, wc, tau, states.eta, options)
+        kind = "rk4" if options.growth_bound is not None else "euler"
+        kern = _compiled_post(system, kind, options.engine)
+        h = tau / options.substeps
+        if kind == "rk4":
+            # the user growth bound does not see x and r = η for every source: one row per input
+            ru = np.asarray(options.growth_bound(np.broadcast_to(states.eta, (M, states.dim)).copy(), U, tau),
+                            float).reshape(M, states.dim)
             method = f"rk4 ({options.substeps} sub-steps) + user growth bound"
         else:
-            post = _euler_enclosure(system, U, wl, wu, tau, states, growth, options, relative)
+            es = euler_setup(system, U, wl, wu, tau, states.lower, states.upper, options, relative)
+            radii = es.radii(states.eta if growth else 0.0)
             method = f"euler enclosure ({options.substeps} sub-steps, interval bounds)"
-        # chunks of ≈ chunk_pairs pairs: the working set (centres, radii, the vector field's work
-        # arrays) is bounded by the chunk, not by the grid
-        big = np.iinfo(itype).max
-        # the vector field holds one work array per CasADi instruction: a smaller chunk than the affine path
-        step = max(1, min(options.chunk_pairs, 1 << 18) // max(M, 1))
-        for s in range(0, n_slices, step):
-            src = sl_multi[s:s + step]
-            c, r, ok = post(states.first + states.spacing * src)
-            lo, hi = _index_box(states, c, r, relative, src[:, None, :])
-            lo_arr[s:s + step] = np.clip(np.where(ok[..., None], lo, big), np.iinfo(itype).min, big)
-            hi_arr[s:s + step] = np.clip(np.where(ok[..., None], hi, big), np.iinfo(itype).min, big)
-            valid[s:s + step] &= ok
+        if kern is not None:
+            engine = "numba"
+            # the compiled kernel keeps a few registers per pair and writes the boxes in place: its
+            # chunk only bounds the call, not a working set
+            step = max(1, options.chunk_pairs // max(M, 1))
+            geo = (shp1, states.first.astype(float), states.spacing.astype(float), states.eta.astype(float),
+                   np.ascontiguousarray(U, float), np.ascontiguousarray(wc, float), float(h), int(options.substeps))
+            if kind == "rk4":
+                args = geo + (ru, relative, imin, imax)
+            else:
+                args = geo + (radii, es.F, es.Kin_lo, es.Kin_hi, es.X_lo, es.X_hi, not growth, relative, imin, imax)
+            from ._codegen import run_post
+
+            run_post(kern, n_slices, step, args, lo_arr, hi_arr, valid)
+        else:
+            if kind == "rk4":
+                def post(X):
+                    return _rk4_user_growth(system, X, U, wc, tau, ru, options)
+            else:
+                post = _euler_post(system, U, wc, es, radii, growth)
+            # chunks of ≈ chunk_pairs pairs: the working set (centres, radii, the vector field's work
+            # arrays) is bounded by the chunk, not by the grid.  The vector field holds one work array
+            # per CasADi instruction: a smaller chunk than the affine path.
+            step = max(1, min(options.chunk_pairs, 1 << 18) // max(M, 1))
+            for s in range(0, n_slices, step):
+                src = sources(s, min(s + step, n_slices))
+                c, r, ok = post(states.first + states.spacing * src)
+                # a non-finite centre or radius bounds nothing: the pair is not allowed
+                ok &= np.all(np.isfinite(c) & np.isfinite(r), axis=-1)
+                with np.errstate(invalid="ignore"):
+                    lo, hi = _index_box(states, c, r, relative, src[:, None, :])
+                lo_arr[s:s + step] = np.clip(np.where(ok[..., None], lo, imax), imin, imax)
+                hi_arr[s:s + step] = np.clip(np.where(ok[..., None], hi, imax), imin, imax)
+                valid[s:s + step] &= ok
+        method += f", {engine} engine"
     key = _content_key(system, states, inputs, tau, options.relation, (wl, wu),
                        f"{options.substeps}|{options.integrator}|{options.growth_bound is not None}|{options.coupling}")
     params = {"tau": tau, "eta": states.eta.tolist(), "omega": inputs.eta.tolist(), "relation": options.relation,
@@ -368,20 +415,35 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
                               "first": inputs.first.tolist(), "shape": list(inputs.shape)},
               "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method,
               "state_labels": list(system.state_labels), "input_labels": list(system.input_labels)}
-    stats = {"seconds": time.perf_counter() - t0, **size}
+    stats = {"seconds": time.perf_counter() - t0, "engine": engine, **size}
     return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,
                        params, key, stats)
 
 
 # ---------------------------------------------------------------------------------------------------
-def _rk4_user_growth(system, X, U, wc, tau, eta, options):
+def _rk4_user_growth(system, X, U, wc, tau, ru, options):
+    """numpy engine: RK4 centres of every pair of the chunk ``X (k, n) × U``; radius ``ru[u]`` (M, n)."""
     k, M = X.shape[0], U.shape[0]
     Xs = np.repeat(X, M, axis=0)
     Us = np.tile(U, (k, 1))
     W = np.broadcast_to(wc, (Xs.shape[0], system.p))
     Xs = rk4(system.fn_batch, Xs, Us, W, tau, options.substeps)
-    r = options.growth_bound(np.broadcast_to(eta, Xs.shape).copy(), Us, tau)
-    return Xs.reshape(k, M, -1), np.asarray(r).reshape(k, M, -1), np.ones((k, M), bool)
+    return Xs.reshape(k, M, -1), np.broadcast_to(ru, (k,) + ru.shape), np.ones((k, M), bool)
+
+
+def _compiled_post(system, kind: str, engine: str):
+    """The fused numba post kernel of ``system`` (see :mod:`abstraction._codegen`) or ``None`` for the
+    numpy engine (``engine='numpy'``, no numba, or an operation without a compiled form — warned)."""
+    if engine == "numpy":
+        return None
+    from . import _codegen
+
+    if not _codegen.HAVE_NUMBA:
+        if engine == "numba":
+            raise AbstractionOptionError("AbstractionOptions.engine='numba' but numba is not installed — "
+                                         "pip install numba, or use engine='auto'")
+        return None
+    return _codegen.compile_system(system, kind)
 
 
 def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
@@ -533,14 +595,10 @@ def euler_centres(system: ControlSystem, X: np.ndarray, U: np.ndarray, wc: np.nd
         yield c
 
 
-def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
-    """Set up the derived enclosure once (:func:`euler_setup`); returns ``post(X) -> (c, r, ok)`` for a
-    chunk of source points ``X (k, n)``."""
-    es = euler_setup(system, U, wl, wu, tau, states.lower, states.upper, options, relative)
+def _euler_post(system, U, wc, es: EulerSetup, radii: np.ndarray, growth: bool):
+    """numpy engine: ``post(X) -> (c, r, ok)`` for a chunk of source points ``X (k, n)``."""
     Mi = U.shape[0]
     h, F = es.h, es.F
-    radii = es.radii(states.eta if growth else 0.0)
-    wc = 0.5 * (wl + wu)
 
     def post(X):
         ok = np.ones((X.shape[0], Mi), bool)
@@ -551,3 +609,10 @@ def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options
         return c, np.broadcast_to(radii[-1], c.shape), ok
 
     return post
+
+
+def _euler_enclosure(system, U, wl, wu, tau, states: Grid, growth: bool, options, relative):
+    """Set up the derived enclosure once (:func:`euler_setup`); returns ``post(X) -> (c, r, ok)`` for a
+    chunk of source points ``X (k, n)`` (numpy engine)."""
+    es = euler_setup(system, U, wl, wu, tau, states.lower, states.upper, options, relative)
+    return _euler_post(system, U, 0.5 * (wl + wu), es, es.radii(states.eta if growth else 0.0), growth)
