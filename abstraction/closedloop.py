@@ -22,7 +22,7 @@ beside the simulation, which only demonstrates.  Any violation is a bug in a bou
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -140,43 +140,101 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     return states, inputs, ab, allowed, spec, asp, eps, {"abstraction_s": ta - ts, "intersample_s": tb - ta}
 
 
+def _solve_local(network: Network, design: Design, i: int, memory_budget: int, controller: Controller | None = None,
+                 progress: Progress | None = None, k: int = 0, n: int = 1) -> LocalSolution:
+    """One task: abstraction + reach-avoid controller of the distinct subsystem of row i.
+
+    Top-level (picklable) so that a Dask worker can run it (:mod:`abstraction.executor`); the serial
+    executor calls it in-process with the progress callback.  ``controller``: a loaded controller to
+    check against the rebuilt abstraction instead of synthesizing (``dbsynth verify --rebuild``).
+    """
+    name = network.names[i]
+    if progress:
+        progress(f"abstraction {name} ({design.sizes[name]['pairs']:.3g} pairs)", k, n)
+    states, inputs, ab, allowed, spec, asp, eps, st = _build_local(network, design, i, memory_budget)
+    tb = time.perf_counter()
+    if progress:
+        progress(f"synthesis {name}", k, n)
+    if controller is not None:
+        ctrl = controller
+        expect = controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed)
+        if ctrl.key != expect:
+            raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
+                               f"now hash to {expect} — rerun `dbsynth run`")
+    else:
+        ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
+    if ctrl.domain_size == 0:
+        raise EmptyDomain(name, ctrl.status)
+    te = time.perf_counter()
+    return LocalSolution(
+        name, states, inputs, ab, allowed, spec, asp, ctrl, eps,
+        {**st, "synthesis_s": te - tb, "pairs": ab.stats["pairs"], "domain": ctrl.domain_size,
+         "states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
+         "invariant": int(ctrl.invariant.sum()), "allowed_fraction": float(allowed.mean())})
+
+
 def synthesize_network(network: Network, design: Design, *, progress: Progress | None = None,
-                       memory_budget: int = 12 << 30, controllers: dict | None = None) -> NetworkControllers:
+                       memory_budget: int = 12 << 30, controllers: dict | None = None, executor=None,
+                       cache=None) -> NetworkControllers:
     """One abstraction + reach-avoid controller per distinct subsystem.
 
     ``controllers``: optional ``{name: Controller}`` loaded from disk (``dbsynth verify``); each must
     carry the content hash of the rebuilt abstraction and spec, else :class:`HashMismatch` is raised.
+    ``executor``: where the per-subsystem tasks run (:func:`abstraction.executor.resolve_executor`:
+    None/'serial', a worker count, 'auto', a scheduler address or a ``distributed.Client``); the
+    controllers are the same whichever runs them.  ``cache``: a :class:`abstraction.cache.ResultCache`
+    or a directory (None: no cache); a hit skips the subsystem's abstraction and synthesis.  ``stats``
+    counts ``cache`` hits/misses and names the executor.
     """
+    from .executor import Job, choose_executor
+
     t0 = time.perf_counter()
     require_grid_convention(design.certification, stage="synthesize_network")
     rows = design.distinct_rows()
     by_group: dict[int, LocalSolution] = {}
-    for k, i in enumerate(rows):
+    store = None
+    if cache is not None and controllers is None:  # verify --rebuild checks saved controllers: no cache
+        from .cache import ResultCache
+
+        store = cache if isinstance(cache, ResultCache) else ResultCache(cache)
+    keys: dict[int, str] = {}
+    jobs = []
+    for i in rows:
         name = network.names[i]
-        if progress:
-            progress(f"abstraction {name} ({design.sizes[name]['pairs']:.3g} pairs)", k, len(rows))
-        states, inputs, ab, allowed, spec, asp, eps, st = _build_local(network, design, i, memory_budget)
-        tb = time.perf_counter()
-        if progress:
-            progress(f"synthesis {name}", k, len(rows))
-        if controllers is not None:
-            ctrl = controllers[name]
-            expect = controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed)
-            if ctrl.key != expect:
-                raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
-                                   f"now hash to {expect} — rerun `dbsynth run`")
-        else:
-            ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
-        if ctrl.domain_size == 0:
-            raise EmptyDomain(name, ctrl.status)
-        te = time.perf_counter()
-        by_group[int(design.groups[i])] = LocalSolution(
-            name, states, inputs, ab, allowed, spec, asp, ctrl, eps,
-            {**st, "synthesis_s": te - tb, "pairs": ab.stats["pairs"], "domain": ctrl.domain_size,
-             "states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
-             "invariant": int(ctrl.invariant.sum()), "allowed_fraction": float(allowed.mean())})
+        if store is not None:
+            keys[i] = store.key(network, design, i)
+            loc = store.load(keys[i], network, design, i)
+            if loc is not None:
+                by_group[int(design.groups[i])] = loc
+                if progress:
+                    progress(f"cached {name}", len(by_group) - 1, len(rows))
+                continue
+        jobs.append(Job(name, (i, memory_budget, None if controllers is None else controllers[name]),
+                        int(design.sizes[name].get("bytes", 0)), int(design.sizes[name].get("pairs", 0))))
+    hits = len(by_group)
+    ex = choose_executor(executor, jobs)
+    if ex.in_process:
+        jobs = [Job(j.key, j.args + (progress, hits + k, len(rows)), j.memory, j.pairs) for k, j in enumerate(jobs)]
+    elif progress and jobs:
+        progress(f"{len(jobs)} abstraction + synthesis tasks on {ex.label}", 0, 0)
+
+    def finished(job, loc: LocalSolution) -> None:
+        i = job.args[0]
+        spec = network.specs.get(loc.name)
+        if loc.spec is not spec:  # came back from a worker: the network's own spec object, not a copy
+            loc = replace(loc, spec=spec)
+        loc.stats["cache"] = "miss" if store is not None else "off"
+        by_group[int(design.groups[i])] = loc
+        if store is not None:
+            store.save(keys[i], loc)
+        if progress and not ex.in_process:
+            progress(f"synthesis {loc.name} ({loc.stats['pairs']:.3g} pairs)", len(by_group) - 1, len(rows))
+
+    run_stats = ex.map(_solve_local, network, design, jobs, finished)
     locs = tuple(by_group[int(g)] for g in design.groups)
-    return NetworkControllers(network, design, locs, {"seconds": time.perf_counter() - t0})
+    return NetworkControllers(network, design, locs, {
+        "seconds": time.perf_counter() - t0, **run_stats,
+        "cache": None if store is None else {"dir": str(store.root), "hits": hits, "misses": len(jobs)}})
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,0 +1,333 @@
+"""Content-addressed cache of per-subsystem results: abstraction, abstract spec and controller.
+
+The key of a distinct subsystem (row i of a :class:`designer.Design`) is a sha256 over everything
+that determines its :class:`abstraction.closedloop.LocalSolution`, computed *before* anything is
+built: its name and labels, the structural key of its dynamics and boxes (f up to symbol renaming,
+X', U', W'), the exact text of its spec, τ, its ε, η, ω, its relation and χ, the coupling mode and
+the neighbours' grids on the coupled components (the grid coupling's ŵ hull) for every copy sharing
+the row; plus the source of the modules that compute the result and the versions of numpy, scipy,
+casadi and numba (a code change is a miss, never a stale hit).  So re-running a network in which one
+subsystem changed (and the design of the others did not) recomputes exactly that subsystem.
+
+An entry is a directory ``ROOT/ab/<key>/`` with ``controller.npz`` (:meth:`Controller.save`, its
+own per-array sha256) and ``local.npz`` (the abstraction's post arrays, the inter-sample mask, the
+abstract spec, the stats; uncompressed — written and read at disk speed — with a sha256 per array
+and over the metadata, :mod:`abstraction.integrity`).  Why cache the abstraction too: a hit must
+still yield the ``Abstraction`` (simulation and the static check use it), and rebuilding it is not
+cheap next to synthesis — on the cascade, abstraction + inter-sample mask take 3–4× the fixed-point
+synthesis (s2_1: 1.3 s + 4.1 s vs 1.5 s) — while loading its arrays takes milliseconds.  The price is
+disk: ≈ (2n·2 + 1)·slices·inputs + states·inputs bytes per entry (≈ 50 MB for the cascade's largest).
+
+Writers build an entry in a private temporary directory and publish it with one ``os.replace`` of
+the directory: readers see a complete entry or none, and of two concurrent writers of one key the
+first wins (the other's identical copy is dropped).  On load every digest is checked, the stored key
+must be the requested one and the controller's content key must match the loaded abstraction and
+masks; anything else is a corrupt entry: a :class:`CacheWarning`, the entry is discarded and the
+subsystem recomputed — a cache entry is never trusted without its digests.  (Like the output
+digests, this guards against accidents, not an adversary with write access to the cache.)
+
+The default root is ``$DBSYNTH_CACHE_DIR`` or ``~/.cache/dbsynth/results`` (``$XDG_CACHE_HOME``
+honoured); ``dbsynth cache info|clear`` inspects or empties it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from designer.errors import UserError
+
+__all__ = ["CacheError", "CacheWarning", "ResultCache", "default_cache_dir", "FORMAT"]
+
+FORMAT = 1  # bump when the layout of an entry changes
+
+# modules whose code determines a LocalSolution (a change in any of them changes every key)
+_CODE = ("abstraction.closedloop", "abstraction.transitions", "abstraction.synthesis", "abstraction.spec",
+         "abstraction.intersample", "abstraction.grid", "abstraction._kernels", "abstraction.cache",
+         "designer.model", "designer.spec", "designer.linear", "designer.bounds", "designer.npfun",
+         "designer.integrate")
+
+
+class CacheError(UserError, ValueError):
+    """A cache directory dbsynth cannot use."""
+
+
+class CacheWarning(UserWarning):
+    """A cache entry was unreadable or failed its digests (discarded and recomputed), or could not be written."""
+
+
+def default_cache_dir() -> Path:
+    """``$DBSYNTH_CACHE_DIR``, else ``$XDG_CACHE_HOME/dbsynth/results`` or ``~/.cache/dbsynth/results``."""
+    env = os.environ.get("DBSYNTH_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dbsynth" / "results"
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 of the source of the modules in ``_CODE`` and of the numeric libraries' versions."""
+    import importlib.metadata
+    import importlib.util
+
+    h = hashlib.sha256(f"format {FORMAT}".encode())
+    for mod in _CODE:
+        spec = importlib.util.find_spec(mod)
+        h.update(mod.encode())
+        if spec is not None and spec.origin and os.path.isfile(spec.origin):
+            h.update(Path(spec.origin).read_bytes())
+    for dist in ("numpy", "scipy", "casadi", "numba"):
+        try:
+            h.update(f"{dist}={importlib.metadata.version(dist)}".encode())
+        except importlib.metadata.PackageNotFoundError:
+            h.update(f"{dist}=none".encode())
+    return h.hexdigest()
+
+
+def _hex(v) -> str:
+    return ",".join(float(x).hex() for x in np.ravel(np.asarray(v, float)))
+
+
+def entry_key(network, design, i: int) -> str:
+    """The cache key of the distinct subsystem of row ``i`` (module docstring)."""
+    from designer.model import _fingerprint
+
+    name = network.names[i]
+    s = network.systems[i]
+    W = network.W(name) if s.p else None
+    sc = design.certification[name]
+    h = hashlib.sha256(code_digest().encode())
+    parts = [name, s.structural_key(W), repr(tuple(s.state_labels)), repr(tuple(s.input_labels)),
+             _fingerprint(network.specs.get(name)), _hex(design.tau), _hex(design.epsilon[i]), _hex(design.eta[i]),
+             _hex(design.omega[i]), str(design.coupling), str(getattr(sc, "relation", "")), _hex(sc.chi.upper)]
+    # the ŵ hull of the grid coupling: the neighbours' grids on the coupled components, for every copy
+    for m in np.flatnonzero(design.groups == design.groups[i]):
+        for j, c in network.couplings[network.names[m]]:
+            jj = network.index(j)
+            X = network[j].X
+            parts.append(f"{m}<{j}[{c}]:{_hex(X.lower[c])}:{_hex(X.upper[c])}:{_hex(design.eta[jj])}")
+    for p in parts:
+        h.update(p.encode())
+        h.update(b"\x00")
+    return h.hexdigest()[:40]
+
+
+# ---------------------------------------------------------------------------------------------------
+# a LocalSolution (minus its spec and controller) as named arrays + JSON, and back
+def _allowed_classes() -> dict:
+    from .closedloop import LocalSolution
+    from .grid import Grid
+    from .spec import AbstractSpec
+    from .transitions import Abstraction
+
+    return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec)}
+
+
+class _Unencodable(TypeError):
+    pass
+
+
+def _encode(obj, path: str, arrays: dict, classes: dict):
+    if isinstance(obj, np.ndarray):
+        arrays[path] = obj
+        return {"$nd": path}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        name = type(obj).__name__
+        if classes.get(name) is not type(obj):
+            raise _Unencodable(f"{path}: {name}")
+        return {"$dc": name, "f": {f.name: _encode(getattr(obj, f.name), f"{path}.{f.name}", arrays, classes)
+                                   for f in dataclasses.fields(obj)}}
+    if isinstance(obj, tuple):
+        return {"$t": [_encode(v, f"{path}.{k}", arrays, classes) for k, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [_encode(v, f"{path}.{k}", arrays, classes) for k, v in enumerate(obj)]
+    if isinstance(obj, dict):
+        if not all(isinstance(k, str) for k in obj):
+            raise _Unencodable(f"{path}: non-string keys")
+        return {"$d": {k: _encode(v, f"{path}.{k}", arrays, classes) for k, v in obj.items()}}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise _Unencodable(f"{path}: {type(obj).__name__}")
+
+
+def _decode(node, arrays: dict, classes: dict):
+    if isinstance(node, list):
+        return [_decode(v, arrays, classes) for v in node]
+    if not isinstance(node, dict):
+        return node
+    if "$nd" in node:
+        return arrays[node["$nd"]]
+    if "$t" in node:
+        return tuple(_decode(v, arrays, classes) for v in node["$t"])
+    if "$d" in node:
+        return {k: _decode(v, arrays, classes) for k, v in node["$d"].items()}
+    cls = classes[node["$dc"]]
+    return cls(**{k: _decode(v, arrays, classes) for k, v in node["f"].items()})
+
+
+class ResultCache:
+    """A directory of per-subsystem results keyed by content (module docstring)."""
+
+    def __init__(self, root: str | os.PathLike | None = None):
+        self.root = Path(root).expanduser() if root is not None else default_cache_dir()
+        self.root = Path(os.path.abspath(self.root))
+
+    def __repr__(self) -> str:
+        return f"ResultCache({str(self.root)!r})"
+
+    # -- keys and paths ----------------------------------------------------------------------------
+    key = staticmethod(entry_key)
+
+    def path(self, key: str) -> Path:
+        return self.root / key[:2] / key
+
+    def check(self) -> None:
+        """Refuse a root that is a file or cannot be created/written (before any work)."""
+        p = self.root
+        while not p.exists():
+            p = p.parent
+        if not p.is_dir():
+            raise CacheError(f"--cache {self.root}: {p} is a file, not a directory — give a directory")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise CacheError(f"--cache {self.root}: {p} is not writable — give a writable directory or --no-cache")
+
+    # -- load / save -------------------------------------------------------------------------------
+    def load(self, key: str, network, design, i: int):
+        """The cached LocalSolution of row ``i``, or None (absent; corrupt: warned, discarded)."""
+        d = self.path(key)
+        if not d.is_dir():
+            return None
+        try:
+            return self._read(d, key, network, i)
+        except Exception as exc:  # noqa: BLE001 - any failure to read or verify is a corrupt entry
+            name = network.names[i]
+            warnings.warn(f"dbsynth cache: entry {key[:12]} for {name!r} is corrupt ({_one_line(exc)}); "
+                          "discarded and recomputed", CacheWarning, stacklevel=2)
+            self._discard(d)
+            return None
+
+    def _read(self, d: Path, key: str, network, i: int):
+        from .integrity import IntegrityError, array_digest, meta_digest
+        from .synthesis import controller_key, load_controller
+
+        with np.load(d / "local.npz", allow_pickle=False) as z:
+            meta = json.loads(str(z["__meta__"]))
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+        if meta.get("sha256") != meta_digest(meta):
+            raise IntegrityError("local.npz: the metadata does not match its sha256")
+        if meta.get("key") != key or meta.get("format") != FORMAT:
+            raise IntegrityError("local.npz: recorded for another key")
+        rec = meta["arrays_sha256"]
+        if set(rec) != set(arrays):
+            raise IntegrityError(f"local.npz: arrays {sorted(set(rec) ^ set(arrays))} missing or added")
+        for k, a in arrays.items():
+            if array_digest(k, a) != rec[k]:
+                raise IntegrityError(f"local.npz: array {k!r} does not match its sha256")
+        ctrl = load_controller(d / "controller.npz")
+        ctrl = dataclasses.replace(ctrl, stats=_decode(meta["controller_stats"], arrays, {}))
+        classes = _allowed_classes()
+        fields = {k: _decode(v, arrays, classes) for k, v in meta["local"].items()}
+        name = network.names[i]
+        loc = classes["LocalSolution"](**fields, spec=network.specs.get(name), controller=ctrl)
+        expect = controller_key(loc.abstraction, ctrl.kind, loc.abstract_spec.target, loc.abstract_spec.safe,
+                                loc.allowed)
+        if ctrl.key != expect or loc.name != name or ctrl.name != loc.abstraction.name:
+            raise IntegrityError(f"controller key {ctrl.key} does not match the cached abstraction ({expect})")
+        loc.stats["cache"] = "hit"
+        return loc
+
+    def save(self, key: str, loc) -> bool:
+        """Publish ``loc`` under ``key`` (atomic; a concurrent writer of the same key may win)."""
+        from .integrity import array_digest, meta_digest
+
+        d = self.path(key)
+        if d.is_dir():
+            return False
+        classes = _allowed_classes()
+        arrays: dict[str, np.ndarray] = {}
+        try:
+            body = {f.name: _encode(getattr(loc, f.name), f.name, arrays, classes)
+                    for f in dataclasses.fields(loc) if f.name not in ("spec", "controller")}
+            body["stats"] = _encode({k: v for k, v in loc.stats.items() if k != "cache"}, "stats", arrays, classes)
+            cstats = _encode(loc.controller.stats, "controller_stats", arrays, {})
+        except _Unencodable as exc:
+            warnings.warn(f"dbsynth cache: {loc.name!r} not cached (cannot store {exc})", CacheWarning, stacklevel=2)
+            return False
+        meta = {"format": FORMAT, "key": key, "name": loc.name, "local": body, "controller_stats": cstats,
+                "arrays_sha256": {k: array_digest(k, a) for k, a in arrays.items()}}
+        meta["sha256"] = meta_digest(meta)
+        tmp = None
+        try:
+            d.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key[:12]}-", dir=d.parent))
+            np.savez(tmp / "local.npz", __meta__=np.array(json.dumps(meta)), **arrays)
+            loc.controller.save(tmp / "controller.npz", system=loc.name, cache_key=key)
+            try:
+                os.replace(tmp, d)  # atomic publish of the whole entry
+                tmp = None
+            except OSError:
+                if not d.is_dir():
+                    raise
+                return False  # another writer published the same key first
+            return True
+        except OSError as exc:
+            warnings.warn(f"dbsynth cache: could not write the entry for {loc.name!r} under {self.root} "
+                          f"({_one_line(exc)}); the run goes on without it", CacheWarning, stacklevel=2)
+            return False
+        finally:
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+
+    def _discard(self, d: Path) -> None:
+        """Move a corrupt entry aside (atomic) and delete it; a concurrent reader sees it or nothing."""
+        trash = d.parent / f".trash-{d.name[:12]}-{os.getpid()}-{os.urandom(4).hex()}"
+        try:
+            os.replace(d, trash)
+        except OSError:
+            return
+        shutil.rmtree(trash, ignore_errors=True)
+
+    # -- maintenance -------------------------------------------------------------------------------
+    def entries(self) -> list[Path]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p for sub in self.root.iterdir() if sub.is_dir() and len(sub.name) == 2
+                      for p in sub.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def info(self) -> dict:
+        ents = self.entries()
+        size = sum(f.stat().st_size for e in ents for f in e.iterdir() if f.is_file())
+        return {"root": str(self.root), "entries": len(ents), "bytes": size}
+
+    def clear(self) -> int:
+        """Remove every entry (and leftovers of interrupted writers); returns the entries removed."""
+        ents = self.entries()
+        for e in ents:
+            self._discard(e)
+        if self.root.is_dir():
+            for sub in self.root.iterdir():
+                if sub.is_dir() and len(sub.name) == 2:
+                    for p in sub.iterdir():
+                        if p.name.startswith((".tmp-", ".trash-")):
+                            shutil.rmtree(p, ignore_errors=True)
+                    try:
+                        sub.rmdir()
+                    except OSError:
+                        pass
+        return len(ents)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__

@@ -1,0 +1,332 @@
+"""Where the per-subsystem work runs: in this process (serial, the default) or on dask.distributed.
+
+``RunOptions(executor=...)`` / ``synthesize_network(executor=...)`` take
+
+* ``None``, ``'serial'`` or ``1``: in this process, in order (what the tests use);
+* ``'auto'``: serial unless the predicted work makes a LocalCluster on every core pay (:func:`auto_workers`);
+* an int ``N >= 2``: a ``LocalCluster`` of N single-threaded worker processes on this machine (started
+  once per process and reused, e.g. by the pipeline's re-tunings; :func:`close_executors` stops it);
+* an address string (``'tcp://host:8786'``): an existing scheduler (``dask scheduler`` / ``dask worker``);
+* a ``distributed.Client``: used as it is (never closed here).
+
+One task per job.  What every task needs (the network and the design) is pickled once — CasADi SX
+under ``casadi.global_pickle_context``, each ``ControlSystem`` rebuilt from its expressions on the
+worker (its compiled kernels are not picklable and are cheap to rebuild) — and scattered once; each
+worker unpickles it once.  A task's predicted memory (``design.sizes[name]['bytes']``) is requested
+as the worker resource ``MEMORY``: the LocalCluster's workers advertise their share of the machine's
+memory, so the scheduler never runs two tasks together that would not fit; an external cluster's
+workers are asked for it only when every worker advertises ``MEMORY`` (start them with
+``dask worker ADDRESS --resources MEMORY=<bytes>``), else tasks are unconstrained and the stats say so.
+
+Results stream back as they finish (``as_completed``) and drive the caller's callback.  A worker that
+dies mid-task has its task rescheduled by the scheduler (``distributed.scheduler.allowed-failures``);
+a task raising an unexpected exception is retried once (``retries=1``).  A task failing with a
+:class:`designer.errors.UserError` fails the whole map with that same error type and message; when
+several fail, the one of the earliest job in submission order wins (as in a serial run), so the
+pipeline's retry logic sees what it would see serially.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import io
+import pickle
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from designer.errors import UserError
+
+__all__ = ["ExecutorError", "Executor", "Job", "check_executor", "resolve_executor", "choose_executor", "auto_workers",
+           "close_executors"]
+
+
+class ExecutorError(UserError, ValueError):
+    """A bad ``executor`` choice (type, worker count, unreachable scheduler)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One task: ``fn(network, design, *args)``; ``memory``: predicted bytes (a resource request),
+    ``pairs``: predicted (state, input) pairs (the work estimate of ``executor='auto'``)."""
+
+    key: str
+    args: tuple
+    memory: int = 0
+    pairs: int = 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# pickling the shared (network, design) once
+def _reduce_system(s):
+    from designer.model import ControlSystem
+
+    return ControlSystem, (s.name, s.x, s.u, s.w, s.f, s.X, s.U, s.state_names, s.input_names)
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles ControlSystem by its constructor arguments (compiled Function/numpy kernels are rebuilt)."""
+
+    def reducer_override(self, obj):
+        from designer.model import ControlSystem
+
+        if type(obj) is ControlSystem:
+            return _reduce_system(obj)
+        return NotImplemented
+
+
+def dumps_shared(obj) -> bytes:
+    """Bytes of ``obj`` (e.g. ``(network, design)``) that :func:`loads_shared` restores on a worker."""
+    import casadi as ca
+
+    buf = io.BytesIO()
+    with ca.global_pickle_context():  # SX graphs pickled with one shared context: x, u, w and f stay linked
+        _Pickler(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buf.getvalue()
+
+
+_LOADED: dict[str, Any] = {}  # per worker process: digest → unpickled shared object (the last few)
+
+
+def loads_shared(blob: bytes):
+    import casadi as ca
+
+    digest = hashlib.sha256(blob).hexdigest()
+    if digest not in _LOADED:
+        with ca.global_unpickle_context():
+            obj = pickle.loads(blob)
+        while len(_LOADED) >= 2:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[digest] = obj
+    return _LOADED[digest]
+
+
+class _Failure:
+    """A UserError raised in a task, carried back as plain data (exception classes with their own
+    ``__init__`` signature, e.g. EmptyDomain(name, message), do not survive pickling as exceptions)."""
+
+    def __init__(self, exc: UserError):
+        cls = type(exc)
+        for c in cls.__mro__:  # the most specific class the client can import by name
+            try:
+                pickle.loads(pickle.dumps(c))
+                cls = c
+                break
+            except Exception:  # noqa: BLE001 - not importable by reference: try its base
+                continue
+        self.cls, self.args, self.state = cls, exc.args, dict(getattr(exc, "__dict__", {}))
+
+    def exception(self) -> UserError:
+        exc = self.cls.__new__(self.cls, *self.args)
+        exc.args = self.args
+        exc.__dict__.update(self.state)
+        return exc
+
+
+def _run_task(fn: Callable, shared: bytes, args: tuple):
+    """What a worker runs: the job on the shared (network, design); user errors come back as data."""
+    network, design = loads_shared(shared)
+    try:
+        return fn(network, design, *args)
+    except UserError as exc:
+        return _Failure(exc)
+
+
+# ---------------------------------------------------------------------------------------------------
+class Executor:
+    """Runs jobs; :meth:`map` calls ``on_result(job, result)`` as each finishes (any order for Dask)."""
+
+    label = "serial"
+    in_process = True
+
+    def map(self, fn: Callable, network, design, jobs: list[Job], on_result: Callable[[Job, Any], None]) -> dict:
+        """Serial: in order, in this process; the first exception propagates unchanged."""
+        for job in jobs:
+            on_result(job, fn(network, design, *job.args))
+        return {"executor": self.label, "tasks": len(jobs)}
+
+
+class DaskExecutor(Executor):
+    in_process = False
+
+    def __init__(self, client, label: str, *, owned: bool = False, cluster=None):
+        self.client, self.label, self.owned, self.cluster = client, label, owned, cluster
+
+    def _memory_capacity(self) -> int | None:
+        """The smallest worker's MEMORY resource when every worker advertises one, else None."""
+        workers = self.client.scheduler_info(n_workers=-1).get("workers", {}) if _accepts_n_workers(
+            self.client) else self.client.scheduler_info().get("workers", {})
+        mem = [w.get("resources", {}).get("MEMORY") for w in workers.values()]
+        if not mem or any(m is None for m in mem):
+            return None
+        return int(min(mem))
+
+    def map(self, fn, network, design, jobs, on_result) -> dict:
+        from distributed import as_completed
+
+        if not jobs:
+            return {"executor": self.label, "tasks": 0}
+        cap = self._memory_capacity()
+        blob = dumps_shared((network, design))
+        shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=True)  # travels once per worker
+        order = {job.key: k for k, job in enumerate(jobs)}
+        futures = {}
+        for job in jobs:
+            # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
+            res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
+            fut = self.client.submit(_run_task, fn, shared, job.args, key=f"dbsynth-{job.key}-{_token(blob, job)}",
+                                     resources=res, retries=1, pure=False)
+            futures[fut] = job
+        first_fail: tuple[int, UserError] | None = None
+        try:
+            for fut in as_completed(list(futures), loop=self.client.loop):
+                job = futures.pop(fut)  # released below: the worker need not keep the result
+                k = order[job.key]
+                if first_fail is not None and k > first_fail[0]:
+                    continue  # cancelled or irrelevant: an earlier job already failed
+                result = fut.result()  # an unexpected exception (a bug) re-raises here
+                fut.release()
+                if isinstance(result, _Failure):
+                    first_fail = (k, result.exception())
+                    later = [f for f, j in futures.items() if order[j.key] > k]
+                    if later:
+                        self.client.cancel(later)
+                    continue
+                on_result(job, result)
+        finally:
+            if futures:
+                self.client.cancel(list(futures))
+        if first_fail is not None:
+            raise first_fail[1]
+        return {"executor": self.label, "tasks": len(jobs),
+                "memory_resource": "MEMORY" if cap is not None else "none (workers advertise no MEMORY resource)"}
+
+    def close(self) -> None:
+        if self.owned:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+
+
+def _accepts_n_workers(client) -> bool:
+    import inspect
+
+    return "n_workers" in inspect.signature(client.scheduler_info).parameters
+
+
+def _token(blob: bytes, job: Job) -> str:
+    return hashlib.sha256(blob + repr(job.args).encode()).hexdigest()[:12]
+
+
+_LOCAL: dict[int, DaskExecutor] = {}
+_REMOTE: dict[str, DaskExecutor] = {}  # address → client (connected once per process)
+
+
+def _local_cluster(n: int) -> DaskExecutor:
+    """A LocalCluster of ``n`` single-threaded worker processes, each advertising its memory share."""
+    ex = _LOCAL.get(n)
+    if ex is not None and ex.client.status == "running":
+        return ex
+    import logging
+
+    from distributed import Client, LocalCluster
+    from distributed.system import MEMORY_LIMIT
+
+    share = int(MEMORY_LIMIT // n)
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           scheduler_kwargs={"dashboard": False},
+                           silence_logs=logging.ERROR, memory_limit=share, resources={"MEMORY": share})
+    client = Client(cluster, set_as_default=False)
+    ex = _LOCAL[n] = DaskExecutor(client, f"LocalCluster({n} workers × 1 thread, {share / 2**30:.1f} GiB each)",
+                                  owned=True, cluster=cluster)
+    return ex
+
+
+def close_executors() -> None:
+    """Stop the LocalClusters this process started and its clients of external schedulers (also at exit)."""
+    while _LOCAL or _REMOTE:
+        _, ex = (_LOCAL or _REMOTE).popitem()
+        try:
+            ex.close()
+        except Exception:  # noqa: BLE001 - shutting down: nothing left to save
+            pass
+
+
+atexit.register(close_executors)
+
+
+# executor='auto' (the CLI's default): a LocalCluster only when it pays for itself.  Measured on the
+# 2-core machine: starting 2 workers and importing the abstraction stack on them takes ≈ 6 s, closing
+# ≈ 1.5 s; abstraction + synthesis run at ≈ 0.5–0.8 M (state, input) pairs/s per core.  So the
+# estimate below is optimistic about serial speed and charges 10 s of overhead: the cluster is
+# started only when the predicted saving exceeds that (e.g. never for `make demo`'s 3 subsystems).
+AUTO_PAIRS_PER_S = 1.0e6
+AUTO_OVERHEAD_S = 10.0
+
+
+def auto_workers(jobs: list[Job], cores: int | None = None) -> int:
+    """Worker count for ``executor='auto'``: 1 (serial) unless N workers save more than the overhead."""
+    import os
+
+    cores = cores or os.cpu_count() or 1
+    w = min(cores, len(jobs))
+    if w < 2:
+        return 1
+    work = [j.pairs / AUTO_PAIRS_PER_S for j in jobs]
+    serial = sum(work)
+    parallel = max(serial / w, max(work))
+    return w if serial - parallel > AUTO_OVERHEAD_S else 1
+
+
+def choose_executor(spec, jobs: list[Job]) -> Executor:
+    """:func:`resolve_executor`, with ``'auto'`` decided on the jobs' predicted work."""
+    if spec == "auto":
+        return resolve_executor(auto_workers(jobs))
+    if not jobs and not (spec is None or spec == "serial" or spec == 1):
+        return Executor()  # nothing to run (all cached): start no cluster
+    return resolve_executor(spec)
+
+
+def check_executor(spec) -> None:
+    """Refuse a bad choice before any work (one line naming the value and what is allowed)."""
+    if spec is None or (isinstance(spec, str) and spec in ("serial", "auto")):
+        return
+    if isinstance(spec, bool) or (isinstance(spec, int) and spec < 1):
+        raise ExecutorError(f"executor = {spec!r}: give None/'serial', 'auto', a worker count >= 1, a scheduler "
+                            "address such as 'tcp://127.0.0.1:8786', or a distributed.Client")
+    if isinstance(spec, int):
+        return
+    if isinstance(spec, str):
+        if "://" not in spec and ":" not in spec:
+            raise ExecutorError(f"executor = {spec!r}: not a scheduler address — expected e.g. "
+                                "'tcp://127.0.0.1:8786' (or 'serial', 'auto', or a worker count)")
+        return
+    if type(spec).__name__ == "Client" and type(spec).__module__.startswith("distributed"):
+        return
+    raise ExecutorError(f"executor = {spec!r}: give None/'serial', a worker count, a scheduler address or a "
+                        "distributed.Client")
+
+
+def resolve_executor(spec) -> Executor:
+    """The :class:`Executor` for ``spec`` (see the module docstring)."""
+    check_executor(spec)
+    if spec is None or spec == "serial" or spec == 1:
+        return Executor()
+    if isinstance(spec, int):
+        return _local_cluster(spec)
+    if isinstance(spec, str):
+        from distributed import Client
+
+        ex = _REMOTE.get(spec)
+        if ex is not None and ex.client.status == "running":
+            return ex
+        try:
+            client = Client(spec, timeout="10s", set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise ExecutorError(f"executor = {spec!r}: cannot reach the scheduler ({type(exc).__name__}: "
+                                f"{str(exc).splitlines()[0] if str(exc) else 'timeout'}) — start it with "
+                                "`dask scheduler` and give its address") from None
+        ex = _REMOTE[spec] = DaskExecutor(client, f"scheduler {spec}", owned=True)
+        return ex
+    return DaskExecutor(spec, f"client {getattr(spec, 'scheduler', None) and spec.scheduler.address}")
+

@@ -1,0 +1,111 @@
+"""Heterogeneous network benchmark (issue 11): ≥ 16 *distinct* 2-D subsystems, serial vs Dask, cached re-run.
+
+The network is a ring of K damped oscillators (the paper's cascade dynamics with perturbed damping
+and input gain), each coupled to its predecessor's x[1], each with its own target; no two
+subsystems share a certificate or an abstraction.  ``network(K)`` is also a dbsynth MODEL::
+
+    dbsynth run benchmarks/heterogeneous.py:network --pairs 16
+
+``python benchmarks/heterogeneous.py [K]`` times the synthesis stage (certify and tune run once and
+are shared) and the whole ``dbsynth run`` pipeline with ``--workers 1`` (serial, in-process) and
+``--workers 2`` (a LocalCluster of two single-threaded worker processes), then a cached re-run.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+
+import casadi as ca
+
+from designer import Box, BoxSet, Complement, ControlSystem, Ellipsoid, Intersection, Network, ReachAvoid
+
+X = Box([-2.0, -2.0], [2.0, 2.0])
+U = Box([-3.0], [3.0])
+OBSTACLE = BoxSet([-0.6, -1.0], [0.2, 1.0])
+TUNING = dict(tau_cap=0.3, max_inputs=41, tau_points=5, golden_steps=2)
+
+
+def network(K: int = 16, *, coupling: float = 0.2, shift: dict | None = None) -> Network:
+    """K distinct subsystems ``r0 … r{K-1}``; ``shift={k: dx}`` moves subsystem k's target by dx along x1
+    (changes that subsystem's spec only, not the design of the others)."""
+    shift = shift or {}
+    systems, couplings, specs = [], {}, {}
+    for k in range(K):
+        x, u, w = ca.SX.sym(f"x{k}", 2), ca.SX.sym(f"u{k}"), ca.SX.sym(f"w{k}")
+        damp = 1.0 + 0.5 * k / max(1, K - 1)          # every subsystem differs: its own certificate
+        gain = 1.0 + 0.1 * (k % 4)
+        A = ca.DM([[-1.0, 1.0], [-1.0, -damp]])
+        f = A @ x + ca.vertcat(0, gain * u + coupling * w)
+        name = f"r{k}"
+        systems.append(ControlSystem(name, x, u, w, f, X, U))
+        couplings[name] = ((f"r{(k - 1) % K}", 1),)
+        cx = (1.1 if k % 2 == 0 else -1.3) + shift.get(k, 0.0)
+        specs[name] = ReachAvoid(Ellipsoid.ball([cx, 0.0], 0.7),
+                                 Intersection((BoxSet(X.lower, X.upper), Complement(OBSTACLE))))
+    return Network(tuple(systems), couplings, specs)
+
+
+def _design(K: int):
+    from designer.certify import certify
+    from designer.tuning import TuningOptions, tune
+
+    net = network(K)
+    t0 = time.perf_counter()
+    cert = certify(net)
+    t1 = time.perf_counter()
+    design = tune(cert, options=TuningOptions(**TUNING))
+    t2 = time.perf_counter()
+    return net, design, t1 - t0, t2 - t1
+
+
+def main(K: int = 16) -> None:
+    from abstraction.cache import ResultCache
+    from abstraction.closedloop import synthesize_network
+    from abstraction.executor import close_executors
+
+    net, design, tc, tt = _design(K)
+    sizes = [design.sizes[n]["pairs"] for n in design.names]
+    print(f"{K} subsystems, {len(design.distinct_rows())} distinct; certify {tc:.1f} s, tune {tt:.1f} s; "
+          f"{sum(sizes):.3g} (state, input) pairs in all, τ = {design.tau:.4g}")
+    times = {}
+    keys = {}
+    for workers in (1, 2):
+        t0 = time.perf_counter()
+        ctrls = synthesize_network(net, design, executor=workers)
+        times[workers] = time.perf_counter() - t0
+        keys[workers] = [loc.controller.key for loc in ctrls.distinct]
+        print(f"synthesis stage, --workers {workers}: {times[workers]:.2f} s wall "
+              f"({ctrls.stats['executor']})")
+    close_executors()
+    assert keys[1] == keys[2], "serial and distributed controllers differ"
+    print(f"ratio workers 2 / workers 1: {times[2] / times[1]:.2f} (target ≤ 0.6)")
+    with tempfile.TemporaryDirectory() as d:
+        cache = ResultCache(d)
+        t0 = time.perf_counter()
+        synthesize_network(net, design, cache=cache)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        again = synthesize_network(net, design, cache=cache)
+        second = time.perf_counter() - t0
+        st = again.stats["cache"]
+        print(f"cache: first (all misses, writes) {first:.2f} s, re-run {second:.2f} s = {second / first:.1%} of "
+              f"the first ({st['hits']} hits, {st['misses']} misses, {cache.info()['bytes'] / 2**20:.0f} MiB)")
+    if os.environ.get("DBSYNTH_BENCH_CLI"):  # whole pipeline through the CLI (certify, tune, simulate too)
+        import subprocess
+
+        here = os.path.abspath(__file__)
+        exe = os.path.join(os.path.dirname(sys.executable), "dbsynth")
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.perf_counter()
+                subprocess.run([exe, "run", f"{here}:network", "--pairs", str(K), "--out", f"{d}/o", "--no-cache",
+                                "--workers", str(workers), "--max-inputs", "41", "--tau", "0.02:0.3"],
+                               check=True, capture_output=True)
+                print(f"dbsynth run --workers {workers}: {time.perf_counter() - t0:.1f} s wall")
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 16)
