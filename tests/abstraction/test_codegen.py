@@ -1,0 +1,182 @@
+"""Compiled posts (abstraction._codegen): the generated field equals CasADi, the fused kernels give the
+numpy engine's boxes exactly, the on-disk cache is hit by a fresh process, unsupported ops fall back."""
+
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from abstraction import AbstractionOptions, Grid, abstract
+from abstraction import _codegen as cg
+from designer import ControlSystem
+from designer.errors import UserError
+
+pytestmark = pytest.mark.skipif(not cg.HAVE_NUMBA, reason="numba not installed")
+
+
+def _zoo():
+    x = ca.SX.sym("x", 3)
+    a, b, c = x[0], x[1], x[2]
+    exprs = [
+        ca.sin(a) * b, ca.cos(b) - c, ca.tan(0.3 * a), ca.exp(c), ca.log(a), ca.log1p(b), ca.expm1(c), a ** b,
+        b ** 3, ca.sqrt(c), ca.tanh(b), ca.sinh(a), ca.cosh(b), ca.asin(0.5 * a), ca.acos(0.5 * b), ca.atan(c),
+        ca.asinh(a), ca.acosh(2 + c), ca.atanh(0.5 * b), ca.atan2(a, b), ca.fabs(a), ca.sign(b), ca.floor(2 * c),
+        ca.ceil(2 * a), ca.fmin(a, b), ca.fmax(b, c), ca.fmod(a, 0.3), ca.erf(b), ca.copysign(a, b),
+        ca.if_else(a > 0.2, b, c), ca.if_else(a == b, 1.0, c), a < b, a <= c, a == a, a != b,
+        ca.logic_and(a > 0, b > 0), ca.logic_or(a > 0, c > 0), ca.logic_not(b > 0), 1 / a, a / b, 2 * c, -a,
+        ca.hypot(a, c),
+    ]
+    return x, exprs
+
+
+def test_generated_field_equals_casadi_on_a_zoo_of_operations(rng):
+    x, exprs = _zoo()
+    fn = ca.Function("zoo", [x], [ca.vertcat(*exprs)])
+    mod = cg.compile_function(fn)
+    assert mod is not None
+    Z = rng.uniform(-2, 2, (4000, 3))
+    Z[:50, 1] = Z[:50, 0]                               # ties for ==, <=, if_else(a == b)
+    Z[50:60] = 0.0                                      # zeros for sign, 1/a, log
+    out = np.empty((Z.shape[0], len(exprs)))
+    mod.rows(Z, out)
+    ref = np.asarray(fn.map(Z.shape[0])(Z.T), float).T
+    with np.errstate(all="ignore"):
+        assert np.array_equal(np.isnan(out), np.isnan(ref))
+        fin = np.isfinite(ref)
+        assert np.array_equal(out[~fin & ~np.isnan(ref)], ref[~fin & ~np.isnan(ref)])   # same ±inf
+        assert np.allclose(out[fin], ref[fin], rtol=1e-13, atol=1e-300)
+    # the generated scalar function itself (not only the row kernel)
+    assert np.allclose(np.array(mod.vf(0.7, 0.4, 1.3)), np.asarray(fn([0.7, 0.4, 1.3]), float).ravel(), rtol=1e-13)
+
+
+# --- compiled posts == numpy posts ------------------------------------------------------------------
+def _family(kind: str) -> ControlSystem:
+    """Small model families whose coefficients are the coupling input w (w_lower = w_upper = w): one
+    compiled kernel per family serves every random model of it."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    if kind == "affine":        # affine in (x, u) for fixed w; f does not depend on x₀ (translation-invariant)
+        w = ca.SX.sym("w", 3)
+        f = ca.vertcat(x[1], w[0] * x[1] + w[1] * u[0] + w[2])
+        X = ([-1, -1], [1, 1])
+    else:                       # nonlinear and switched (if_else on the input and on the state)
+        w = ca.SX.sym("w", 3)
+        f = ca.vertcat(x[1] + 0.1 * ca.if_else(u[0] == 1, x[0], -x[0]),
+                       -w[0] * ca.sin(x[0]) - w[1] * x[1] + u[0] + ca.if_else(x[0] > w[2], 0.1, -0.1))
+        X = ([-1, -1], [1, 1])
+    return ControlSystem(f"cg_{kind}", x, u, w, f, X, ([-1], [1]))
+
+
+_SYSTEMS = {k: _family(k) for k in ("affine", "nonlinear")}
+
+
+def _growth(L):
+    def g(r, u, tau):
+        return r * np.exp(L * tau) + 0.01 * np.abs(u[:, :1])
+    return g
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(fam=st.sampled_from(["affine", "nonlinear"]), how=st.sampled_from(["rk4", "growth", "bisimulation"]),
+       w=st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), eta=st.floats(0.03, 0.2),
+       tau=st.floats(0.05, 0.4), substeps=st.integers(1, 6), omega=st.sampled_from([0.25, 0.5, 1.0]))
+def test_compiled_posts_equal_numpy_posts(fam, how, w, eta, tau, substeps, omega):
+    sysm = _SYSTEMS[fam]
+    states = Grid.from_box(sysm.X.lower, sysm.X.upper, eta)
+    inputs = Grid.from_box([-1], [1], omega)
+    if how == "rk4":
+        base = dict(relation="growth", integrator="rk4", growth_bound=_growth(2.0))
+    else:
+        base = dict(relation=how)
+    out = {}
+    for engine in ("numpy", "numba"):
+        opts = AbstractionOptions(substeps=substeps, engine=engine, chunk_pairs=64, **base)
+        out[engine] = abstract(sysm, states, inputs, tau=tau, w_lower=w, w_upper=w, options=opts)
+    a, b = out["numpy"], out["numba"]
+    assert a.stats["engine"] == "numpy" and b.stats["engine"] == "numba"
+    assert a.lo.dtype == b.lo.dtype == np.int16
+    np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_array_equal(a.lo, b.lo)
+    np.testing.assert_array_equal(a.hi, b.hi)
+
+
+def test_compiled_posts_equal_numpy_posts_on_the_switched_converter():
+    """The benchmark's model (if_else on the mode, user growth bound, RK4) on a coarse grid."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks"))
+    import general
+
+    sysm = general.converter()
+    states = Grid.from_box([0.649, 4.949], [1.65, 5.95], 5e-3)
+    inputs = Grid.from_box([1], [2], 0.5)
+    res = []
+    for engine in ("numpy", "numba"):
+        opts = AbstractionOptions(relation="growth", integrator="rk4", substeps=5, growth_bound=general.growth,
+                                  engine=engine)
+        res.append(abstract(sysm, states, inputs, tau=general.TAU, options=opts))
+    assert res[1].stats["engine"] == "numba"
+    assert res[0].transition_count() == res[1].transition_count() > 0
+    np.testing.assert_array_equal(res[0].lo, res[1].lo)
+    np.testing.assert_array_equal(res[0].hi, res[1].hi)
+
+
+# --- cache, fallback, options -----------------------------------------------------------------------
+_CHILD = textwrap.dedent("""
+    import casadi as ca, numpy as np
+    from abstraction import _codegen as cg
+    x = ca.SX.sym("x", 2)
+    mod = cg.compile_function(ca.Function("cachetest", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 2)]))
+    out = np.empty((3, 2))
+    mod.rows(np.arange(6.0).reshape(3, 2), out)
+    assert np.allclose(out[:, 1], [0.0, 4.0, 16.0])
+    print(sum(mod.rows.stats.cache_hits.values()), sum(mod.rows.stats.cache_misses.values()), mod.__file__)
+""")
+
+
+def test_kernel_cache_is_hit_in_a_fresh_process(tmp_path):
+    env = dict(os.environ, DBSYNTH_CACHE_DIR=str(tmp_path))
+    root = os.path.join(os.path.dirname(__file__), "..", "..")
+    env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(root), env.get("PYTHONPATH", "")])
+
+    def child():
+        r = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        hits, misses, path = r.stdout.split()
+        return int(hits), int(misses), path
+
+    h1, m1, p1 = child()
+    h2, m2, p2 = child()
+    assert (h1, m1) == (0, 1)                 # first process compiles
+    assert (h2, m2) == (1, 0)                 # the second loads numba's cache of the same generated file
+    assert p1 == p2 and os.path.dirname(p1) == str(tmp_path)
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]   # temp files were replaced
+
+
+def test_unsupported_operation_falls_back_to_numpy_with_one_warning(monkeypatch):
+    monkeypatch.setattr(cg, "_WARNED", set())
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    sysm = ControlSystem("cg_erfinv", x, u, ca.SX(0, 1), -x + 0.1 * ca.erfinv(0.5 * ca.tanh(x)) + u,
+                         ([-1], [1]), ([-1], [1]))
+    states, inputs = Grid.from_box([-1], [1], 0.05), Grid.from_box([-1], [1], 0.5)
+    opts = AbstractionOptions(relation="growth", integrator="rk4", growth_bound=_growth(1.0))
+    with pytest.warns(RuntimeWarning, match="'erfinv'"):
+        ab = abstract(sysm, states, inputs, tau=0.1, options=opts)
+    assert ab.stats["engine"] == "numpy" and "numpy engine" in ab.params["method"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                  # once: the second abstraction is silent
+        ab2 = abstract(sysm, states, inputs, tau=0.1, options=opts)
+    ref = abstract(sysm, states, inputs, tau=0.1, options=AbstractionOptions(
+        relation="growth", integrator="rk4", growth_bound=_growth(1.0), engine="numpy"))
+    for a in (ab, ab2):
+        np.testing.assert_array_equal(a.lo, ref.lo)
+        np.testing.assert_array_equal(a.hi, ref.hi)
+
+
+def test_engine_option_is_validated():
+    with pytest.raises(UserError, match="engine.*'gpu'"):
+        AbstractionOptions(engine="gpu")
