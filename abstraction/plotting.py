@@ -477,10 +477,12 @@ def design_sizes(design, *, path=None, axes: Axes | None = None):
     _pair(axes)
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
     rows = design.distinct_rows()
-    labels = [design.names[i] for i in rows]
+    rel = getattr(design, "relations", ("bisimulation",) * len(design.names))
+    growth = np.array([rel[i] == "growth" for i in rows], bool)   # no ε: the relation is the cell
+    labels = [design.names[i] + ("\n(growth)" if g else "") for i, g in zip(rows, growth)]
     x = np.arange(len(rows))
     ax = axs[0]
-    ax.bar(x - 0.25, design.epsilon[rows], 0.25, label="ε")
+    ax.bar(x - 0.25, np.where(growth, 0.0, design.epsilon[rows]), 0.25, label="ε")
     ax.bar(x, 10 * design.eta[rows], 0.25, label="10·η")
     ax.bar(x + 0.25, design.omega[rows], 0.25, label="ω")
     ax.set_xticks(x, labels, fontsize=8 if len(rows) <= 8 else 6, rotation=0 if len(rows) <= 8 else 60)

@@ -35,8 +35,15 @@ def design_markdown(res: RunResult, hc: dict | None) -> str:
     cert, design = res.certification, res.design
     unit = design.time_unit
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
-             f"Small gain: {cert.smallgain.status}", "",
-             "## Design (automatic tuning)", "", "```", design.table(), "```", "", design.status, ""]
+             f"Small gain: {cert.smallgain.status}", ""]
+    if any(s.growth for s in cert.subsystems):  # say which relation each subsystem got, and why
+        lines += ["## Relation per subsystem", "", "| subsystem | relation | why |", "|---|---|---|",
+                  *[f"| {n} | {cert[n].relation} | {cert[n].reason} |" for n in cert.representatives().values()],
+                  "", "Bisimulation: the paper's disturbance bisimulation (V(q, q̂) ≤ αε, Cor. 1). Growth: the "
+                  "growth-bound (feedback-refinement) relation of SCOTS — the abstract state is the cell containing "
+                  "the real state, the posts cover the whole cell and every neighbour signal in the neighbours' X′ "
+                  "(robust coupling, no small-gain term); it has no ε.", ""]
+    lines += ["## Design (automatic tuning)", "", "```", design.table(), "```", "", design.status, ""]
     alt = design.stats.get("alternatives", {})
     if alt:
         lines.append("Predicted total transitions per coupling mode: " + ", ".join(
@@ -105,7 +112,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
                             tau=res.design.tau, eta=float(res.design.eta[i]), omega=float(res.design.omega[i]),
                             epsilon=loc.epsilon, coupling=res.design.coupling)
         st = loc.stats
-        rows.append(f"| {loc.name} | {st['states']} | {st['inputs']} | {st['pairs']:.3g} | {st['transitions']:.3g} | "
+        rows.append(f"| {loc.name} | {loc.relation} "
+                    f"| {st['states']} | {st['inputs']} | {st['pairs']:.3g} | {st['transitions']:.3g} | "
                     f"{st['allowed_fraction']:.2f} | {st['domain']} | {st['invariant']} | {st['abstraction_s']:.2f} | "
                     f"{st['intersample_s']:.2f} | {st['synthesis_s']:.2f} |")
     md = [f"# dbsynth report — {meta.get('model', 'model')}", "",
@@ -113,8 +121,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
           design_markdown(res, hc)]
     if ctrls is not None:
         md += ["## Abstractions and controllers (one per distinct subsystem)", "",
-               "| subsystem | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
-               "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
+               "| subsystem | relation | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
+               "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
     cl = res.closed_loop
     figs: list = []
     failed: list = []
