@@ -14,6 +14,15 @@ from designer._lazy import lazy_attributes
 if TYPE_CHECKING:  # static analysers see the eager imports
     from designer.linear import flow_operators, robust_input_gain
 
+    from .automata import Automaton, HOAError, Labelling, dfa_from_formula, parse_hoa, read_hoa
+    from .games import (
+        GameController,
+        load_game_controller,
+        solve_buchi,
+        solve_ltl,
+        solve_reach_stay,
+        solve_recurrence,
+    )
     from .grid import Grid, SizeError
     from .intersample import intersample_allowed
     from .spec import AbstractSpec, EmptySpecError, abstract_spec, cell_mask
@@ -36,6 +45,18 @@ _WHERE = {
     'solve_reach': '.synthesis',
     'solve_reach_avoid': '.synthesis',
     'solve_safety': '.synthesis',
+    'Automaton': '.automata',
+    'Labelling': '.automata',
+    'HOAError': '.automata',
+    'dfa_from_formula': '.automata',
+    'read_hoa': '.automata',
+    'parse_hoa': '.automata',
+    'GameController': '.games',
+    'load_game_controller': '.games',
+    'solve_reach_stay': '.games',
+    'solve_recurrence': '.games',
+    'solve_buchi': '.games',
+    'solve_ltl': '.games',
     'Abstraction': '.transitions',
     'AbstractionOptions': '.transitions',
     'abstract': '.transitions',
@@ -47,6 +68,8 @@ __all__ = [
     "Controller",
     "HashMismatch", "load_controller", "solve_reach", "solve_reach_avoid", "solve_safety", "Abstraction",
     "AbstractionOptions", "abstract", "flow_operators", "robust_input_gain", "predict_size",
+    "Automaton", "Labelling", "HOAError", "dfa_from_formula", "read_hoa", "parse_hoa", "GameController",
+    "load_game_controller", "solve_reach_stay", "solve_recurrence", "solve_buchi", "solve_ltl",
 ]
 
 

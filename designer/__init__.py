@@ -37,8 +37,24 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     )
     from .model import Box, ControlSystem, ModelError, Network
     from .smallgain import SmallGain, small_gain
-    from .spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, ReachAvoid, Set, Spec, SpecError, Union
-    from .spec import LTL, Reach, ReachStay, Recurrence, Safety, spec_notation
+    from .spec import (
+        LTL,
+        BoxSet,
+        Complement,
+        Ellipsoid,
+        Intersection,
+        Polytope,
+        Reach,
+        ReachAvoid,
+        ReachStay,
+        Recurrence,
+        Safety,
+        Set,
+        Spec,
+        SpecError,
+        Union,
+        spec_notation,
+    )
     from .tuning import ConventionError, Design, DesignInfeasible, TauEdgeWarning, TuningOptions, time_scale, tune
 
 # `certify` is both a function and the submodule defining it: import it eagerly, else the first import
