@@ -71,6 +71,12 @@ class LocalSolution:
     epsilon: float
     stats: dict = field(default_factory=dict)
 
+    @property
+    def relation(self) -> str:
+        """``'bisimulation'`` (refinement through V ≤ αε) or ``'growth'`` (feedback refinement: the
+        abstract state is the cell containing the real state; ``epsilon`` is then the cell radius η)."""
+        return self.abstraction.relation
+
 
 @dataclass(frozen=True, eq=False)
 class NetworkControllers:
@@ -124,10 +130,16 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     else:                               # the paper: ŵ over the neighbours' grid values
         wl, wu = _coupling_hull(network, design, members)
     ts = time.perf_counter()
+    # growth-bound subsystems (no δ-ISS certificate): posts of the whole cell, feedback refinement; the
+    # design's coupling is then robust (designer.tune), so W' is the neighbours' X'
+    relation = design.relation(name)
     ab = abstract(sysm, states, inputs, tau=design.tau, w_lower=wl, w_upper=wu,
-                  options=AbstractionOptions(memory_budget=memory_budget, coupling=design.coupling))
+                  options=AbstractionOptions(memory_budget=memory_budget, coupling=design.coupling,
+                                             relation=relation))
     ta = time.perf_counter()
-    eps = float(design.epsilon[i])
+    # ε: the bisimulation's relation radius; for the growth relation the cell itself, ε := η (so the
+    # abstract spec keeps the cells inside the target / safe set, and the tube starts from the cell)
+    eps = float(design.eta[i]) if relation == "growth" else float(design.epsilon[i])
     if sysm.is_affine:
         allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
                                       w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
@@ -638,6 +650,37 @@ class _Integrator:
         return ratio, lower, m_min, bad_v
 
 
+class _CellNorm:
+    """The growth relation's stand-in for a certificate in :func:`simulate`'s start geometry: V is the
+    ∞-distance, P = I, α = 1, so ``α·ε`` with ε = η is the cell radius and "the relation's edge" is the
+    cell's boundary (the feedback refinement relates a real state to the cell that contains it)."""
+
+    def __init__(self, n: int):
+        self.P = np.eye(n)
+        self.P_half = np.eye(n)
+        self.alpha_lo = 1.0
+
+    @staticmethod
+    def V(x: np.ndarray, xp: np.ndarray) -> np.ndarray:
+        return np.abs(np.atleast_2d(x) - np.atleast_2d(xp)).max(axis=1)
+
+
+def _feedback_refine(grid: Grid, q1: np.ndarray, lo: np.ndarray, hi: np.ndarray, ok: np.ndarray):
+    """Feedback refinement of the growth relation: the new abstract state is the cell containing the
+    real successor ``q1`` (the nearest grid point), which must be one of the stored post's cells.
+
+    Returns the flat cells, ``ratio`` = max_k |q1_k − x̂_k|/η_k (≤ 1: the state is in its cell; > 1: it
+    left every cell of the grid) and ``viol``: not in a cell, or the cell is not in the (valid) post —
+    a broken growth bound, never noise."""
+    shp = np.array(grid.shape)
+    base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
+    cell = np.clip(base, 0, shp - 1)
+    ratio = (np.abs(q1 - (grid.first + grid.spacing * cell)) / grid.eta).max(axis=1)
+    in_post = ok & np.all((cell >= lo) & (cell <= hi), axis=1)
+    viol = (ratio > 1 + 1e-9) | ~in_post
+    return grid.flat_index(cell), ratio, viol
+
+
 def _pieces(m_a, m_b, Lh):
     """Per sub-interval with end margins m_a, m_b and speed bound × length Lh: the resolution ratio
     ``Lh / min(m_a, m_b)`` (0 where a margin is ≤ 0 — a violation, reported as such) and the lower
@@ -696,7 +739,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     members = [np.flatnonzero(groups == g) for g in range(G)]
     loc = [ctrls.locals[m[0]] for m in members]
     sysg = [net.systems[m[0]] for m in members]
-    cert = [design.certification[net.names[m[0]]].certificate for m in members]
+    # growth-bound subsystems have no certificate: their start geometry is the cell (∞-norm, radius η)
+    cert = [design.certification[net.names[m[0]]].certificate or _CellNorm(sysg[g].n) for g, m in enumerate(members)]
+    growth = [lc.relation == "growth" for lc in loc]
     aeps = [c.alpha_lo * lc.epsilon for c, lc in zip(cert, loc)]
     regions = [lc.spec.safe & BoxSet(s.X.lower, s.X.upper) for lc, s in zip(loc, sysg)]
     xcols = [offsets[m][:, None] + np.arange(sysg[g].n)[None] for g, m in enumerate(members)]
@@ -749,6 +794,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         y = rng.standard_normal(pts.shape)
         y /= np.linalg.norm(y, axis=1, keepdims=True)
         d = (y * rng.uniform(0, 1, (pts.shape[0], 1)) ** (1 / s.n)) @ Pih[g].T * aeps[g]   # uniform inside
+        if growth[g]:                                                            # uniform in the cell
+            d = rng.uniform(-1, 1, pts.shape) * lc.grid.eta * (1 - 1e-9)
         edge = aeps[g] * (1 - 1e-9)
 
         sel = kind == 1                                                          # along the vector field
@@ -891,6 +938,18 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             sub = dead[:, m]
             sub |= ~ok.reshape(runs, m.size)
             dead[:, m] = sub
+            if growth[g]:
+                nq, ratio_g, viol = _feedback_refine(grid, q1, lo, hi, ok)
+                max_ratio = max(max_ratio, float(ratio_g.max()))
+                rel_viol += int(viol.sum())
+                bad_run |= viol.reshape(runs, m.size).any(axis=1)
+                ph = phase[:, m].ravel()
+                out = np.where(ph, ~lc.controller.invariant[nq], ~lc.controller.winning[nq])
+                sub = dead[:, m]
+                sub |= out.reshape(runs, m.size)
+                dead[:, m] = sub
+                new_qh[:, m] = nq.reshape(runs, m.size)
+                continue
             base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
             clo = np.maximum(lo, np.ceil((q1 - rho0s[g] - grid.first) / grid.spacing - 1e-9).astype(np.int64))
             chi_ = np.minimum(hi, np.floor((q1 + rho0s[g] - grid.first) / grid.spacing + 1e-9).astype(np.int64))
@@ -960,7 +1019,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                      "rules": {r: int(np.sum(rule_of == k)) for k, r in enumerate(RULES)},
                      "pools": {p: int(np.sum(pool_of == k)) for k, p in enumerate(POOLS)},
                      "offsets": {o: int(np.sum(off_of == k)) for k, o in enumerate(OFFSETS)}},
-             "static_s": None if stc is None else stc.seconds}
+             "static_s": None if stc is None else stc.seconds,
+             "relations": {lc.name: lc.relation for lc in loc}}
     return ClosedLoopResult([net.names[i] for i in rec], [int(o) for o in rec_off],
                             [ctrls.locals[i] for i in rec], dense, samples, abstract_tr, reach, rel_viol,
                             safe_viol, unreached, late, max_ratio, stats, int(dead.sum()),

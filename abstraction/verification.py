@@ -327,8 +327,9 @@ def _rho0(cert, eps: float) -> np.ndarray:
     return cert.alpha_lo * eps * np.sqrt(np.diag(np.linalg.inv(cert.P)))
 
 
-def _affine_posts(sysm, grid: Grid, ab, X: np.ndarray, U: np.ndarray, wbox, tau, robust_gain):
-    """Required index boxes (grid points within η of the exact flow set) for pairs (X, U)."""
+def _affine_posts(sysm, grid: Grid, growth: bool, X: np.ndarray, U: np.ndarray, wbox, tau, robust_gain):
+    """Required index boxes (grid points within η of the exact flow set) for pairs (X, U); ``growth``: of
+    the whole cell (the certification's relation, not the abstraction's own record of it)."""
     A, B, E, c0 = sysm.affine_matrices
     m, p = sysm.m, sysm.p
     Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
@@ -336,14 +337,14 @@ def _affine_posts(sysm, grid: Grid, ab, X: np.ndarray, U: np.ndarray, wbox, tau,
     wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
     c = X @ Phi.T + U @ G[:, :m].T + G[:, m:m + p] @ wc + G[:, -1]
     r = (robust_gain if robust_gain is not None else np.abs(G[:, m:m + p])) @ wr
-    if ab.relation == "growth":
+    if growth:
         r = r + np.abs(Phi) @ grid.eta
     a = (c - r - grid.eta - grid.first) / grid.spacing
     b = (c + r + grid.eta - grid.first) / grid.spacing
     return np.ceil(a + _TOL).astype(np.int64), np.floor(b - _TOL).astype(np.int64)
 
 
-def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
+def _sampled_posts(sysm, grid: Grid, growth: bool, X, U, wbox, tau):
     """Nonlinear f: index boxes that the post must contain, from RK4 successors of the centre (and of the
     cell's corners for the growth relation) under constant w at the corners and centre of the ŵ box."""
     wl, wu = wbox
@@ -353,7 +354,7 @@ def _sampled_posts(sysm, grid: Grid, ab, X, U, wbox, tau):
         bits = (np.arange(2 ** p)[:, None] >> np.arange(p)) & 1
         wpts += list(np.where(bits == 1, wu, wl))
     offs = [np.zeros(n)]
-    if ab.relation == "growth":
+    if growth:
         bits = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1
         offs += list(np.where(bits == 1, grid.eta, -grid.eta))
     lo = np.full(X.shape, np.inf)
@@ -410,12 +411,15 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
 class _AffineTube:
     """Sub-sample constants of the tube enclosure for one affine subsystem, cached per resolution K."""
 
-    def __init__(self, sysm, U: np.ndarray, tau: float, cert, eps: float, W_lo, W_hi):
+    def __init__(self, sysm, U: np.ndarray, tau: float, cert, eps: float, W_lo, W_hi, cell=None):
         self.A, self.B, self.E, self.c0 = sysm.affine_matrices
         self.n, self.m, self.p = sysm.n, sysm.m, sysm.p
         self.U, self.tau = U, tau
-        self.Pinv = np.linalg.inv(cert.P)
-        self.aeps = cert.alpha_lo * eps
+        # the start set: the relation set {V ≤ αε} (its box hull along the flow: αε‖P^{-1/2}Φ(t)ᵀe_k‖), or
+        # for the growth relation the whole cell x̂ ± η (box hull |Φ(t)|η, exact for a box)
+        self.cell = None if cell is None else np.asarray(cell, float)
+        self.Pinv = None if cert is None else np.linalg.inv(cert.P)
+        self.aeps = None if cert is None else cert.alpha_lo * eps
         self.wc = 0.5 * (W_lo + W_hi)
         self.wr = 0.5 * (W_hi - W_lo)
         self._cache: dict[int, tuple] = {}
@@ -431,7 +435,10 @@ class _AffineTube:
         aug[:n, n:] = np.hstack([B, E, c0[:, None]])
         F = _powers(expm(aug * h), K)                                   # exact flows at t_j = jh
         Phi, G = F[:, :n, :n], F[:, :n, n:]
-        rho = self.aeps * np.sqrt(np.einsum("jkl,lm,jkm->jk", Phi, self.Pinv, Phi))
+        if self.cell is not None:
+            rho = np.abs(Phi) @ self.cell
+        else:
+            rho = self.aeps * np.sqrt(np.einsum("jkl,lm,jkm->jk", Phi, self.Pinv, Phi))
         Q = max(1, -(-256 // K))                                        # ≥ 256 integration pieces per period
         rw = (_abs_integral_upper(A, E, self.tau, K * Q)[::Q] @ self.wr) if p else np.zeros((K + 1, n))
         Eh = expm(np.abs(A) * h)
@@ -542,7 +549,8 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
         tab = _Table(ctrl.winning & (steps >= 0) & (steps < L), grid.shape)
         fail["reach"][sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
     X = grid.points(s)
-    rho0 = _rho0(cert, eps)
+    growth = design.certification[name].relation == "growth"   # from the certification, not the abstraction
+    rho0 = grid.eta.copy() if growth else _rho0(cert, eps)      # growth: the relation set is the cell
     tmask = (ctrl.winning & (steps == 0)) | (loc.abstract_spec.target & inv)
     tsel = np.flatnonzero(tmask[s])
     fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
@@ -560,13 +568,13 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     for a in range(0, P, chunk):
         sl = slice(a, a + chunk)
         if sysm.is_affine:
-            rl, rh = _affine_posts(sysm, grid, ab, X[sl], U[sl], (wl, wu), tau, gain)
+            rl, rh = _affine_posts(sysm, grid, growth, X[sl], U[sl], (wl, wu), tau, gain)
         else:
-            rl, rh = _sampled_posts(sysm, grid, ab, X[sl], U[sl], (wl, wu), tau)
+            rl, rh = _sampled_posts(sysm, grid, growth, X[sl], U[sl], (wl, wu), tau)
         fail["post too small"][sl] = ok[sl] & ~np.all((lo[sl] <= rl) & (hi[sl] >= rh), axis=1)
     # 3) tubes
     if sysm.is_affine:
-        tube = _AffineTube(sysm, inputs.points(), tau, cert, eps, Wl, Wu)
+        tube = _AffineTube(sysm, inputs.points(), tau, cert, eps, Wl, Wu, cell=grid.eta if growth else None)
         K = 16
         todo = np.arange(P)
         clear = np.full(P, -np.inf)
@@ -580,15 +588,18 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
             todo = todo[~okk]
             K *= 4
         fail["tube"] = ~passed
-        methods["tubes"] = ("exact affine flow, relation-set hull, Lipschitz remainder; sub-samples (pairs) "
-                            + " ".join(levels))
+        methods["tubes"] = ("exact affine flow, " + ("the whole cell (|Φ(t)|η)" if growth else "relation-set hull")
+                            + ", Lipschitz remainder; sub-samples (pairs) " + " ".join(levels))
     else:
         fail["tube"], clear = _sampled_tubes(sysm, region, X, U, rho0, Wl, Wu, tau)
         methods["tubes"] = ("sampled RK4 trajectories (necessary test only): centre and axis extremes of the "
                             "relation set's box, constant w at the corners of W', 32 sub-steps")
     # 4) relation (design-level)
     rel = None
-    if sysm.is_affine:
+    if growth:
+        methods["relation"] = ("feedback refinement (growth bound): the abstract state is the cell containing "
+                               "the real state — the posts above are the whole guarantee")
+    elif sysm.is_affine:
         nb = []
         if design.coupling == "grid" and sysm.p:
             for m_ in members:
@@ -638,6 +649,8 @@ def start_clearance(ctrls, loc) -> np.ndarray:
     name, sysm = net.names[rep], net.systems[rep]
     cert = design.certification[name].certificate
     ctrl, grid = loc.controller, loc.grid
+    growth = design.certification[name].relation == "growth"
+    rho0 = grid.eta.copy() if growth else _rho0(cert, float(loc.epsilon))
     region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
     s = np.flatnonzero(ctrl.winning)
     inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
@@ -648,14 +661,15 @@ def start_clearance(ctrls, loc) -> np.ndarray:
     if sysm.is_affine:
         W = net.W(name) if sysm.p else None
         Wl, Wu = (W.lower, W.upper) if W is not None else (np.zeros(0), np.zeros(0))
-        tube = _AffineTube(sysm, loc.inputs.points(), float(design.tau), cert, float(loc.epsilon), Wl, Wu)
+        tube = _AffineTube(sysm, loc.inputs.points(), float(design.tau), cert, float(loc.epsilon), Wl, Wu,
+                           cell=grid.eta if growth else None)
         ok, cl = tube.check(region, X, np.maximum(u, 0), 16)
         out[s] = np.where(u >= 0, cl, -np.inf)
     else:
         W = net.W(name) if sysm.p else None
         Wl, Wu = (W.lower, W.upper) if W is not None else (np.zeros(0), np.zeros(0))
         _, cl = _sampled_tubes(sysm, region, X, loc.inputs.points(np.maximum(u, 0)),
-                               _rho0(cert, float(loc.epsilon)), Wl, Wu, float(design.tau), steps=8)
+                               rho0, Wl, Wu, float(design.tau), steps=8)
         out[s] = np.where(u >= 0, cl, -np.inf)
     return out
 
@@ -742,7 +756,10 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
         n, p = sysm.n, sysm.p
         grid, inputs, ab, ctrl = loc.grid, loc.inputs, loc.abstraction, loc.controller
         cert = design.certification[name].certificate
-        aeps = cert.alpha_lo * loc.epsilon
+        growth = design.certification[name].relation == "growth"
+        if growth:  # feedback refinement: real states anywhere in the cell x̂ ± η (∞-ball, radius η)
+            cert = None
+        aeps = loc.epsilon if growth else cert.alpha_lo * loc.epsilon
         region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
         s_all, u_all, _, _ = _pairs(ctrl, inputs.size)
         keep = u_all >= 0
@@ -753,8 +770,8 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
         robust = design.coupling == "robust"
         nb_eps = np.array([float(design.epsilon[net.index(j)]) for j, _ in net.couplings[name]])
         nb_chi = np.array([float(design.certification[j].chi.upper) for j, _ in net.couplings[name]])
-        Pinv_half = np.linalg.inv(cert.P_half)
-        rho0 = _rho0(cert, loc.epsilon)
+        Pinv_half = None if growth else np.linalg.inv(cert.P_half)
+        rho0 = grid.eta.copy() if growth else _rho0(cert, loc.epsilon)
         if sysm.is_affine:
             A, B, E, c0 = sysm.affine_matrices
             d = tau / dense
@@ -771,7 +788,12 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
             y = rng.standard_normal((k, n))
             y /= np.linalg.norm(y, axis=1, keepdims=True)
             rad = np.where(rng.random(k) < 0.5, 1.0, rng.random(k) ** (1 / n)) * aeps * (1 - 1e-12)
-            x = xh + (y * rad[:, None]) @ Pinv_half.T                 # V(x, x̂) = rad ≤ αε
+            if growth:  # half on the cell's vertices, half uniform in the cell
+                vert = np.where(rng.random((k, n)) < 0.5, -1.0, 1.0)
+                x = xh + np.where((rng.random(k) < 0.5)[:, None], vert, rng.uniform(-1, 1, (k, n))) \
+                    * grid.eta * (1 - 1e-12)
+            else:
+                x = xh + (y * rad[:, None]) @ Pinv_half.T             # V(x, x̂) = rad ≤ αε
             # neighbour signal: `pieces` constant values per period
             if p:
                 corner = np.where(rng.random((k, pieces, p)) < 0.5, Wl, Wu)
@@ -813,6 +835,19 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
             a = np.ceil((z - grid.eta - grid.first) / grid.spacing + _TOL)
             b = np.floor((z + grid.eta - grid.first) / grid.spacing - _TOL)
             snap_bad = ~ok | ~np.all((lo <= a) & (hi >= b), axis=1)
+            if growth:  # the real successor's cell (nearest grid point, within η) must be a post cell
+                cell = np.rint((q - grid.first) / grid.spacing).astype(np.int64)
+                in_cell = np.all(np.abs(q - (grid.first + grid.spacing * cell)) <= grid.eta * (1 + 1e-9), axis=1)
+                post_bad = ~ok | ~in_cell | ~np.all((lo <= cell) & (cell <= hi), axis=1)
+                c["post_samples"] += k
+                c["post_fail"] += int(post_bad.sum())
+                c["snap_fail"] += int(snap_bad.sum())
+                c["tube_samples"] += k
+                c["tube_points"] += k * (dense + 1)
+                c["tube_fail"] += int(bad.sum())
+                c["min_margin"] = float(min(c["min_margin"], mm.min()))
+                done += k
+                continue
             # the real successor must have a related stored post point: search post ∩ the relation box of q
             clo = np.maximum(lo, np.ceil((q - rho0 - grid.first) / grid.spacing - _TOL).astype(np.int64))
             chi_ = np.minimum(hi, np.floor((q + rho0 - grid.first) / grid.spacing + _TOL).astype(np.int64))
