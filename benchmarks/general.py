@@ -1,17 +1,25 @@
 """General-path benchmark (issue 10): no axis is translation-invariant.
 
-The SCOTS v0.2 DC-DC boost converter: 2-D switched affine dynamics with two modes written the natural
-way (``if_else(u == 1, f1, f2)``), a user growth bound with RK4 centres (SCOTS' own recipe), and the
-safety game □[1.15, 1.55]×[5.45, 5.85].  The state grid has ≈ 6.4·10⁵ cells.
+Cases (``--case NAME``, default ``dcdc``):
 
-Prints the sizes, the time of each phase, the winning count and the peak RSS of this process; with
-``--repeat K`` it re-runs itself K times in fresh processes and prints the median wall time
-(whole process, imports included) and the peak RSS.
+* ``dcdc``: the SCOTS v0.2 DC-DC boost converter, 2-D switched affine dynamics with two modes written
+  the natural way (``if_else(u == 1, f1, f2)``), a user growth bound with RK4 centres (SCOTS' own
+  recipe), and the safety game □[1.15, 1.55]×[5.45, 5.85] on ≈ 6.4·10⁵ cells.
+* ``dcdc-poly``: the same model written as a polynomial in u, ``(2 − u)·f1 + (u − 1)·f2``.
+* ``nl2d``: a damped pendulum-like 2-D nonlinear system (f depends on both coordinates), 10⁶ states
+  × 4 inputs, the derived sound Euler enclosure (growth relation), a safety spec.
+* ``nl3d``: a 3-D nonlinear system (no translation invariance), 10⁶ states × 10 inputs, the derived
+  sound Euler enclosure, a safety spec.
+
+One case prints its sizes, the time of each phase, the compute CPU after imports, the winning count
+and the peak RSS (VmHWM) of this process.  ``--threads T`` sets ``numba.set_num_threads``; ``--engine
+numpy`` uses the numpy posts instead of the compiled ones.  With
+``--repeat K`` it re-runs itself K times per case and thread count (1 and 2) in fresh processes and
+prints the median whole-process wall time.
 """
 
 from __future__ import annotations
 
-import resource
 import statistics
 import subprocess
 import sys
@@ -32,14 +40,15 @@ A1 = np.array([[-RL / XL, 0.0], [0.0, -1 / XC / (R0 + RC)]])
 A2 = np.array([[-(RL + R0 * RC / (R0 + RC)) / XL, -R0 / (R0 + RC) / XL / 5],
                [5 * R0 / (R0 + RC) / XC, -1 / XC / (R0 + RC)]])
 B = np.array([VS / XL, 0.0])
+CASES = ("dcdc", "dcdc-poly", "nl2d", "nl3d")
 
 
-def converter() -> ControlSystem:
+def converter(form: str = "if_else") -> ControlSystem:
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
     f1 = ca.DM(A1) @ x + ca.DM(B)
     f2 = ca.DM(A2) @ x + ca.DM(B)
-    return ControlSystem("dcdc", x, u, ca.SX(0, 1), ca.if_else(u == 1, f1, f2), ([0.649, 4.949], [1.65, 5.95]),
-                         ([1], [2]))
+    f = ca.if_else(u == 1, f1, f2) if form == "if_else" else (2 - u) * f1 + (u - 1) * f2
+    return ControlSystem("dcdc", x, u, ca.SX(0, 1), f, ([0.649, 4.949], [1.65, 5.95]), ([1], [2]))
 
 
 def _metzler(A):
@@ -57,36 +66,101 @@ def growth(r, u, tau):
     return np.where(mode1, r @ G1.T, r @ G2.T)
 
 
-def run() -> dict:
+def pendulum2d() -> ControlSystem:
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    f = ca.vertcat(x[1], -ca.sin(x[0]) - 0.5 * x[1] + 0.2 * x[0] * x[1] + u)
+    return ControlSystem("nl2d", x, u, ca.SX(0, 1), f, ([-1, -1], [1, 1]), ([-1], [1]))
+
+
+def system3d() -> ControlSystem:
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u")
+    f = ca.vertcat(-0.5 * x[0] + x[1] - 0.2 * x[0] ** 3, -x[0] - 0.5 * x[1] + 0.5 * ca.sin(x[2]), -x[2] + u)
+    return ControlSystem("nl3d", x, u, ca.SX(0, 1), f, ([-1, -1, -1], [1, 1, 1]), ([-1], [1]))
+
+
+def setup(case: str):
+    if case in ("dcdc", "dcdc-poly"):
+        sysm = converter("if_else" if case == "dcdc" else "poly")
+        states = Grid.from_box([0.649, 4.949], [1.65, 5.95], 6.25e-4)  # cell width 1.25e-3: ≈ 801² cells
+        inputs = Grid.from_box([1], [2], 0.5)
+        opts = AbstractionOptions(relation="growth", integrator="rk4", substeps=5, growth_bound=growth)
+        return sysm, states, inputs, TAU, opts, BoxSet([1.15, 5.45], [1.55, 5.85])
+    if case == "nl2d":
+        sysm = pendulum2d()
+        states = Grid.from_box([-1, -1], [1, 1], 1e-3)                   # 1000² points
+        inputs = Grid.from_box([0], [1], 1 / 6)                          # 4 inputs: 0, 1/3, 2/3, 1
+        opts = AbstractionOptions(relation="growth", substeps=5)
+        return sysm, states, inputs, 0.05, opts, BoxSet([-0.8, -0.8], [0.8, 0.8])
+    if case == "nl3d":
+        sysm = system3d()
+        states = Grid.from_box([-1, -1, -1], [1, 1, 1], 0.01)            # 100³ points
+        inputs = Grid.from_box([0], [1], 1 / 18)                         # 10 inputs: 0, 1/9, …, 1
+        opts = AbstractionOptions(relation="growth", substeps=5)
+        return sysm, states, inputs, 0.05, opts, BoxSet([-0.8, -0.8, -0.8], [0.8, 0.8, 0.8])
+    raise SystemExit(f"--case must be one of {CASES}, got {case!r}")
+
+
+def vmhwm_mib() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run(case: str = "dcdc") -> dict:
     t0 = time.perf_counter()
-    sysm = converter()
-    states = Grid.from_box([0.649, 4.949], [1.65, 5.95], 6.25e-4)  # cell width 1.25e-3: ≈ 801² cells
-    inputs = Grid.from_box([1], [2], 0.5)
-    opts = AbstractionOptions(relation="growth", integrator="rk4", substeps=5, growth_bound=growth)
-    ab = abstract(sysm, states, inputs, tau=TAU, options=opts)
+    c0 = time.process_time()
+    sysm, states, inputs, tau, opts, safe_set = setup(case)
+    if "--engine" in sys.argv:                     # cross-check: numpy vs compiled posts
+        import dataclasses
+
+        opts = dataclasses.replace(opts, engine=_arg("--engine", "auto"))
+    ab = abstract(sysm, states, inputs, tau=tau, options=opts)
     t1 = time.perf_counter()
-    safe = cell_mask(states, BoxSet([1.15, 5.45], [1.55, 5.85]), mode="inside", radius=states.eta)
+    safe = cell_mask(states, safe_set, mode="inside", radius=states.eta)
     t2 = time.perf_counter()
     ctrl = solve_safety(ab, safe)
     t3 = time.perf_counter()
-    return {"states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
-            "winning": ctrl.domain_size, "abstraction_s": t1 - t0, "spec_s": t2 - t1, "synthesis_s": t3 - t2,
-            "import_s": t0 - T_START, "total_s": time.perf_counter() - T_START,
-            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    c3 = time.process_time()
+    return {"case": case, "states": states.size, "inputs": inputs.size, "engine": ab.stats.get("engine", "?"),
+            "transitions": ab.transition_count(), "winning": ctrl.domain_size,
+            "abstraction_s": t1 - t0, "spec_s": t2 - t1, "synthesis_s": t3 - t2, "compute_cpu_s": c3 - c0,
+            "import_s": t0 - T_START, "total_s": time.perf_counter() - T_START, "peak_rss_mib": vmhwm_mib()}
+
+
+def _arg(name: str, default):
+    return type(default)(sys.argv[sys.argv.index(name) + 1]) if name in sys.argv else default
 
 
 if __name__ == "__main__":
+    threads = _arg("--threads", 0)
+    if threads:
+        import numba
+
+        numba.set_num_threads(threads)
     if "--repeat" in sys.argv:
-        k = int(sys.argv[sys.argv.index("--repeat") + 1])
-        walls, rss = [], []
-        for _ in range(k):
-            t = time.perf_counter()
-            out = subprocess.run([sys.executable, __file__], capture_output=True, text=True, check=True).stdout
-            walls.append(time.perf_counter() - t)
-            rss.append(float(out.split("peak_rss_mib")[1].split()[1]))
-        print(out.strip())
-        print(f"whole process over {k} runs: median wall {statistics.median(walls):.2f} s "
-              f"(min {min(walls):.2f}), peak RSS {max(rss):.0f} MiB")
+        k = _arg("--repeat", 3)
+        cases = [_arg("--case", "")] if "--case" in sys.argv else list(CASES)
+        for case in cases:
+            for th in (1, 2):
+                walls, rows = [], []
+                for _ in range(k):
+                    t = time.perf_counter()
+                    out = subprocess.run([sys.executable, __file__, "--case", case, "--threads", str(th)],
+                                         capture_output=True, text=True, check=True).stdout
+                    walls.append(time.perf_counter() - t)
+                    rows.append(dict(line.split(None, 1) for line in out.strip().splitlines()))
+
+                def med(key, rows=rows):
+                    return statistics.median(float(x[key]) for x in rows)
+
+                r = rows[-1]
+                print(f"{case:>9} threads={th}: whole process median {statistics.median(walls):.2f} s wall "
+                      f"(min {min(walls):.2f}), compute {med('compute_cpu_s'):.3f} s CPU, abstraction "
+                      f"{med('abstraction_s'):.3f} s, synthesis {med('synthesis_s'):.3f} s, peak "
+                      f"{max(float(x['peak_rss_mib']) for x in rows):.0f} MiB; {r['states']} states x {r['inputs']} "
+                      f"inputs, {r['transitions']} transitions, {r['winning']} winning ({r['engine']})", flush=True)
     else:
-        for key, v in run().items():
+        for key, v in run(_arg("--case", "dcdc")).items():
             print(f"{key:>14} {v:.4g}" if isinstance(v, float) else f"{key:>14} {v}")
