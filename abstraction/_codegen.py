@@ -385,11 +385,11 @@ def _key(structural: str, kind: str, source: str) -> str:
     return h.hexdigest()[:24]
 
 
-def _warn_once(op: str, what: str) -> None:
+def _warn_once(op: str, what: str, message: str | None = None) -> None:
     if op in _WARNED:
         return
     _WARNED.add(op)
-    warnings.warn(f"CasADi operation '{op}' has no compiled (numba) form: {what} uses the numpy engine",
+    warnings.warn(message or f"CasADi operation '{op}' has no compiled (numba) form: {what} uses the numpy engine",
                   RuntimeWarning, stacklevel=4)
 
 
@@ -431,4 +431,9 @@ def compile_system(system, kind: str):
     if n_out != n:
         raise ValueError(f"system {system.name!r}: f has {n_out} outputs, expected {n}")
     source = _PRELUDE + "\n\n" + src + _rows_kernel(prog, n + m + p, n) + _post_kernel(prog, kind, n, m, p)
-    return _load(_key(system.structural_key(), kind, source), source)
+    try:
+        return _load(_key(system.structural_key(), kind, source), source)
+    except OSError as e:  # an unwritable cache dir costs speed, not the result
+        _warn_once("cache-dir", "", f"kernel cache dir {cache_dir()} is not writable ({e.strerror}): the numpy "
+                   "engine is used — set DBSYNTH_CACHE_DIR to a writable folder")
+        return None
