@@ -364,12 +364,23 @@ def _groups(cert: Certification) -> np.ndarray:
 
 
 def _spread(cert: Certification, i: int, tau: float, coupling: str) -> np.ndarray:
-    """Half-width of the successor box over the coupling range (affine f; 0 otherwise):
-    ``|Γ_w| w_r`` (grid coupling) or ``∫₀^τ|e^{As}E|ds · w_r`` (robust coupling)."""
+    """Half-width of the successor box over the coupling range: affine f ``|Γ_w| w_r`` (grid coupling)
+    or ``∫₀^τ|e^{As}E|ds · w_r`` (robust coupling); nonlinear f the first-order part of the Euler
+    enclosure's radius, ``(∫₀^τ e^{Ms}ds) G w_r`` with M the Metzler bound of ∂f/∂x and G ≥ |∂f/∂w| on
+    X'×U'×W' (the certificate's Jacobian enclosure) — an estimate for sizing the grids, not a bound:
+    without it the tuner would believe nonlinear posts are points and pick η far below the spread
+    (a user's two pendulums got 6·10⁷ pairs with ≈ 200 transitions each)."""
     net = cert.network
     s = net.systems[i]
-    if not s.p or not s.is_affine:
+    if not s.p:
         return np.zeros(s.n)
+    if not s.is_affine:
+        enc = cert.subsystems[i].enclosure
+        Mz = np.maximum(np.abs(enc.Jx_lo), np.abs(enc.Jx_hi))
+        np.fill_diagonal(Mz, np.diag(enc.Jx_hi))        # Metzler: the diagonal keeps its sign
+        G = np.maximum(np.abs(enc.Jw_lo), np.abs(enc.Jw_hi))
+        _, IG = flow_operators(Mz, G, tau)
+        return IG @ net.W(s.name).radius
     A, _, E, _ = s.affine_matrices
     if coupling == "robust":
         return robust_input_gain(A, E, tau) @ net.W(s.name).radius

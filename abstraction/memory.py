@@ -1,0 +1,235 @@
+r"""Predicted peak memory of a whole run, before anything is built (issue: refuse before the work).
+
+The process's resident set during :func:`abstraction.pipeline.run` is
+
+    RSS(t) ≈ baseline + runtime + Σ_{distinct built so far} persistent_i + transient(current stage),
+
+where *baseline* is the RSS when the plan is made (interpreter, imports, model, certificates),
+*runtime* what the later stages load once (the compiled kernels, plotting), *persistent_i* the arrays a
+distinct subsystem keeps until the end (posts, the inter-sample mask, the controller) and *transient*
+the working set of the stage that runs (abstraction chunks, tube chunks, synthesis work arrays, the
+simulation, the static check).  Every term is counted from the array shapes the code allocates
+(:mod:`abstraction.transitions`, :mod:`abstraction.intersample`, :mod:`abstraction.synthesis`,
+:mod:`abstraction._kernels`); the per-element factors of the chunked numpy stages (how many
+temporaries of one chunk's size are alive at once) were measured with ``/proc/self/clear_refs``
+(``benchmarks/memory.py`` prints predicted against measured per stage).  The prediction is held to
+within 1.5× of the measured peak by ``tests/abstraction/test_memory.py``.
+
+The transition count is predicted from the design (the tuner's estimate ``Π_k (r_k/η_k + 2)`` per
+pair, an upper bound per pair) until the abstraction exists; :func:`synthesis_bytes` recounts it
+exactly (``Abstraction.transition_count``) before the synthesis allocates its reverse edges.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .grid import Grid, SizeError
+
+__all__ = ["MemoryPlan", "plan_memory", "check_budget", "current_rss", "peak_rss", "synthesis_bytes",
+           "subsystem_bytes"]
+
+_MiB = 2**20
+# measured once-per-process costs of later stages (numba kernels loaded from cache, LLVM on a miss;
+# matplotlib with its Agg backend and the figures)
+_RUNTIME = 90 * _MiB
+_REPORT = 70 * _MiB
+# numpy temporaries alive at once per pair of a chunk, in float64 words per state axis (measured)
+_ABSTRACT_AFFINE = 6
+_ABSTRACT_NONLINEAR = 40      # + the vector field's work arrays (one per CasADi instruction, see below)
+_TUBE_AFFINE = 5
+_TUBE_NONLINEAR = 8           # + 2·K sub-step boxes
+
+
+def _status_kb(key: str) -> int:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(key):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return 0
+
+
+def current_rss() -> int:
+    """Resident set size of this process now (bytes; 0 where /proc is unavailable)."""
+    return _status_kb("VmRSS")
+
+
+def peak_rss() -> int:
+    """Peak resident set size of this process so far (VmHWM, bytes)."""
+    return _status_kb("VmHWM")
+
+
+def _slices(system, states: Grid) -> int:
+    rel = ~system.depends_on_state()
+    return int(np.prod([s for s, r in zip(states.shape, rel) if not r], dtype=np.int64))
+
+
+def _instructions(system) -> int:
+    try:
+        return int(system.fn.n_instructions())
+    except Exception:  # pragma: no cover - CasADi without the call
+        return 64
+
+
+def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, chunk_pairs: int = 1 << 21,
+                    substeps: int = 10) -> dict:
+    """Bytes per stage of one distinct subsystem: ``persistent`` (kept to the end) and the transient
+    ``abstraction``, ``tube`` and ``synthesis`` working sets (see the module docstring)."""
+    S, M, n = states.size, inputs.size, states.dim
+    L = _slices(system, states)
+    b = 2 if max(states.shape) < 2**15 - 1 else 4
+    LM, P = L * M, S * M
+    persistent = (2 * LM * n * b + LM            # posts lo/hi and valid
+                  + P                            # the inter-sample mask
+                  + 2 * S                        # abstract target / safe masks
+                  + S * (1 + 4 + 4 + 1 + 4) + S * ((M + 7) // 8))   # the controller's arrays
+    if system.is_affine:
+        ck = min(LM, chunk_pairs)
+        abstraction = ck * n * 8 * _ABSTRACT_AFFINE
+        tube = min(P, chunk_pairs) * n * 8 * _TUBE_AFFINE
+    else:
+        ck = min(LM, min(chunk_pairs, 1 << 18))
+        abstraction = ck * 8 * (n * _ABSTRACT_NONLINEAR + _instructions(system))
+        ckt = min(P, min(chunk_pairs, 1 << 18))
+        tube = ckt * 8 * (n * (_TUBE_NONLINEAR + 2 * substeps) + _instructions(system))
+    # synthesis: the box tester (2ⁿ corner offsets, volume, admissibility per slice pair, the int32
+    # copies of the posts while it is set up), the alive mask, then either the safety kernel's reverse
+    # edges (4 bytes per transition of an alive pair, 8 per state) or the reach kernel's per-pair
+    # watch arrays (next pointer, widths and offsets of the odometer) — they run one after the other
+    tester = LM * (4 * 2**n + 4 + 1) + 2 * LM * n * 4 + 4 * (S + 2**n)
+    idx = 4 if P < 2**31 - 1 else 8
+    safety = P + 8 * (S + 1) + idx * float(transitions)
+    reach = P * (4 + 2 * n) + 16 * S
+    synthesis = tester + max(safety, reach)
+    return {"states": S, "inputs": M, "slices": L, "transitions": float(transitions), "persistent": persistent,
+            "abstraction": abstraction, "tube": tube, "synthesis": int(synthesis)}
+
+
+def synthesis_bytes(ab, allowed: np.ndarray | None = None) -> int:
+    """The synthesis working set of a built abstraction, with its exact transition count."""
+    S, M, n = ab.n_states, ab.n_inputs, ab.states.dim
+    L = ab.lo.shape[0]
+    LM, P = L * M, S * M
+    T = ab.transition_count()
+    tester = LM * (4 * 2**n + 4 + 1) + 2 * LM * n * 4 + 4 * (S + 2**n)
+    idx = 4 if P < 2**31 - 1 else 8
+    return int(tester + max(P + 8 * (S + 1) + idx * T, P * (4 + 2 * n) + 16 * S))
+
+
+def _transitions(network, design, i: int, states: Grid, inputs: Grid) -> float:
+    """Expected transition count: per pair Π_k (r_k/η_k + 1), the mean number of grid points (spacing 2η)
+    within η of an interval of half-width r — exact spread r for affine f (the coupling's, plus |Φ|η for
+    the growth relation); the tuner's upper estimate (r/η + 2 per axis) otherwise."""
+    from designer.linear import flow_operators, robust_input_gain
+
+    sysm = network.systems[i]
+    name = network.names[i]
+    if not sysm.is_affine:
+        return float(design.sizes[name]["transitions"])
+    A, _, E, _ = sysm.affine_matrices
+    tau = float(design.tau)
+    Phi, Gw = flow_operators(A, E, tau)
+    r = np.zeros(sysm.n)
+    if sysm.p:
+        wr = network.W(name).radius
+        r = robust_input_gain(A, E, tau) @ wr if design.coupling == "robust" else np.abs(Gw) @ wr
+    relation = getattr(design, "relation", None)
+    if callable(relation) and relation(name) == "growth":
+        r = r + np.abs(Phi) @ states.eta
+    return float(states.size * inputs.size * np.prod(r / states.eta + 1.0))
+
+
+@dataclass(frozen=True)
+class MemoryPlan:
+    """Predicted resident set per stage of a run (bytes); ``peak`` is the largest, at ``peak_stage``."""
+
+    baseline: int
+    runtime: int
+    subsystems: dict
+    stages: dict
+    peak: int
+    peak_stage: str
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def status(self) -> str:
+        return (f"predicted peak {self.peak / _MiB:.0f} MiB at {self.peak_stage} (baseline "
+                f"{self.baseline / _MiB:.0f} MiB now)")
+
+    def table(self) -> str:
+        hdr = f"{'subsystem':>12} {'persistent':>11} {'abstraction':>12} {'tube':>9} {'synthesis':>10}  MiB"
+        out = [hdr, "-" * len(hdr)]
+        for name, z in self.subsystems.items():
+            out.append(f"{name:>12} {z['persistent'] / _MiB:11.1f} {z['abstraction'] / _MiB:12.1f} "
+                       f"{z['tube'] / _MiB:9.1f} {z['synthesis'] / _MiB:10.1f}")
+        return "\n".join(out)
+
+    def to_dict(self) -> dict:
+        return {"baseline": self.baseline, "runtime": self.runtime, "peak": self.peak, "peak_stage": self.peak_stage,
+                "stages": dict(self.stages), "subsystems": {k: dict(v) for k, v in self.subsystems.items()}}
+
+    def __repr__(self) -> str:
+        return f"MemoryPlan({self.status})\n{self.table()}"
+
+
+def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120, report: bool = True,
+                chunk_pairs: int = 1 << 21) -> MemoryPlan:
+    """Predict the run's memory per stage from the design alone (no abstraction is built).
+
+    ``baseline``: the resident set now (default: measured).  ``runs``: closed-loop runs of the simulation;
+    ``report``: whether figures are drawn at the end (:mod:`abstraction.report`).
+    """
+    import sys
+
+    base = current_rss() if baseline is None else int(baseline)
+    # the compiled kernels (numba, LLVM) are loaded once per process: not again on a retry
+    runtime = 0 if "abstraction._kernels" in sys.modules else _RUNTIME
+    subs: dict = {}
+    stages: dict = {}
+    kept = 0
+    for i in design.distinct_rows():
+        name = network.names[i]
+        sysm = network.systems[i]
+        states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
+        inputs = Grid.spanning(sysm.U.lower, sysm.U.upper, design.omega[i])
+        z = subsystem_bytes(sysm, states, inputs, transitions=_transitions(network, design, i, states, inputs),
+                            chunk_pairs=chunk_pairs)
+        subs[name] = z
+        for st in ("abstraction", "tube", "synthesis"):
+            stages[f"{st} {name}"] = base + runtime + kept + z["persistent"] + z[st]
+        kept += z["persistent"]
+    # simulation and static check: all controllers kept; per run and subsystem a few state vectors and
+    # dense-time samples; the static check works on chunks of 2¹⁶ pairs
+    N = len(network)
+    n_all = sum(s.n for s in network.systems)
+    stages["simulation"] = base + runtime + kept + runs * n_all * 8 * 64 + N * 4096
+    biggest = max((z["states"] for z in subs.values()), default=0)
+    stages["static check"] = base + runtime + kept + (1 << 16) * 8 * 64 + biggest * 8 * 4
+    if report:
+        stages["report"] = base + runtime + _REPORT + kept + biggest * 16
+    peak_stage = max(stages, key=stages.get) if stages else "baseline"
+    peak = int(stages.get(peak_stage, base))
+    return MemoryPlan(base, runtime, subs, stages, peak, peak_stage,
+                      {"pid": os.getpid(), "kept": kept})
+
+
+def check_budget(plan: MemoryPlan, budget: int, *, what: str = "the run") -> None:
+    """Raise :class:`SizeError` (a user error, before any work) when the predicted peak exceeds ``budget``."""
+    if plan.peak <= budget:
+        return
+    big = max(plan.subsystems.items(), key=lambda kv: kv[1]["persistent"] + kv[1]["synthesis"],
+              default=(None, None))
+    who = ""
+    if big[0] is not None:
+        z = big[1]
+        who = (f"; largest: {big[0]!r} with {z['states']} states × {z['inputs']} inputs "
+               f"({(z['persistent'] + z['synthesis']) / _MiB:.0f} MiB for its arrays and synthesis)")
+    raise SizeError(f"{what} would need {plan.peak / 2**30:.2f} GiB at its peak ({plan.peak_stage}) > "
+                    f"--memory-budget {budget / 2**30:.2f} GiB{who} — raise --memory-budget, lower --max-inputs, "
+                    "or give the spec more room (larger target and safe sets let ε and η grow)")
