@@ -69,7 +69,8 @@ def test_cli_design_stops_after_tuning(tmp_path):
 
 @pytest.mark.parametrize("model,needle", [
     ("nosuch.module:fn", "cannot import module 'nosuch.module'"),
-    ("badmodels:unstable", "'pump_3': no quadratic δ-ISS certificate, best λ = -0.21"),
+    # badmodels:unstable (no δ-ISS certificate) is no longer a bad input: it gets the growth-bound relation
+    # (issue 8 §5, tests/abstraction/test_growth_fallback.py); CertifyOptions(relation='bisimulation') refuses it
     ("badmodels:tiny_target", "of the target's ∞-inradius 7.07e-07"),
     ("badmodels:strong", "small-gain fails"),
 ])
