@@ -3,6 +3,8 @@
 import casadi as ca
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from models import pendulum_network
 
 from designer import (
@@ -178,3 +180,83 @@ def test_certificate_inequality_million_samples(rng):
     pend = _pendulum()
     cp = certify(pend)
     _falsify_lyapunov(pend["pend"], pend.W("pend"), cp["pend"], rng, k=1_000_000)
+
+
+# --- issue 8 §5: which relation each subsystem gets -------------------------------------------------
+def _lin1(name, a, coupled=False):
+    x, u = ca.SX.sym(f"x{name}"), ca.SX.sym(f"u{name}")
+    w = ca.SX.sym(f"w{name}") if coupled else ca.SX(0, 1)
+    return ControlSystem(name, x, u, w, a * x + u + (0.3 * w if coupled else 0), Box([-1], [1]), Box([-1], [1]))
+
+
+def test_relation_option_validated():
+    with pytest.raises(ValueError, match="CertifyOptions.relation.*'auto', 'bisimulation' or 'growth'.*'bisim'"):
+        CertifyOptions(relation="bisim")
+
+
+@settings(max_examples=8, deadline=None)
+@given(a=st.floats(-2.0, 2.0).filter(lambda v: abs(v) > 0.05))
+def test_auto_relation_matches_the_closed_form_decay_rate(a):
+    """ẋ = a·x + u: the best quadratic λ is −a exactly (1-D), so 'auto' certifies iff a < 0, and a growth
+    subsystem records λ = −a as its reason."""
+    sc = certify(Network((_lin1("p", a),), {}))["p"]
+    if a < 0:
+        assert sc.relation == "bisimulation" and sc.certificate.lam == pytest.approx(-a, rel=1e-3)
+    else:
+        assert sc.relation == "growth" and sc.certificate is None
+        assert sc.best_lambda == pytest.approx(-a, abs=1e-3) and "best λ = −" in sc.reason
+
+
+def test_small_gain_over_certified_subsystems_only():
+    """A growth subsystem's row and edges leave Thm. 3: the test equals the one of the certified
+    subnetwork alone (computed independently on that subnetwork)."""
+    g, b, c = _lin1("g", 0.4, True), _lin1("b", -1.0, True), _lin1("c", -2.0, True)
+    net = Network((g, b, c), {"g": (("b", 0),), "b": (("g", 0),), "c": (("b", 0),)})
+    cert = certify(net)
+    assert cert.relations == ("growth", "bisimulation", "bisimulation")
+    sg = cert.smallgain
+    assert sg.names == ("b", "c") and sg.ok
+    # the certified subnetwork on its own: c listens to b; b's coupling to g is gone
+    sub = Network((_lin1("b", -1.0, False), _lin1("c", -2.0, True)), {"c": (("b", 0),)})
+    ref = certify(sub).smallgain
+    assert sg.rho == pytest.approx(ref.rho, abs=1e-12) and sg.B.nnz == ref.B.nnz == 1
+    assert "growth-bound relation for g" in cert.status
+    d = cert.to_dict()["subsystems"]
+    assert [x["relation"] for x in d] == ["growth", "bisimulation", "bisimulation"]
+    assert "growth" in cert.table().splitlines()[2]
+
+
+def test_forced_growth_and_forced_bisimulation():
+    net = cascade(1)
+    forced = certify(net, options=CertifyOptions(relation="growth"))
+    assert all(s.relation == "growth" and s.certificate is None for s in forced.subsystems)
+    assert forced.smallgain.ok and forced.smallgain.names == ()
+    assert forced.arrays()["lam"].shape == (len(net),) and np.isnan(forced.arrays()["lam"]).all()
+    assert all("forced" in s.reason for s in forced.subsystems)
+    normal = certify(net, options=CertifyOptions(relation="bisimulation"))
+    assert all(s.relation == "bisimulation" for s in normal.subsystems)
+
+
+def test_tuning_of_growth_subsystems():
+    """No ε and no Cor. 1: η from the size target, refined for the target's room, coarsened for the
+    memory budget (or refused naming both); the design is robust; the table shows the relation."""
+    from designer import BoxSet, DesignInfeasible, ReachAvoid, TuningOptions, tune
+
+    g = _lin1("g", 0.5)
+    wide = ReachAvoid(BoxSet([-0.8], [0.8]), BoxSet([-1], [1]))
+    d = tune(certify(Network((g,), {}, {"g": wide})), options=TuningOptions(growth_pairs=11 * 500))
+    n_in = d.sizes["g"]["inputs"]
+    assert n_in == 11 and d.sizes["g"]["states"] == pytest.approx(500, rel=0.05)
+    assert d.epsilon[0] == d.eta[0] and d.relations == ("growth",)
+    narrow = ReachAvoid(BoxSet([-0.01], [0.01]), BoxSet([-1], [1]))
+    cert_n = certify(Network((g,), {}, {"g": narrow}))
+    d2 = tune(cert_n, options=TuningOptions(growth_pairs=11 * 50))    # the size target alone: η = 0.02
+    assert d2.eta[0] <= 0.5 * 0.01 * (1 + 1e-12) and "inradius" in d2.binding["g"]
+    with pytest.raises(DesignInfeasible, match="'g' \\(growth-bound relation\\).*memory_budget"):
+        tune(cert_n, options=TuningOptions(growth_pairs=11 * 50, memory_budget=1 << 14))
+    coarse = tune(certify(Network((g,), {}, {"g": wide})), options=TuningOptions(growth_pairs=10**6,
+                                                                               memory_budget=1 << 16))
+    assert coarse.sizes["g"]["bytes"] <= 1 << 16 and "memory" in coarse.binding["g"]
+    row = [ln for ln in d.table().splitlines() if ln.strip().startswith("g ")][0]
+    assert "growth" in row and "—" in row
+    assert d.to_dict()["subsystems"]["g"]["relation"] == "growth"
