@@ -18,6 +18,14 @@ controller's worst-case step count, and that the abstract state stays in the dom
 covers the safety phase (2× the longest reach bound).  The smallest distance to the unsafe set is
 reported, and the static check of every controlled pair (:mod:`abstraction.verification`) runs
 beside the simulation, which only demonstrates.  Any violation is a bug in a bound, never noise.
+
+*Growth-bound subsystems* (no δ-ISS certificate, :mod:`designer.certify`) are abstracted with
+``relation='growth'`` (posts of the whole cell x̂ ± η under every neighbour signal in the neighbours'
+X′), their abstract spec keeps the cells inside the target / safe set (ε := η) and their tube starts
+from the whole cell; the refinement is feedback refinement: at each sample the abstract state is the
+cell containing the real state (:func:`_feedback_refine`), which must be one of the stored post's
+cells (counted as a relation violation otherwise) and in the domain; starts are uniform in the cell or
+on its boundary (the same adversarial offsets, in the ∞-norm of the cell).
 """
 from __future__ import annotations
 

@@ -34,6 +34,13 @@ distinct subsystem, every pair ``(x̂, choice[x̂])`` on the winning domain (rea
    ``max_{v∈{±1}ⁿ}‖P^{1/2}(η∘v)‖``; the sum must stay ≤ αε.  The real input is û itself in the closed
    loop (no ω term).
 
+*Growth-bound subsystems* (the certification's relation, not the abstraction's record of it): the
+relation set is the cell x̂ ± η, so the target check uses the cell, the posts add ``|Φ|η`` (affine,
+exact) or the cell's corners (nonlinear, sampled), the affine tube starts from the cell (box hull
+``|Φ(t)|η``, exact for a box) and there is no Lyapunov relation to check (feedback refinement: the
+posts are the whole guarantee).  :func:`falsify` samples real states in the cell (half on its
+vertices) and requires the successor's cell to be a stored post cell.
+
 Everything is vectorized over pairs (chunks bound the memory); the only Python loops run over
 subsystems, step levels, sub-sample refinements and corners of an index box.
 
