@@ -22,6 +22,7 @@ exactly (``Abstraction.transition_count``) before the synthesis allocates its re
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from dataclasses import dataclass, field
 
@@ -37,6 +38,8 @@ _MiB = 2**20
 # matplotlib with its Agg backend and the figures)
 _RUNTIME = 90 * _MiB
 _REPORT = 70 * _MiB
+_COMPILE = 40 * _MiB
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 # numpy temporaries alive at once per pair of a chunk, in float64 words per state axis (measured)
 _ABSTRACT_AFFINE = 6
 _ABSTRACT_NONLINEAR = 40      # + the vector field's work arrays (one per CasADi instruction, see below)
@@ -93,6 +96,11 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
         ck = min(LM, chunk_pairs)
         abstraction = ck * n * 8 * _ABSTRACT_AFFINE
         tube = min(P, chunk_pairs) * n * 8 * _TUBE_AFFINE
+    elif _HAVE_NUMBA:  # the fused kernel of abstraction._codegen: blocks of 128 sources per thread, and
+        # LLVM's working set when the model's kernel is compiled (a cache miss)
+        abstraction = _COMPILE + 128 * M * n * 8 * 8 * (os.cpu_count() or 1)
+        ckt = min(P, min(chunk_pairs, 1 << 18))
+        tube = ckt * 8 * (n * (_TUBE_NONLINEAR + 2 * substeps) + _instructions(system))
     else:
         ck = min(LM, min(chunk_pairs, 1 << 18))
         abstraction = ck * 8 * (n * _ABSTRACT_NONLINEAR + _instructions(system))

@@ -26,6 +26,8 @@ from designer.spec import ReachAvoid, SpecError
 from designer.tuning import Design, DesignInfeasible, TuningOptions, tune
 
 from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, simulate, synthesize_network
+from .grid import SizeError
+from .memory import check_budget, plan_memory
 from .spec import EmptySpecError
 
 __all__ = ["RunOptions", "RunResult", "check_specs", "design_network", "run", "paper_hand_choice"]
@@ -47,8 +49,16 @@ class RunOptions:
     retries: int = 5
     tau_shrink: float = 0.6
     memory_budget: int = 12 << 30
+    # where the per-subsystem abstraction + synthesis tasks run (abstraction.executor): None/'serial',
+    # 'auto', a worker count (LocalCluster), a scheduler address, or a distributed.Client
+    executor: int | str | None = None
+    # result cache directory (abstraction.cache.ResultCache); None: no cache
+    cache: str | None = None
 
     def __post_init__(self) -> None:
+        from .executor import check_executor
+
+        check_executor(self.executor)
         if self.runs < 1:
             raise ValueError(f"RunOptions.runs must be >= 1, got {self.runs}")
         if not 0 <= self.min_domain_fraction < 1:
@@ -104,8 +114,19 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             progress("tune", attempt, options.retries + 1)
         design = tune(cert, options=topt)
         log.append(f"tuned: {design.status}")
+        # the whole run's peak, predicted from the design before anything is built: refuse now, not after
+        # the abstractions, and never let a retry grow the problem past the budget
+        plan = plan_memory(network, design, runs=options.runs)
+        log.append(f"memory: {plan.status}")
         try:
-            ctrls = synthesize_network(network, design, progress=progress, memory_budget=options.memory_budget)
+            check_budget(plan, options.memory_budget, what=f"the design of tuning {attempt + 1}")
+        except SizeError as exc:
+            if attempt == 0:
+                raise
+            raise SizeError(f"{exc}; stopped retrying (the previous design's problem: {last_error})") from None
+        try:
+            ctrls = synthesize_network(network, design, progress=progress, memory_budget=options.memory_budget,
+                                       executor=options.executor, cache=options.cache)
         except EmptySpecError as exc:
             last_error = exc
             empty_spec = exc

@@ -27,11 +27,11 @@ def _reset_peak() -> None:
         fh.write("5")
 
 
-def measure(model: str | None, tau: float | None = None, runs: int = 20) -> dict:
+def measure(model: str | None, tau: float | None = None, runs: int = 20, pairs: int | None = None) -> dict:
     """Run the pipeline on ``model`` (no report) and return per-stage predicted/measured peaks (bytes)."""
     from designer.tuning import TuningOptions
 
-    net = load_model(model, None)
+    net = load_model(model, pairs)
     measured: dict[str, int] = {}
     plan_box: dict = {}
     current = {"name": None}
@@ -88,9 +88,10 @@ def main() -> None:
     ap.add_argument("model", nargs="?")
     ap.add_argument("--tau", type=float)
     ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--pairs", type=int, help="the cascade with this many pairs (no MODEL)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    r = measure(a.model, a.tau, a.runs)
+    r = measure(a.model, a.tau, a.runs, a.pairs)
     if a.json:
         print(json.dumps(r))
         return
