@@ -280,13 +280,57 @@ def _parse_tau(tau: str | None):
     return (parts[0], parts[-1])
 
 
+def _scale_out_options(run_opts: dict) -> dict:
+    """Pop ``workers``, ``scheduler``, ``cache``, ``no_cache`` from the run options (checked together)."""
+    scale = {k: run_opts.pop(k, None) for k in ("workers", "scheduler", "cache", "no_cache")}
+    if scale["workers"] is not None and scale["scheduler"] is not None:
+        raise CliError("--workers and --scheduler exclude each other: --workers N starts a cluster on this machine, "
+                       "--scheduler ADDRESS uses an existing one")
+    if scale["cache"] is not None and scale["no_cache"]:
+        raise CliError(f"--cache {scale['cache']} and --no-cache exclude each other — give one")
+    if scale["scheduler"] is not None:
+        from .executor import check_executor
+
+        check_executor(str(scale["scheduler"]))
+        if str(scale["scheduler"]).isdigit():
+            raise CliError(f"--scheduler {scale['scheduler']!r}: not an address — expected e.g. tcp://127.0.0.1:8786 "
+                           "(for workers on this machine use --workers N)")
+    return scale
+
+
+def _resolve_scale_out(opts, scale: dict, cfg: dict | None):
+    """The executor and cache the run uses: the command line, else the config file, else the defaults
+    (``'auto'``: serial unless a LocalCluster on every core pays, :func:`abstraction.executor.auto_workers`;
+    the cache under :func:`abstraction.cache.default_cache_dir`).  The cache directory and the scheduler
+    are checked here, before any work."""
+    from dataclasses import replace
+
+    from .cache import ResultCache
+    from .executor import resolve_executor
+
+    given = (cfg or {}).get("run", {})
+    executor = scale["scheduler"] or scale["workers"] or given.get("executor") or "auto"
+    if scale["no_cache"]:
+        cache = None
+    else:
+        cache = scale["cache"] or given.get("cache")
+        rc = ResultCache(cache)
+        rc.check()
+        cache = str(rc.root)
+    if isinstance(executor, str) and executor not in ("auto", "serial"):
+        resolve_executor(executor, connect_timeout=5.0)  # connect now (kept for the run): fail before any work
+    return replace(opts, executor=executor, cache=cache)
+
+
 def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None = None,
          log_json: Path | None = None, run_opts: dict, tuning_opts: dict):
     from .config import build_options, load_config, parse_bytes
     from .outdir import check_out_dir, staged_output
 
     _check_ranges(pairs=(pairs, 1), runs=(run_opts.get("runs"), 1), seed=(run_opts.get("seed"), 0),
-                  max_inputs=(tuning_opts.get("max_inputs"), 2), retries=(run_opts.get("retries"), 0))
+                  max_inputs=(tuning_opts.get("max_inputs"), 2), retries=(run_opts.get("retries"), 0),
+                  workers=(run_opts.get("workers"), 1))
+    scale = _scale_out_options(run_opts)
     for name in ("epsilon_max", "eta_max"):
         v = tuning_opts.get(name)
         if v is not None and not v > 0:
@@ -300,6 +344,7 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         tuning_opts["memory_budget"] = run_opts["memory_budget"]
     cfg = load_config(config) if config is not None else None
     opts = build_options(cfg, run=run_opts, tuning=tuning_opts)
+    opts = _resolve_scale_out(opts, scale, cfg)  # before any work: the cache dir, the scheduler's address
     out_abs = check_out_dir(out, force=force)  # before any work
     if log_json is not None:
         _check_log_json(log_json, out_abs)
@@ -315,9 +360,16 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         from abstraction.pipeline import run
         from abstraction.report import write_outputs
 
-        with warnings.catch_warnings(record=True) as caught, _Progress(json_log=log_json) as cb:
-            warnings.simplefilter("always", UserWarning)
-            res = run(net, options=opts, progress=cb, stop_after=stop_after)
+        from .executor import close_executors
+
+        try:
+            with warnings.catch_warnings(record=True) as caught, _Progress(json_log=log_json) as cb:
+                warnings.simplefilter("always", UserWarning)
+                res = run(net, options=opts, progress=cb, stop_after=stop_after)
+        finally:
+            close_executors()  # the LocalCluster this run started (if any)
+        if res.controllers is not None:  # where the tasks ran and what the cache gave (report.json meta)
+            meta["synthesis"] = {k: res.controllers.stats.get(k) for k in ("executor", "tasks", "cache")}
         for w in {str(w.message): w for w in caught if issubclass(w.category, UserWarning)}.values():
             typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)  # one line, no source dump
         meta["seconds"] = time.perf_counter() - t0
@@ -384,13 +436,23 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
             seed: Optional[int] = typer.Option(None, help="random seed of the initial states (>= 0)"),
             retries: Optional[int] = typer.Option(None, help="re-tunings when a winning domain is too small"),
             log_json: Optional[Path] = _LOGJSON,
+            workers: Optional[int] = typer.Option(None, "--workers", help="worker processes for the per-subsystem "
+                                                  "abstraction + synthesis tasks (a Dask LocalCluster; 1 = in this "
+                                                  "process); default: every core when the predicted work pays for "
+                                                  "starting them, else 1"),
+            scheduler: Optional[str] = typer.Option(None, "--scheduler", help="address of an existing Dask scheduler "
+                                                    "(e.g. tcp://10.0.0.5:8786) to run the tasks on"),
+            cache: Optional[Path] = typer.Option(None, "--cache", help="result cache directory (default "
+                                                 "$DBSYNTH_CACHE_DIR or ~/.cache/dbsynth/results)"),
+            no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the result cache"),
             ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     import numpy as np
 
     res, final = _run(model, pairs, out, "verify", force, config=config, log_json=log_json,
                       run_opts={"runs": runs, "seed": seed, "retries": retries, "min_domain_fraction": min_domain,
-                                "memory_budget": memory_budget},
+                                "memory_budget": memory_budget, "workers": workers, "scheduler": scheduler,
+                                "cache": None if cache is None else str(cache), "no_cache": no_cache},
                       tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
                                    "max_inputs": max_inputs, "coupling": coupling})
     cl = res.closed_loop
@@ -400,6 +462,10 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
     typer.echo(res.design.table())
     typer.echo(res.design.status)
     typer.echo(cl.status)
+    st = res.controllers.stats
+    c = st.get("cache")
+    typer.echo(f"synthesis: {st.get('tasks', 0)} task(s) on {st.get('executor', 'serial')}; "
+               + ("no cache" if c is None else f"cache {c['hits']} hit(s), {c['misses']} miss(es) ({c['dir']})"))
     typer.echo(f"report: {final / 'report.md'}  ({res.times['total_s']:.1f} s)")
     if not cl.ok:
         raise typer.Exit(code=1)
@@ -418,7 +484,7 @@ def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth
     `run` may still lower τ afterwards, when a winning domain comes out too small.
     """
     res, final = _run(model, pairs, out, "tune", force, config=config, log_json=log_json,
-                      run_opts={"memory_budget": memory_budget},
+                      run_opts={"memory_budget": memory_budget, "no_cache": True},
                       tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
                                    "max_inputs": max_inputs, "coupling": coupling})
     typer.echo(res.certification.table())
@@ -529,6 +595,38 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     return simulate(loaded, seed=seed, **({} if runs is None else {"runs": runs}))
 
 
+cache_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect or empty the result cache.")
+app.add_typer(cache_app, name="cache")
+_CACHE_DIR = typer.Option(None, "--cache", help="cache directory (default $DBSYNTH_CACHE_DIR or "
+                          "~/.cache/dbsynth/results)")
+
+
+def _cache_at(cache: Path | None):
+    from .cache import ResultCache
+
+    rc = ResultCache(cache)
+    if rc.root.exists() and not rc.root.is_dir():
+        raise CliError(f"--cache {rc.root}: is a file, not a cache directory")
+    return rc
+
+
+@cache_app.command("info")
+@_guard
+def cache_info_cmd(cache: Optional[Path] = _CACHE_DIR) -> None:
+    """Where the cache is, how many entries (one per distinct subsystem result) and how many bytes."""
+    info = _cache_at(cache).info()
+    typer.echo(f"cache {info['root']}: {info['entries']} entries, {info['bytes'] / 2**20:.1f} MiB")
+
+
+@cache_app.command("clear")
+@_guard
+def cache_clear_cmd(cache: Optional[Path] = _CACHE_DIR) -> None:
+    """Remove every entry of the cache."""
+    rc = _cache_at(cache)
+    n = rc.clear()
+    typer.echo(f"cache {rc.root}: removed {n} entries")
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -548,7 +646,7 @@ def main() -> None:  # console-script entry point
     elif argv[0] in ("--version", "-V"):
         typer.echo(f"dbsynth {_version()}")
         sys.exit(0)
-    elif argv[0] not in {"run", "design", "verify", "--help", "-h"}:
+    elif argv[0] not in {"run", "design", "verify", "cache", "--help", "-h"}:
         argv = ["run", *argv]
     try:
         rc = app(args=argv, prog_name="dbsynth", standalone_mode=False)

@@ -6,6 +6,8 @@ Top-level keys are ``RunOptions`` fields; the tables ``[tuning]`` and ``[certify
     runs = 200
     memory_budget = "4 GiB"
     min_domain_fraction = 0.1
+    executor = 2                      # or "serial", "auto", "tcp://10.0.0.5:8786" (--workers / --scheduler)
+    cache = "/scratch/dbsynth-cache"  # the result cache (--cache; --no-cache overrides)
 
     [tuning]
     tau_range = [0.05, 0.2]

@@ -117,7 +117,10 @@ class _Failure:
         self.cls, self.args, self.state = cls, exc.args, dict(getattr(exc, "__dict__", {}))
 
     def exception(self) -> UserError:
-        exc = self.cls.__new__(self.cls, *self.args)
+        try:
+            exc = self.cls(*self.args)
+        except TypeError:  # its own __init__ signature (EmptyDomain(name, message)): bypass it
+            exc = self.cls.__new__(self.cls, *self.args)
         exc.args = self.args
         exc.__dict__.update(self.state)
         return exc
@@ -307,8 +310,9 @@ def check_executor(spec) -> None:
                         "distributed.Client")
 
 
-def resolve_executor(spec) -> Executor:
-    """The :class:`Executor` for ``spec`` (see the module docstring)."""
+def resolve_executor(spec, *, connect_timeout: float = 10.0) -> Executor:
+    """The :class:`Executor` for ``spec`` (see the module docstring); an address must answer within
+    ``connect_timeout`` seconds."""
     check_executor(spec)
     if spec is None or spec == "serial" or spec == 1:
         return Executor()
@@ -321,10 +325,10 @@ def resolve_executor(spec) -> Executor:
         if ex is not None and ex.client.status == "running":
             return ex
         try:
-            client = Client(spec, timeout="10s", set_as_default=False)
+            client = Client(spec, timeout=f"{connect_timeout}s", set_as_default=False)
         except (OSError, TimeoutError) as exc:
             raise ExecutorError(f"executor = {spec!r}: cannot reach the scheduler ({type(exc).__name__}: "
-                                f"{str(exc).splitlines()[0] if str(exc) else 'timeout'}) — start it with "
+                                f"{str(exc).splitlines()[0] if str(exc) else 'timeout'}) — start one with "
                                 "`dask scheduler` and give its address") from None
         ex = _REMOTE[spec] = DaskExecutor(client, f"scheduler {spec}", owned=True)
         return ex

@@ -1,0 +1,219 @@
+"""abstraction.executor: serial vs Dask (LocalCluster, an external `dask scheduler` + `dask worker`),
+a killed worker, user errors raised on a worker, memory resources, the shared (network, design) pickle."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _hetero import designed, keys
+
+from abstraction.closedloop import EmptyDomain, synthesize_network
+from abstraction.executor import (
+    ExecutorError,
+    Job,
+    _Failure,
+    auto_workers,
+    check_executor,
+    dumps_shared,
+    loads_shared,
+    resolve_executor,
+)
+from abstraction.grid import SizeError
+
+distributed = pytest.importorskip("distributed")
+
+
+@pytest.fixture(scope="module")
+def serial():
+    net, design = designed(3)
+    return net, design, synthesize_network(net, design)
+
+
+@pytest.fixture(scope="module")
+def local_client():
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       scheduler_kwargs={"dashboard": False}, resources={"MEMORY": 4 << 30})
+    client = distributed.Client(cluster, set_as_default=False)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def _same(a, b) -> None:
+    """Same controllers: keys, domains, steps and choices, and the same abstraction arrays."""
+    assert keys(a) == keys(b)
+    for x, y in zip(a.distinct, b.distinct):
+        for arr in ("winning", "steps", "choice", "admissible", "invariant", "safe_choice"):
+            assert np.array_equal(getattr(x.controller, arr), getattr(y.controller, arr)), (x.name, arr)
+        assert np.array_equal(x.abstraction.lo, y.abstraction.lo) and np.array_equal(x.allowed, y.allowed)
+        assert x.spec is y.spec  # the network's own spec object, not a worker's copy
+    assert [loc.name for loc in a.locals] == [loc.name for loc in b.locals]
+
+
+def test_shared_pickle_rebuilds_the_models(rng):
+    net, design = designed(3)
+    net2, design2 = loads_shared(dumps_shared((net, design)))
+    assert net2.content_key() == net.content_key() and design2.certification.network is net2
+    X, U, W = rng.uniform(-2, 2, (50, 2)), rng.uniform(-3, 3, (50, 1)), rng.uniform(-2, 2, (50, 1))
+    for s, s2 in zip(net.systems, net2.systems):
+        assert np.array_equal(s.fn_batch(X, U, W), s2.fn_batch(X, U, W))
+        assert s.structural_key() == s2.structural_key()
+
+
+def test_user_error_survives_the_trip_as_its_own_type():
+    f = pickle.loads(pickle.dumps(_Failure(EmptyDomain("r1", "r1: the winning domain is empty"))))
+    exc = f.exception()
+    assert type(exc) is EmptyDomain and exc.name == "r1" and str(exc) == "r1: the winning domain is empty"
+
+
+@pytest.mark.parametrize("bad", [0, -2, True, 2.5, "nonsense", object()])
+def test_bad_executor_choice(bad):
+    with pytest.raises(ExecutorError, match="executor = "):
+        check_executor(bad)
+
+
+def test_auto_workers_against_the_cost_model():
+    """1 unless the predicted saving (serial − max(serial/w, largest)) beats the start-up overhead."""
+    from abstraction import executor as ex
+
+    small = [Job(str(k), (), 0, 2_000_000) for k in range(3)]      # 6 s of work: not worth 10 s of start-up
+    big = [Job(str(k), (), 0, 4_000_000) for k in range(16)]       # 64 s of work: worth it
+    skewed = [Job("a", (), 0, 40_000_000)] + [Job("b", (), 0, 1_000_000)]  # the big one dominates
+    assert auto_workers(small, cores=2) == 1
+    assert auto_workers(big, cores=2) == 2 and auto_workers(big, cores=8) == 8
+    assert auto_workers(skewed, cores=2) == 1
+    assert auto_workers(big[:1], cores=8) == 1
+    for jobs in (small, big, skewed):
+        w = min(8, len(jobs))
+        t = [j.pairs / ex.AUTO_PAIRS_PER_S for j in jobs]
+        gain = sum(t) - max(sum(t) / w, max(t))
+        assert (auto_workers(jobs, cores=8) > 1) == (gain > ex.AUTO_OVERHEAD_S)
+
+
+def test_local_cluster_gives_the_serial_controllers(serial, local_client):
+    net, design, ref = serial
+    seen = []
+    got = synthesize_network(net, design, executor=local_client, progress=lambda s, k, n: seen.append((s, k, n)))
+    _same(ref, got)
+    assert got.stats["tasks"] == 3 and got.stats["memory_resource"] == "MEMORY"
+    done = [(s, k, n) for s, k, n in seen if n]
+    assert [k for _, k, _ in done] == [0, 1, 2] and all(n == 3 for *_, n in done)   # streamed, counted
+    assert {s.split()[1] for s, _, _ in done} == {"r0", "r1", "r2"}
+
+
+def test_user_error_on_a_worker_fails_the_run_with_its_line(serial, local_client):
+    """SizeError raised inside the task (memory budget) comes back as itself, the first row's message."""
+    net, design, _ = serial
+    with pytest.raises(SizeError) as want:
+        synthesize_network(net, design, memory_budget=1000)
+    with pytest.raises(SizeError) as got:
+        synthesize_network(net, design, memory_budget=1000, executor=local_client)
+    assert str(got.value) == str(want.value) and "'r0'" in str(got.value)
+
+
+def _start_cluster(tmp: Path, workers: int, nanny: bool = True):
+    """`dask scheduler` and `dask worker` processes on loopback (MEMORY advertised); returns (address, procs)."""
+    exe = Path(sys.executable).with_name("dask")
+    sched_file = tmp / "scheduler.json"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    procs = [subprocess.Popen([str(exe), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)]
+    deadline = time.monotonic() + 60
+    while not sched_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    import json
+
+    address = json.loads(sched_file.read_text())["address"]
+    for k in range(workers):
+        procs.append(subprocess.Popen([str(exe), "worker", address, "--nthreads", "1", "--resources",
+                                       f"MEMORY={4 << 30}", "--no-dashboard", "--name", f"w{k}",
+                                       *([] if nanny else ["--no-nanny"])], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, start_new_session=True))
+    with distributed.Client(address, set_as_default=False, timeout="30s") as c:
+        c.wait_for_workers(workers, timeout=60)
+    return address, procs
+
+
+def _stop(procs) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+@pytest.fixture(scope="module")
+def external(tmp_path_factory):
+    """A `dask scheduler` and three `dask worker --no-nanny` processes on loopback, shared by the tests below
+    (the kill test removes one worker for good)."""
+    from abstraction.executor import close_executors
+
+    address, procs = _start_cluster(tmp_path_factory.mktemp("dask"), 3, nanny=False)
+    yield address, procs
+    close_executors()
+    _stop(procs)
+
+
+def test_external_scheduler_and_workers_on_loopback(serial, external):
+    net, design, ref = serial
+    address, _ = external
+    got = synthesize_network(net, design, executor=address)
+    _same(ref, got)
+    assert got.stats["executor"] == f"scheduler {address}" and got.stats["memory_resource"] == "MEMORY"
+
+
+def _kill_one_worker_mid_run(procs, address, net, design):
+    """SIGKILL one `dask worker --no-nanny` as soon as the first result is back (the other tasks are
+    running or queued, some on that worker); the run must still complete."""
+    victim = next(p for p in procs[1:] if p.poll() is None)
+    killed = threading.Event()
+
+    def progress(stage, k, n):
+        if n and not killed.is_set():
+            victim.kill()
+            victim.wait(timeout=20)
+            killed.set()
+
+    got = synthesize_network(net, design, executor=address, progress=progress)
+    assert killed.is_set() and victim.returncode == -signal.SIGKILL
+    return got
+
+
+def test_killed_worker_quick(serial, external):
+    net, design, ref = serial
+    address, procs = external
+    _same(ref, _kill_one_worker_mid_run(procs, address, net, design))
+
+
+@pytest.mark.slow
+def test_killed_worker_many_tasks(tmp_path):
+    from abstraction.executor import close_executors
+
+    net, design = designed(8)
+    ref = synthesize_network(net, design)
+    address, procs = _start_cluster(tmp_path, 2, nanny=False)
+    try:
+        _same(ref, _kill_one_worker_mid_run(procs, address, net, design))
+    finally:
+        close_executors()
+        _stop(procs)
+
+
+def test_unreachable_scheduler_is_one_user_error():
+    t0 = time.perf_counter()
+    with pytest.raises(ExecutorError, match="cannot reach the scheduler"):
+        resolve_executor("tcp://127.0.0.1:9", connect_timeout=1.0)
+    assert time.perf_counter() - t0 < 15
