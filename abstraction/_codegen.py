@@ -44,14 +44,13 @@ import numpy as np
 __all__ = ["HAVE_NUMBA", "cache_dir", "generate_field_source", "compile_function", "compile_system",
            "run_post", "UnsupportedForCodegen"]
 
-try:
-    import numba  # noqa: F401
+from ._native import NativeKernel, num_threads
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a dependency
-    HAVE_NUMBA = False
+# numba compiles a kernel on a cache miss; a hit loads its object code without importing numba
+# (abstraction._native)
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
-_GENERATOR_VERSION = "1"
+_GENERATOR_VERSION = "2"
 _OP_NAMES = {getattr(ca, k): k[3:].lower() for k in dir(ca) if k.startswith("OP_")}
 _WARNED: set[str] = set()
 _LOADED: dict[str, object] = {}
@@ -248,7 +247,9 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
     Layout: one integration is a chain of dependent operations (latency-bound), so the sources are
     taken in blocks of ``_BLOCK`` and each sub-step runs over the whole block: the iterations of that
     innermost loop are independent, which the CPU overlaps (and LLVM may vectorize).  The kernel is
-    serial and releases the GIL; the caller runs disjoint slice ranges on threads."""
+    serial and releases the GIL; the caller runs disjoint slice ranges on threads.  The block's work
+    arrays ``C (n, BLOCK)`` float64, ``MI (n, BLOCK)`` int64 and ``OK (BLOCK,)`` bool come from the
+    caller: the kernel allocates nothing (it runs without numba's runtime, :mod:`abstraction._native`)."""
     us = [f"U[j, {i}]" for i in range(m)]
     ws = [f"wc[{i}]" for i in range(p)]
     # the body of the per-block loop; locals: c<d> (centre), k1_…k4_/f_ (stages), t<slot> (the field's
@@ -259,8 +260,6 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
         return _emit(prog, arg + us + ws, _vec(out, n), I16)
 
     L = ["    M = U.shape[0]", "    hh = 0.5 * h", "    h6 = h / 6", "    hF = h * F" if kind == "euler" else "",
-         f"    C = np.empty(({n}, BLOCK))", "    MI = np.empty((NDIM, BLOCK), np.int64)",
-         "    OK = np.empty(BLOCK, np.bool_)",
          "    for blk in range(0, count, BLOCK):",
          "        nb = min(BLOCK, count - blk)",
          "        for i in range(nb):",
@@ -320,22 +319,24 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
         L.append(f"                hi_out[blk + i, j, {d}] = min(max(hi, imin), imax)")
     if kind == "rk4":
         head = ("def post(s0, count, shp1, first, spacing, eta, U, wc, h, steps, ru, rel, imin, imax, "
-                "lo_out, hi_out, ok_out):")
+                "lo_out, hi_out, ok_out, C, MI, OK):")
     else:
         head = ("def post(s0, count, shp1, first, spacing, eta, U, wc, h, steps, radii, F, Kin_lo, Kin_hi, "
-                "X_lo, X_hi, bisim, rel, imin, imax, lo_out, hi_out, ok_out):")
+                "X_lo, X_hi, bisim, rel, imin, imax, lo_out, hi_out, ok_out, C, MI, OK):")
     return (f"\nNDIM = {n}\nTOL = 1e-9\nBLOCK = {_BLOCK}\n\n\n@numba.njit(**_JIT)\n{head}\n"
             + "\n".join(x for x in L if x) + "\n")
 
 
 def run_post(kern, n_slices: int, step: int, args: tuple, lo_arr, hi_arr, valid) -> None:
     """Run ``kern.post`` over all slices in calls of ``step`` slices, each call split over
-    ``numba.get_num_threads()`` threads (the kernel releases the GIL; the ranges are disjoint rows of
-    the output arrays)."""
-    T = max(1, int(numba.get_num_threads()))
+    :func:`abstraction._native.num_threads` threads (the kernel releases the GIL; the ranges are
+    disjoint rows of the output arrays; each call gets its own block work arrays)."""
+    T = num_threads()
+    n = lo_arr.shape[-1]
 
     def job(a: int, b: int) -> None:
-        kern.post(a, b - a, *args, lo_arr[a:b], hi_arr[a:b], valid[a:b])
+        kern.post(a, b - a, *args, lo_arr[a:b], hi_arr[a:b], valid[a:b],
+                  np.empty((n, _BLOCK)), np.empty((n, _BLOCK), np.int64), np.empty(_BLOCK, np.bool_))
 
     pool = None
     if T > 1 and n_slices > 1:
@@ -379,7 +380,10 @@ def _load(key: str, source: str):
 
 def _key(structural: str, kind: str, source: str) -> str:
     h = hashlib.sha256()
-    for part in (structural, kind, source, _GENERATOR_VERSION, numba.__version__ if HAVE_NUMBA else ""):
+    import importlib.metadata
+
+    for part in (structural, kind, source, _GENERATOR_VERSION, importlib.metadata.version("numba") if HAVE_NUMBA
+                 else ""):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:24]
@@ -409,9 +413,30 @@ def compile_function(fn: ca.Function, structural: str = ""):
     return _load(_key(structural, "rows", source), source)
 
 
+class _SystemKernels:
+    """The compiled kernels of one system: ``post`` called through its cached object code
+    (:class:`abstraction._native.NativeKernel`); the generated module itself (``rows``, ``vf``, the numba
+    dispatchers) is imported only when an attribute other than ``post`` is asked for, on a cache miss,
+    or on a fallback."""
+
+    def __init__(self, key: str, source: str):
+        self.key, self.source = key, source
+        self.post = NativeKernel(lambda: self.module.post, key, "post")
+
+    @property
+    def module(self):
+        return _load(self.key, self.source)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.module, name)
+
+
 def compile_system(system, kind: str):
-    """The fused post kernel module of ``system`` (``kind``: ``'rk4'`` or ``'euler'``), or ``None``
-    (warned once, naming the operation) when f has an operation without a compiled form."""
+    """The fused post kernel of ``system`` (``kind``: ``'rk4'`` or ``'euler'``; an object with ``.post``
+    and, through the generated module, ``.rows``/``.vf``), or ``None`` (warned once, naming the
+    operation) when f has an operation without a compiled form."""
     if kind not in ("rk4", "euler"):
         raise ValueError(f"kind must be 'rk4' or 'euler', got {kind!r}")
     if not HAVE_NUMBA:
@@ -431,8 +456,12 @@ def compile_system(system, kind: str):
     if n_out != n:
         raise ValueError(f"system {system.name!r}: f has {n_out} outputs, expected {n}")
     source = _PRELUDE + "\n\n" + src + _rows_kernel(prog, n + m + p, n) + _post_kernel(prog, kind, n, m, p)
+    key = _key(system.structural_key(), kind, source)
     try:
-        return _load(_key(system.structural_key(), kind, source), source)
+        cache_dir().mkdir(parents=True, exist_ok=True)
+        if not os.access(cache_dir(), os.W_OK):
+            raise PermissionError(13, "Permission denied")
+        return _SystemKernels(key, source)
     except OSError as e:  # an unwritable cache dir costs speed, not the result
         _warn_once("cache-dir", "", f"kernel cache dir {cache_dir()} is not writable ({e.strerror}): the numpy "
                    "engine is used — set DBSYNTH_CACHE_DIR to a writable folder")

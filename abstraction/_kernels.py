@@ -25,16 +25,19 @@ engine (tested).
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import inspect
+
 import numpy as np
 
-try:
-    import numba
+from ._native import NativeKernel
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a dependency; the numpy engine remains usable
-    HAVE_NUMBA = False
+# numba is imported only to compile a kernel on a cache miss (or to call it when its object code cannot
+# be loaded): a process that finds the kernels in the cache never imports it (see abstraction._native)
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
-__all__ = ["HAVE_NUMBA", "reach_watch", "reach_fixed_point", "safety_worklist", "safety_fixed_point"]
+__all__ = ["HAVE_NUMBA", "reach_fixed_point", "safety_fixed_point"]
 
 
 def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
@@ -50,32 +53,45 @@ def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
     return sl
 
 
-if HAVE_NUMBA:
-    _source_slice = numba.njit(cache=True, nogil=True, inline="always")(_source_slice_py)
-else:  # pragma: no cover
-    _source_slice = _source_slice_py
+def _jit_helpers():
+    """Bind the njit helper the kernels call (module global, resolved by numba at compile time)."""
+    g = globals()
+    if "_source_slice" not in g:
+        if HAVE_NUMBA:
+            import numba
+
+            g["_source_slice"] = numba.njit(cache=True, nogil=True, inline="always",
+                                            error_model="numpy")(_source_slice_py)
+        else:  # pragma: no cover
+            g["_source_slice"] = _source_slice_py
+    return g["_source_slice"]
 
 
-def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, has_allowed,
-                    target, within, M, nxt, wid, off):
+def __getattr__(name: str):
+    # ``from ._kernels import _source_slice`` (abstraction._game_kernels) gets the njit helper
+    if name == "_source_slice":
+        return _jit_helpers()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+if not HAVE_NUMBA:  # pragma: no cover - the pure-Python kernels call the plain helper
+    _jit_helpers()
+
+
+def _reach_watch_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, has_allowed,
+                    target, within, M, nxt, wid, off, steps, choice, adm, head, processed, multi, queue):
+    """The watched-cell BFS.  Every buffer comes from the caller (no allocation: the kernel runs without
+    numba's runtime, see :mod:`abstraction._native`): per pair the watch-list link ``nxt``, the box's
+    widths ``wid`` and the odometer ``off`` of its raster scan (the cell index is tracked incrementally);
+    per cell ``head`` (watch lists, −1), ``processed``, ``queue``; the results ``steps`` (−1),
+    ``choice`` (−1), ``adm`` (zeros); ``multi`` (n,) scratch."""
     n = shape.size
     S = target.size
-    strides = np.ones(n, np.int64)
-    for k in range(n - 2, -1, -1):
-        strides[k] = strides[k + 1] * shape[k + 1]
-    steps = np.full(S, -1, np.int32)
-    choice = np.full(S, -1, np.int32)
-    adm = np.zeros((S, (M + 7) // 8), np.uint8)
-    head = np.full(S, -1, np.int64)          # watch list of each cell (pair ids)
-    # per pair (arrays from the caller, in the smallest dtypes that fit): the watch-list link, the
-    # box's widths and the odometer of its raster scan (the cell index itself is tracked incrementally)
-    processed = np.zeros(S, np.bool_)
-    multi = np.zeros(n, np.int64)
     # attach every usable pair of a candidate state to the first cell of its box
     for s in range(S):
         if not within[s] or target[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)  # noqa: F821 - bound by _jit_helpers
         for u in range(M):
             if not valid[sl, u] or (has_allowed and not allowed[s, u]):
                 continue
@@ -98,7 +114,6 @@ def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, va
             nxt[p] = head[first]
             head[first] = p
     # BFS over cells in nondecreasing steps (FIFO)
-    queue = np.empty(S, np.int64)
     qh = 0
     qt = 0
     for s in range(S):
@@ -147,17 +162,40 @@ def _reach_watch_py(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, va
                 if steps[s] == k_t + 1:
                     adm[s, u >> 3] |= np.uint8(128 >> (u & 7))
             p = p_next
-    return steps, choice, adm
 
 
-if HAVE_NUMBA:
-    reach_watch = numba.njit(cache=True, nogil=True)(_reach_watch_py)
-else:  # pragma: no cover
-    reach_watch = _reach_watch_py
+def _strides(shape) -> np.ndarray:
+    shape = np.asarray(shape, np.int64)
+    strides = np.ones(shape.size, np.int64)
+    for k in range(shape.size - 2, -1, -1):
+        strides[k] = strides[k + 1] * shape[k + 1]
+    return strides
+
+
+def _kernel(py, ret: str = "v") -> NativeKernel:
+    """The compiled form of the pure-Python kernel ``py`` (object code cached by its source text)."""
+    key = hashlib.sha256((inspect.getsource(_source_slice_py) + inspect.getsource(py)).encode()).hexdigest()
+
+    def factory():
+        if not HAVE_NUMBA:  # pragma: no cover
+            return py
+        import numba
+
+        _jit_helpers()
+        # numpy's error model: no raise sites (the indices are in range by construction), which the
+        # object-code loader requires (see abstraction._native._resolvable)
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(py)
+
+    return NativeKernel(factory, key, py.__name__.strip("_").removesuffix("_py"), ret)
+
+
+reach_watch = _kernel(_reach_watch_py)
 
 
 def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, target, within, M):
-    """Allocate the per-pair work arrays in the narrowest dtypes and run :func:`reach_watch`."""
+    """Allocate the work arrays (per-pair ones in the narrowest dtypes) and run :func:`reach_watch`;
+    returns ``(steps, choice, adm)``."""
+    shape = np.asarray(shape, np.int64)
     S = int(np.prod(shape))
     P = S * M
     n = len(shape)
@@ -166,26 +204,30 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
     wdt = np.uint8 if widest < 255 else (np.int16 if widest < 2**15 - 1 else np.int32)
     wid = np.zeros((P, n), wdt)
     off = np.zeros((P, n), wdt)
-    return reach_watch(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid,
-                       allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
-                       target, within, M, nxt, wid, off)
+    steps = np.full(S, -1, np.int32)
+    choice = np.full(S, -1, np.int32)
+    adm = np.zeros((S, (M + 7) // 8), np.uint8)
+    head = np.full(S, -1, np.int64)
+    processed = np.zeros(S, np.bool_)
+    queue = np.empty(S, np.int64)
+    reach_watch(shape, _strides(shape), relative, dep_axes, slice_strides, lo_arr, hi_arr, valid,
+                allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
+                target, within, M, nxt, wid, off, steps, choice, adm, head, processed, np.zeros(n, np.int64), queue)
+    return steps, choice, adm
 
 
 def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, rev_ptr, rev_idx,
-                  fill):
+                  fill, multi, lo, hi, cur):
     """Pass over the cells of every alive pair's post: count them per cell, or (``fill``) write the pair
-    ids into the reverse-edge lists ``rev_idx[rev_ptr[c]:rev_ptr[c+1]]`` (``rev_ptr`` is advanced)."""
+    ids into the reverse-edge lists ``rev_idx[rev_ptr[c]:rev_ptr[c+1]]`` (``rev_ptr`` is advanced).
+    ``multi``, ``lo``, ``hi``, ``cur``: (n,) int64 scratch."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
-    multi = np.zeros(n, np.int64)
-    lo = np.zeros(n, np.int64)
-    hi = np.zeros(n, np.int64)
-    cur = np.zeros(n, np.int64)
     for s in range(S):
         if not Z[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)  # noqa: F821 - bound by _jit_helpers
         for u in range(M):
             if not alive[s, u]:
                 continue
@@ -218,13 +260,12 @@ def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_
                     break
 
 
-def _safety_worklist_py(alive, Z, rev_ptr, rev_idx):
+def _safety_worklist_py(alive, Z, rev_ptr, rev_idx, count, queue):
     """Predecessor counting: remove states without alive pairs; a removed cell kills the pairs that
-    list it.  ``rev_ptr``/``rev_idx``: CSR reverse edges (cell → pair ids) of the alive pairs."""
+    list it.  ``rev_ptr``/``rev_idx``: CSR reverse edges (cell → pair ids) of the alive pairs;
+    ``count`` (S,) int32 and ``queue`` (S,) int64 scratch."""
     S = Z.size
     M = alive.shape[1]
-    count = np.zeros(S, np.int32)
-    queue = np.empty(S, np.int64)
     qt = 0
     for s in range(S):
         if Z[s]:
@@ -255,12 +296,8 @@ def _safety_worklist_py(alive, Z, rev_ptr, rev_idx):
     return qt
 
 
-if HAVE_NUMBA:
-    box_cells = numba.njit(cache=True, nogil=True)(_box_cells_py)
-    safety_worklist = numba.njit(cache=True, nogil=True)(_safety_worklist_py)
-else:  # pragma: no cover
-    box_cells = _box_cells_py
-    safety_worklist = _safety_worklist_py
+box_cells = _kernel(_box_cells_py)
+safety_worklist = _kernel(_safety_worklist_py, ret="i")
 
 
 def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z):
@@ -271,16 +308,15 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     """
     shape = np.asarray(shape, np.int64)
     n = shape.size
-    strides = np.ones(n, np.int64)
-    for k in range(n - 2, -1, -1):
-        strides[k] = strides[k + 1] * shape[k + 1]
+    strides = _strides(shape)
     S = Z.size
     ptr = np.zeros(S + 1, np.int64)
-    dummy = np.zeros(0, np.int32)
-    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, ptr, dummy, False)
+    scratch = [np.zeros(n, np.int64) for _ in range(4)]
+    idx = np.empty(0, np.int32 if alive.size < 2**31 - 1 else np.int64)
+    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, ptr, idx, False, *scratch)
     np.cumsum(ptr, out=ptr)
-    idx = np.empty(int(ptr[-1]), np.int32 if alive.size < 2**31 - 1 else np.int64)
+    idx = np.empty(int(ptr[-1]), idx.dtype)
     fill = ptr[:-1].copy()
-    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, fill, idx, True)
+    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, fill, idx, True, *scratch)
     del fill
-    return int(safety_worklist(alive, Z, ptr, idx))
+    return int(safety_worklist(alive, Z, ptr, idx, np.zeros(S, np.int32), np.empty(S, np.int64)))

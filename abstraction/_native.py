@@ -1,0 +1,318 @@
+r"""Compiled kernels without numba at run time: numba's machine code, cached as object files, loaded by llvmlite.
+
+Loading a kernel from numba's own cache (``cache=True``) still costs every process ``import numba``
+(≈ 0.25 s CPU, 90 MiB) and, on the first dispatch, numba's target-context refresh (all its typing and
+lowering registries, cffi, unicode, …: ≈ 0.3 s CPU and 60 MiB) — measured on the DC-DC benchmark,
+that was 3× the work itself.  Explicit signatures do not avoid the refresh: loading a cached overload
+runs it too.  So the machine code is kept outside numba:
+
+* *Build* (a cache miss, once per kernel source × argument types × CPU × numba/llvmlite version):
+  numba compiles a C-ABI ``cfunc`` wrapper around the ``@njit`` kernel (arrays become pointer + shape
+  arguments, rebuilt with ``numba.carray``); its optimized LLVM module is emitted as a native object
+  file with numba's own target machine and written (atomically) to the cache directory with the
+  wrapper's symbol name and the external symbols it needs.
+* *Load*: llvmlite's MCJIT maps the object file (≈ 10 ms per kernel), and :mod:`ctypes` calls it
+  (releasing the GIL, so threads run disjoint ranges in parallel).  numba is never imported.
+
+The kernels must not allocate (the caller passes every buffer): numba's runtime (NRT) is not loaded.
+The externals are checked before loading — only the C math library, the Python C API and numba's two
+GIL helpers of the cfunc error path (re-implemented below with :mod:`ctypes`) are allowed; anything
+else, a missing llvmlite, a non-contiguous array or ``DBSYNTH_NATIVE=0`` falls back to calling the numba
+dispatcher, which gives the same results (it is the same compiled code).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["NativeKernel", "native_enabled", "num_threads", "cache_dir"]
+
+_FORMAT = "1"
+# externals an object file may reference: numba's cfunc error path (GIL helpers, the NRT destructor of
+# arrays it never owns here: carrays have no meminfo) and the Python C API it reports errors with
+_STUBBED = ("numba_gil_ensure", "numba_gil_release", "NRT_MemInfo_call_dtor")
+_ERROR = -(2**62)  # the wrapper's "the kernel raised" result
+_LOCK = threading.Lock()
+_STATE: dict = {}
+
+
+def cache_dir() -> Path:
+    """``$DBSYNTH_CACHE_DIR`` or ``~/.cache/dbsynth/kernels`` (shared with :mod:`abstraction._codegen`)."""
+    env = os.environ.get("DBSYNTH_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "dbsynth" / "kernels"
+
+
+def native_enabled() -> bool:
+    return os.environ.get("DBSYNTH_NATIVE", "1") != "0"
+
+
+def num_threads() -> int:
+    """Threads for the kernels: numba's setting when numba is loaded (``numba.set_num_threads``), else
+    ``$NUMBA_NUM_THREADS`` or the CPUs this process may run on."""
+    if "numba" in sys.modules:
+        import numba
+
+        return max(1, int(numba.get_num_threads()))
+    env = os.environ.get("NUMBA_NUM_THREADS")
+    if env and env.isdigit():
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# --- llvmlite, once per process ----------------------------------------------------------------------
+def _llvm():
+    """``(llvmlite.binding, target machine)``, with the stub symbols registered; None if unavailable."""
+    if "llvm" in _STATE:
+        return _STATE["llvm"]
+    try:
+        import llvmlite.binding as ll
+
+        ll.initialize_native_target()
+        ll.initialize_native_asmprinter()
+        libm = ctypes.util.find_library("m")
+        if libm:
+            ll.load_library_permanently(libm)
+        ensure = ctypes.pythonapi.PyGILState_Ensure
+        ensure.restype = ctypes.c_int
+        release = ctypes.pythonapi.PyGILState_Release
+        release.argtypes = [ctypes.c_int]
+
+        # numba_gil_ensure(PyGILState_STATE *s) / numba_gil_release(s), as in numba/_helperlib.c
+        @ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_int))
+        def gil_ensure(p):
+            p[0] = ensure()
+
+        @ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_int))
+        def gil_release(p):
+            release(p[0])
+
+        @ctypes.CFUNCTYPE(None, ctypes.c_void_p)
+        def dtor(p):  # pragma: no cover - unreachable: no array here has a meminfo
+            os.abort()
+
+        _STATE["stubs"] = (gil_ensure, gil_release, dtor)   # keep the callbacks alive
+        for name, cb in zip(_STUBBED, _STATE["stubs"]):
+            ll.add_symbol(name, ctypes.cast(cb, ctypes.c_void_p).value)
+        tm = ll.Target.from_default_triple().create_target_machine(
+            cpu=ll.get_host_cpu_name(), features=ll.get_host_cpu_features().flatten(), codemodel="jitdefault")
+        _STATE["llvm"] = (ll, tm)
+    except Exception:  # pragma: no cover - llvmlite missing or broken: numba dispatch
+        _STATE["llvm"] = None
+    return _STATE["llvm"]
+
+
+def _host_tag() -> str:
+    import importlib.metadata as md
+
+    ll, _ = _llvm()
+    try:
+        versions = md.version("numba") + "/" + md.version("llvmlite")
+    except md.PackageNotFoundError:  # pragma: no cover
+        versions = "?"
+    return f"{versions}|{ll.get_process_triple()}|{ll.get_host_cpu_name()}|{ll.get_host_cpu_features().flatten()}"
+
+
+# --- argument signatures -----------------------------------------------------------------------------
+def _arg_sig(a) -> str | None:
+    """``'i'`` (int64), ``'f'`` (float64) or ``'a<dtype>:<ndim>'`` (C-contiguous array); None: unsupported."""
+    if isinstance(a, np.ndarray):
+        if not a.flags.c_contiguous or a.dtype.kind not in "biuf":
+            return None
+        return f"a{a.dtype.str[1:]}:{a.ndim}"
+    if isinstance(a, (bool, np.bool_, int, np.integer)):
+        return "i"
+    if isinstance(a, (float, np.floating)):
+        return "f"
+    return None
+
+
+def _build(dispatcher, sigs: tuple[str, ...], ret: str, path: Path) -> dict:
+    """Compile the cfunc wrapper of ``dispatcher`` for ``sigs`` with numba and write its object file."""
+    import numba
+    from numba import types
+
+    params, call, argtypes = [], [], []
+    dtypes = {}
+    for j, s in enumerate(sigs):
+        if s == "i":
+            params.append(f"a{j}")
+            call.append(f"a{j}")
+            argtypes.append(types.int64)
+        elif s == "f":
+            params.append(f"a{j}")
+            call.append(f"a{j}")
+            argtypes.append(types.float64)
+        else:
+            dt, nd = s[1:].split(":")
+            nd = int(nd)
+            dtypes[f"d{j}"] = np.dtype(dt)
+            shape = [f"a{j}s{k}" for k in range(nd)]
+            params += [f"a{j}p"] + shape
+            call.append(f"carray(a{j}p, ({', '.join(shape)}{',' if nd == 1 else ''}), d{j})")
+            argtypes += [types.voidptr] + [types.int64] * nd
+    # the wrapper catches every exception and returns _ERROR: the cfunc then has no error path (which
+    # would print the error as "unraisable" and return garbage) and the caller raises
+    res = "r" if ret == "i" else "0"
+    src = (f"def wrapper({', '.join(params)}):\n    try:\n        r = kern({', '.join(call)})\n"
+           f"    except Exception:\n        return {_ERROR}\n    return {res}\n")
+    ns = {"kern": dispatcher, "carray": numba.carray, **dtypes}
+    exec(compile(src, "<dbsynth native wrapper>", "exec"), ns)
+    cf = numba.cfunc(types.int64(*argtypes), nogil=True, error_model="numpy")(ns["wrapper"])
+    ll, _ = _llvm()
+    ir = cf._library.get_llvm_str()
+    mod = ll.parse_assembly(ir)
+    undefined = sorted({f.name for f in mod.functions if f.is_declaration and not f.name.startswith("llvm.")}
+                       | {g.name for g in mod.global_variables if g.is_declaration})
+    obj = cf._library._codegen._tm.emit_object(mod)
+    meta = {"format": _FORMAT, "name": cf.native_name, "undefined": undefined}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for suffix, data in ((".o", obj), (".json", json.dumps(meta).encode())):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path.with_suffix(suffix))
+    return meta
+
+
+def _resolvable(ll, name: str) -> bool:
+    """May the object reference ``name``?  The stubs; no other numba runtime symbol (``numba_do_raise``,
+    ``NRT_…`` mean the kernel can raise or allocate: a cfunc would report such an error as "unraisable"
+    and return garbage, so it must run under the dispatcher); anything else only if MCJIT can resolve
+    it (process symbols, libm) — an unresolved external aborts the process."""
+    if name in _STUBBED:
+        return True
+    if name.startswith(("numba", "_numba", "NRT")):
+        return False
+    return ll.address_of_symbol(name) is not None
+
+
+class NativeKernel:
+    """A ``@njit`` kernel called through its cached object code (see the module docstring).
+
+    ``kernel(*args)`` with arrays, ints, bools and floats; ``ret``: ``'v'`` (None) or ``'i'`` (an
+    int64 result).  ``factory()`` returns the numba dispatcher (it imports numba: called only on a
+    cache miss or a fallback).  ``source_key`` identifies the kernel's source (its text, or the
+    generated module's hash); the object file's name adds the argument types and the host.
+    """
+
+    def __init__(self, factory, source_key: str, name: str, ret: str = "v"):
+        self._factory = factory
+        self._disp = None
+        self._source_key = source_key
+        self._ret = ret
+        self.name = name
+        self._funcs: dict = {}
+        self._stored: set = set()
+
+    @property
+    def _dispatcher(self):
+        if self._disp is None:
+            self._disp = self._factory()
+        return self._disp
+
+    def _native(self, sigs: tuple[str, ...]):
+        fn = self._funcs.get(sigs)
+        if fn is not None or sigs in self._funcs:
+            return fn
+        with _LOCK:
+            if sigs in self._funcs:
+                return self._funcs[sigs]
+            fn = None
+            try:
+                fn = self._load(sigs)
+            except Exception:  # any failure: the numba dispatcher computes the same thing
+                fn = None
+            self._funcs[sigs] = fn
+            return fn
+
+    def _path(self, sigs) -> Path:
+        h = hashlib.sha256("\0".join((_FORMAT, self._source_key, self.name, self._ret, ",".join(sigs),
+                                      _host_tag())).encode()).hexdigest()[:24]
+        return cache_dir() / f"dbsynth_o_{h}.o"
+
+    def _store(self, sigs) -> None:
+        """Compile and write the object file if it is not in the cache (errors cost only speed)."""
+        with _LOCK:
+            if sigs in self._stored:
+                return
+            self._stored.add(sigs)
+            try:
+                if _llvm() is not None and not self._path(sigs).with_suffix(".json").exists():
+                    _build(self._dispatcher, sigs, self._ret, self._path(sigs))
+            except Exception:
+                pass
+
+    def _load(self, sigs):
+        llvm = _llvm()
+        if llvm is None:
+            return None
+        ll, tm = llvm
+        path = self._path(sigs)
+        try:
+            meta = json.loads(path.with_suffix(".json").read_text())
+            obj = path.read_bytes()
+        except (OSError, ValueError):
+            # a miss: compile and store it for the next process; this one (numba now loaded) uses the
+            # dispatcher
+            _build(self._dispatcher, sigs, self._ret, path)
+            return None
+        if meta.get("format") != _FORMAT or not all(_resolvable(ll, s) for s in meta["undefined"]):
+            return None  # an external MCJIT could not resolve would abort the process: use numba
+        ee = ll.create_mcjit_compiler(ll.parse_assembly(""), tm)
+        ee.add_object_file(ll.ObjectFileRef.from_data(obj))
+        ee.finalize_object()
+        addr = ee.get_function_address(meta["name"])
+        if not addr:
+            return None
+        ctypes_args = []
+        for s in sigs:
+            if s == "i":
+                ctypes_args.append(ctypes.c_int64)
+            elif s == "f":
+                ctypes_args.append(ctypes.c_double)
+            else:
+                ctypes_args += [ctypes.c_void_p] + [ctypes.c_int64] * int(s.split(":")[1])
+        proto = ctypes.CFUNCTYPE(ctypes.c_int64, *ctypes_args)
+        fn = proto(addr)
+        fn._engine = ee  # the engine owns the code: keep it alive with the function
+        return fn
+
+    def __call__(self, *args):
+        sigs = tuple(_arg_sig(a) for a in args)
+        # a process that has numba loaded (it compiled something, or uses numba elsewhere) calls the
+        # dispatcher: numba's LLVM state and a second MCJIT engine do not mix (measured: MCJIT aborts)
+        fn = None
+        if native_enabled() and None not in sigs:
+            if "numba" in sys.modules and sigs not in self._funcs:
+                self._store(sigs)  # for the next process
+            else:
+                fn = self._native(sigs)
+        if fn is None:
+            return self._dispatcher(*args)
+        flat = []
+        for a in args:
+            if isinstance(a, np.ndarray):
+                flat.append(a.ctypes.data)
+                flat += a.shape
+            elif isinstance(a, (float, np.floating)):
+                flat.append(float(a))
+            else:
+                flat.append(int(a))
+        out = fn(*flat)
+        if out == _ERROR:
+            raise RuntimeError(f"compiled kernel {self.name} raised (in place arrays may be partly written); "
+                               "DBSYNTH_NATIVE=0 runs it under numba, which reports the error")
+        return int(out) if self._ret == "i" else None
