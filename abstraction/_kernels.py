@@ -23,6 +23,7 @@ result is νZ.B ∩ Pre(Z) with the maximally permissive alive pairs, the same a
 engine (tested).
 """
 
+# ruff: noqa: F821 - the kernels call _source_slice/_pair_box, module globals bound by _jit_helpers
 from __future__ import annotations
 
 import hashlib
@@ -53,6 +54,20 @@ def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
     return sl
 
 
+def _pair_box_py(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi):
+    """The absolute index box of pair (s, u) (slice ``sl``, ``multi`` = unravel of s) into ``lo``/``hi``;
+    False if it leaves the grid."""
+    for k in range(shape.size):
+        lo[k] = lo_arr[sl, u, k]
+        hi[k] = hi_arr[sl, u, k]
+        if relative[k]:
+            lo[k] += multi[k]
+            hi[k] += multi[k]
+        if lo[k] < 0 or hi[k] >= shape[k]:
+            return False
+    return True
+
+
 def _jit_helpers():
     """Bind the njit helper the kernels call (module global, resolved by numba at compile time)."""
     g = globals()
@@ -60,10 +75,12 @@ def _jit_helpers():
         if HAVE_NUMBA:
             import numba
 
-            g["_source_slice"] = numba.njit(cache=True, nogil=True, inline="always",
-                                            error_model="numpy")(_source_slice_py)
+            jit = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+            g["_source_slice"] = jit(_source_slice_py)
+            g["_pair_box"] = jit(_pair_box_py)
         else:  # pragma: no cover
             g["_source_slice"] = _source_slice_py
+            g["_pair_box"] = _pair_box_py
     return g["_source_slice"]
 
 
@@ -91,7 +108,7 @@ def _reach_watch_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
     for s in range(S):
         if not within[s] or target[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)  # noqa: F821 - bound by _jit_helpers
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
             if not valid[sl, u] or (has_allowed and not allowed[s, u]):
                 continue
@@ -174,7 +191,8 @@ def _strides(shape) -> np.ndarray:
 
 def _kernel(py, ret: str = "v") -> NativeKernel:
     """The compiled form of the pure-Python kernel ``py`` (object code cached by its source text)."""
-    key = hashlib.sha256((inspect.getsource(_source_slice_py) + inspect.getsource(py)).encode()).hexdigest()
+    key = hashlib.sha256((inspect.getsource(_source_slice_py) + inspect.getsource(_pair_box_py)
+                          + inspect.getsource(py)).encode()).hexdigest()
 
     def factory():
         if not HAVE_NUMBA:  # pragma: no cover
@@ -216,31 +234,80 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
     return steps, choice, adm
 
 
-def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, rev_ptr, rev_idx,
-                  fill, multi, lo, hi, cur):
-    """Pass over the cells of every alive pair's post: count them per cell, or (``fill``) write the pair
-    ids into the reverse-edge lists ``rev_idx[rev_ptr[c]:rev_ptr[c+1]]`` (``rev_ptr`` is advanced).
-    ``multi``, ``lo``, ``hi``, ``cur``: (n,) int64 scratch."""
+def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
+                     has_allowed, alive, Z, hist, multi, lo, hi, cur):
+    """The pairs alive in Z₀: usable, box inside the grid and every cell of it in Z₀ (the raster scan
+    stops at the first cell outside).  ``hist[k, w]`` counts the alive pairs of width w on axis k."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
     for s in range(S):
         if not Z[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)  # noqa: F821 - bound by _jit_helpers
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
-            if not alive[s, u]:
+            if not valid[sl, u] or (has_allowed and not allowed[s, u]):
+                continue
+            if not _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi):
                 continue
             cell = 0
             for k in range(n):
-                lo[k] = lo_arr[sl, u, k]
-                hi[k] = hi_arr[sl, u, k]
-                if relative[k]:
-                    lo[k] += multi[k]
-                    hi[k] += multi[k]
                 cur[k] = lo[k]
                 cell += lo[k] * strides[k]
+            ok = True
+            while True:
+                if not Z[cell]:
+                    ok = False
+                    break
+                k = n - 1
+                while k >= 0:
+                    cur[k] += 1
+                    cell += strides[k]
+                    if cur[k] <= hi[k]:
+                        break
+                    cell -= (hi[k] - lo[k] + 1) * strides[k]
+                    cur[k] = lo[k]
+                    k -= 1
+                if k < 0:
+                    break
+            if ok:
+                alive[s, u] = True
+                for k in range(n):
+                    hist[k, hi[k] - lo[k] + 1] += 1
+
+
+def _safety_index_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
+                     lo_idx, rev_ptr, rev_idx, fill, multi, lo, hi, cur):
+    """Index the alive pairs for the worklist: a pair whose widths are ≤ ``W`` (per axis) is listed once,
+    under the cell of its box's lower corner (``lo_ptr``/``lo_idx``, CSR by cell); a wider one under every
+    cell of its box (``rev_ptr``/``rev_idx``, the exact reverse edges).  ``fill=False`` counts into
+    ``ptr[c + 1]``; ``fill=True`` writes the pair ids at ``ptr[c]`` (advanced)."""
+    n = shape.size
+    S = Z.size
+    M = alive.shape[1]
+    for s in range(S):
+        if not Z[s]:
+            continue
+        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
+        for u in range(M):
+            if not alive[s, u]:
+                continue
+            _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
             p = s * M + u
+            narrow = True
+            cell = 0
+            for k in range(n):
+                if hi[k] - lo[k] + 1 > W[k]:
+                    narrow = False
+                cur[k] = lo[k]
+                cell += lo[k] * strides[k]
+            if narrow:
+                if fill:
+                    lo_idx[lo_ptr[cell]] = p
+                    lo_ptr[cell] += 1
+                else:
+                    lo_ptr[cell + 1] += 1
+                continue
             while True:
                 if fill:
                     rev_idx[rev_ptr[cell]] = p
@@ -260,10 +327,13 @@ def _box_cells_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_
                     break
 
 
-def _safety_worklist_py(alive, Z, rev_ptr, rev_idx, count, queue):
-    """Predecessor counting: remove states without alive pairs; a removed cell kills the pairs that
-    list it.  ``rev_ptr``/``rev_idx``: CSR reverse edges (cell → pair ids) of the alive pairs;
-    ``count`` (S,) int32 and ``queue`` (S,) int64 scratch."""
+def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
+                        lo_idx, rev_ptr, rev_idx, count, queue, multi, lo, hi, cm, wlo, cur):
+    """Predecessor counting: a state without alive pairs is removed and queued once; popping cell c
+    kills every alive pair whose box contains c — the wide ones from c's reverse-edge list, the narrow
+    ones among the pairs listed under a lower corner in the window ``[c − W + 1, c]`` (a narrow box that
+    contains c has its lower corner there), checked against their boxes.  Returns the removed count."""
+    n = shape.size
     S = Z.size
     M = alive.shape[1]
     qt = 0
@@ -293,30 +363,98 @@ def _safety_worklist_py(alive, Z, rev_ptr, rev_idx, count, queue):
                     Z[s] = False
                     queue[qt] = s
                     qt += 1
+        # the window of lower corners, as an odometer over [wlo, cm]
+        r = c
+        for k in range(n - 1, -1, -1):
+            cm[k] = r % shape[k]
+            r //= shape[k]
+        cell = 0
+        for k in range(n):
+            wlo[k] = max(cm[k] - W[k] + 1, 0)
+            cur[k] = wlo[k]
+            cell += wlo[k] * strides[k]
+        while True:
+            for e in range(lo_ptr[cell], lo_ptr[cell + 1]):
+                p = lo_idx[e]
+                s = p // M
+                u = p - s * M
+                if not alive[s, u]:
+                    continue
+                sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
+                _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
+                inside = True
+                for k in range(n):
+                    if hi[k] < cm[k]:
+                        inside = False
+                        break
+                if inside:
+                    alive[s, u] = False
+                    count[s] -= 1
+                    if count[s] == 0:
+                        Z[s] = False
+                        queue[qt] = s
+                        qt += 1
+            k = n - 1
+            while k >= 0:
+                cur[k] += 1
+                cell += strides[k]
+                if cur[k] <= cm[k]:
+                    break
+                cell -= (cm[k] - wlo[k] + 1) * strides[k]
+                cur[k] = wlo[k]
+                k -= 1
+            if k < 0:
+                break
     return qt
 
 
-box_cells = _kernel(_box_cells_py)
+safety_alive = _kernel(_safety_alive_py)
+safety_index = _kernel(_safety_index_py)
 safety_worklist = _kernel(_safety_worklist_py, ret="i")
 
 
-def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z):
-    """νZ.Z₀ ∩ Pre(Z) in place on ``alive (S, M)`` (pairs whose post ⊆ Z₀) and ``Z (S,)``.
+def _narrow_widths(hist: np.ndarray, total: int, quantile: float = 0.999) -> np.ndarray:
+    """Per axis the width W that ``quantile`` of the alive pairs do not exceed: pairs within W on every
+    axis are listed once (by lower corner), the rest get exact reverse edges.  A removed cell scans a
+    window of ∏W lower corners, so W follows the bulk of the widths, not the widest outlier."""
+    if total == 0:
+        return np.ones(hist.shape[0], np.int64)
+    cum = np.cumsum(hist, axis=1)
+    return np.maximum(np.argmax(cum >= quantile * total, axis=1), 1).astype(np.int64)
 
-    Builds the reverse edges of the alive pairs (one count pass, one fill pass: transitions × 4 or
-    8 bytes), then runs the worklist.  Returns the number of removed states.
+
+def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z):
+    """νZ.Z₀ ∩ Pre(Z) in place on ``Z (S,)``; returns ``(alive (S, M), removed states)``.
+
+    Memory: one int32 (int64 beyond 2³¹ pairs) per alive pair (listed under its box's lower corner)
+    plus exact reverse edges only for the few pairs wider than the 99.9 % width quantile — not one
+    entry per transition.  Work: the alive pass and the index are linear in the transitions; each
+    removed cell scans ∏W lower corners and the pairs listed there.
     """
     shape = np.asarray(shape, np.int64)
     n = shape.size
     strides = _strides(shape)
     S = Z.size
-    ptr = np.zeros(S + 1, np.int64)
+    M = valid.shape[1]
+    geo = (shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr)
     scratch = [np.zeros(n, np.int64) for _ in range(4)]
-    idx = np.empty(0, np.int32 if alive.size < 2**31 - 1 else np.int64)
-    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, ptr, idx, False, *scratch)
-    np.cumsum(ptr, out=ptr)
-    idx = np.empty(int(ptr[-1]), idx.dtype)
-    fill = ptr[:-1].copy()
-    box_cells(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, fill, idx, True, *scratch)
-    del fill
-    return int(safety_worklist(alive, Z, ptr, idx, np.zeros(S, np.int32), np.empty(S, np.int64)))
+    alive = np.zeros((S, M), bool)
+    hist = np.zeros((n, int(shape.max()) + 2), np.int64)
+    safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
+                 alive, Z, hist, *scratch)
+    W = _narrow_widths(hist, int(hist[0].sum()))
+    itype = np.int32 if alive.size < 2**31 - 1 else np.int64
+    lo_ptr = np.zeros(S + 1, np.int64)
+    rev_ptr = np.zeros(S + 1, np.int64)
+    empty = np.empty(0, itype)
+    safety_index(*geo, alive, Z, W, lo_ptr, empty, rev_ptr, empty, False, *scratch)
+    np.cumsum(lo_ptr, out=lo_ptr)
+    np.cumsum(rev_ptr, out=rev_ptr)
+    lo_idx = np.empty(int(lo_ptr[-1]), itype)
+    rev_idx = np.empty(int(rev_ptr[-1]), itype)
+    lo_fill, rev_fill = lo_ptr[:-1].copy(), rev_ptr[:-1].copy()
+    safety_index(*geo, alive, Z, W, lo_fill, lo_idx, rev_fill, rev_idx, True, *scratch)
+    del lo_fill, rev_fill
+    removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, np.zeros(S, np.int32),
+                              np.empty(S, np.int64), *scratch, *[np.zeros(n, np.int64) for _ in range(2)])
+    return alive, int(removed)

@@ -37,7 +37,7 @@ import numpy as np
 
 __all__ = ["NativeKernel", "native_enabled", "num_threads", "cache_dir"]
 
-_FORMAT = "1"
+_FORMAT = "2"
 # externals an object file may reference: numba's cfunc error path (GIL helpers, the NRT destructor of
 # arrays it never owns here: carrays have no meminfo) and the Python C API it reports errors with
 _STUBBED = ("numba_gil_ensure", "numba_gil_release", "NRT_MemInfo_call_dtor")
@@ -187,6 +187,15 @@ def _build(dispatcher, sigs: tuple[str, ...], ret: str, path: Path) -> dict:
     return meta
 
 
+def _builder_key() -> str:
+    """Hash of the wrapper generator: a change to it is a cache miss, never a stale object."""
+    if "builder" not in _STATE:
+        import inspect
+
+        _STATE["builder"] = hashlib.sha256(inspect.getsource(_build).encode()).hexdigest()[:16]
+    return _STATE["builder"]
+
+
 def _resolvable(ll, name: str) -> bool:
     """May the object reference ``name``?  The stubs; no other numba runtime symbol (``numba_do_raise``,
     ``NRT_…`` mean the kernel can raise or allocate: a cfunc would report such an error as "unraisable"
@@ -239,7 +248,7 @@ class NativeKernel:
             return fn
 
     def _path(self, sigs) -> Path:
-        h = hashlib.sha256("\0".join((_FORMAT, self._source_key, self.name, self._ret, ",".join(sigs),
+        h = hashlib.sha256("\0".join((_FORMAT, _builder_key(), self._source_key, self.name, self._ret, ",".join(sigs),
                                       _host_tag())).encode()).hexdigest()[:24]
         return cache_dir() / f"dbsynth_o_{h}.o"
 

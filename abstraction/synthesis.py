@@ -274,22 +274,21 @@ def _slice_layout(a: Abstraction):
     return dep, sl_strides
 
 
-def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester, engine: str = "auto"):
-    """νZ. safe ∩ Pre(Z); returns (Z, iterations, alive pairs of Z's states or None)."""
+def _safety_core(abs_: Abstraction, safe: np.ndarray, allowed, engine: str = "auto"):
+    """νZ. safe ∩ Pre(Z); returns (Z, iterations, alive pairs of Z's states or None, tester or None).
+
+    The compiled engine needs no summed-area tester (its per-pair corner tables take 2ⁿ int32 per pair)."""
     if _use_numba(engine):
         from ._kernels import safety_fixed_point
 
         Z = safe.copy()
-        alive = np.zeros((abs_.n_states, abs_.n_inputs), bool)
-        dom = np.flatnonzero(Z)
-        step = max(1, (1 << 20) // max(1, abs_.n_inputs))
-        C = tester.table(Z)
-        for a in range(0, dom.size, step):  # one summed-area pass: the pairs alive in Z₀
-            alive[dom[a:a + step]] = tester.inside(C, dom[a:a + step])
         dep, sl_strides = _slice_layout(abs_)
-        removed = safety_fixed_point(np.array(abs_.states.shape), abs_.relative.copy(), dep, sl_strides,
-                                     abs_.lo, abs_.hi, alive, Z)
-        return Z, removed, alive
+        if allowed is not None:
+            allowed = np.ascontiguousarray(np.asarray(allowed, bool).reshape(abs_.n_states, abs_.n_inputs))
+        alive, removed = safety_fixed_point(np.array(abs_.states.shape), abs_.relative.copy(), dep, sl_strides,
+                                            abs_.lo, abs_.hi, abs_.valid, allowed, Z)
+        return Z, removed, alive, None
+    tester = _BoxTester(abs_, allowed)
     shape, D = abs_.states.shape, abs_.reach_radius()
     Z = safe.copy()
     check = Z.copy()
@@ -308,7 +307,7 @@ def _safety_core(abs_: Abstraction, safe: np.ndarray, tester: _BoxTester, engine
         rm = np.zeros_like(Z)
         rm[removed] = True
         check = _dilate(rm, shape, D)
-    return Z, it, None
+    return Z, it, None, tester
 
 
 def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | None = None,
@@ -321,8 +320,7 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
     """
     t0 = time.perf_counter()
     safe = np.asarray(safe, bool).ravel()
-    tester = _BoxTester(abs_, allowed)
-    Z, iters, alive = _safety_core(abs_, safe, tester, engine)
+    Z, iters, alive, tester = _safety_core(abs_, safe, allowed, engine)
     dom = np.flatnonzero(Z)
     if alive is not None:
         adm = alive[dom]
@@ -411,9 +409,8 @@ def solve_reach_avoid(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *
     t0 = time.perf_counter()
     target = np.asarray(target, bool).ravel()
     safe = np.asarray(safe, bool).ravel()
-    tester = _BoxTester(abs_, allowed)
     S, M = abs_.n_states, abs_.n_inputs
-    inv, iters, alive = _safety_core(abs_, safe, tester, engine)
+    inv, iters, alive, tester = _safety_core(abs_, safe, allowed, engine)
     Z, steps, choice, adm, layers = _reach_core(abs_, target, inv, allowed, tester, S, M, engine)
     # in R ∩ Safe: the safety controller's inputs; after the target, the safety controller on Safe
     dom = np.flatnonzero(inv)

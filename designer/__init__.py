@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from ._lazy import lazy_attributes
+from ._lazy import keep_function_over_submodule, lazy_attributes
 
 if TYPE_CHECKING:  # static analysers see the eager imports
     from .bounds import (
@@ -57,9 +57,9 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     )
     from .tuning import ConventionError, Design, DesignInfeasible, TauEdgeWarning, TuningOptions, time_scale, tune
 
-# `certify` is both a function and the submodule defining it: import it eagerly, else the first import
-# of ``designer.certify`` (by anyone) would rebind the package attribute to the module.
-from .certify import certify  # noqa: E402
+# `certify` is both a function and the submodule defining it.  Importing it eagerly cost every user of
+# the package (the abstraction path too) scipy.sparse and the certificate stack (≈ 0.2 s); instead the
+# package's module class keeps the function when the import system binds the submodule (see _lazy).
 
 _WHERE = {
     'Bound': '.bounds',
@@ -74,6 +74,7 @@ _WHERE = {
     'CertifyOptions': '.certify',
     'SubsystemCertificate': '.certify',
     'jacobian_enclosure': '.certify',
+    'certify': '.certify',
     'EtaBound': '.conditions',
     'eta_bound': '.conditions',
     'intersample_factor': '.conditions',
@@ -132,3 +133,4 @@ __all__ = [
 
 
 __getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)
+keep_function_over_submodule(__name__, "certify")

@@ -4,6 +4,8 @@ submodule on first access, so ``import designer`` / ``import abstraction`` stay 
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 
 
 def lazy_attributes(package: str, where: dict[str, str], public: list[str]):
@@ -22,3 +24,18 @@ def lazy_attributes(package: str, where: dict[str, str], public: list[str]):
         return sorted(set(vars(importlib.import_module(package))) | set(public))
 
     return __getattr__, __dir__
+
+
+def keep_function_over_submodule(package: str, name: str) -> None:
+    """``package.name`` stays the function ``name`` of the submodule ``package.name``: the import system
+    binds a submodule to its parent's attribute when it is first imported, which would shadow the lazily
+    loaded function; the package's module class turns that binding into the function."""
+    mod = sys.modules[package]
+
+    class _Package(types.ModuleType):
+        def __setattr__(self, attr, value):
+            if attr == name and isinstance(value, types.ModuleType) and value.__name__ == f"{package}.{name}":
+                value = getattr(value, name)
+            super().__setattr__(attr, value)
+
+    mod.__class__ = _Package
