@@ -340,6 +340,7 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
     hi_arr = np.empty_like(lo_arr)
     valid = np.ones((n_slices, M), bool)
     growth = options.relation == "growth"
+    spread_cells = None
     engine = "numpy"
     if system.is_affine:
         A, B, E, c0 = system.affine_matrices
@@ -347,6 +348,9 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
         Gu, Gw, gc = G[:, :system.m], G[:, system.m:system.m + system.p], G[:, -1]
         w_gain = np.abs(Gw) if options.coupling == "grid" else robust_input_gain(A, E, tau)
         r_const = w_gain @ wr + (np.abs(Phi) @ states.eta if growth else 0.0)
+        # how many grid cells (spacing 2η) the coupling's spread alone adds to a post: the diagnosis of a
+        # small domain names the compositional assumption when this dominates
+        spread_cells = np.round(w_gain @ wr / states.eta, 1).tolist() if system.p else None
         uterm = U @ Gu.T + Gw @ wc + gc  # (M, n)
         step = max(1, options.chunk_pairs // max(M, 1))
         for s in range(0, n_slices, step):
@@ -414,6 +418,7 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
               "inputs_grid": {"lower": inputs.lower.tolist(), "upper": inputs.upper.tolist(),
                               "first": inputs.first.tolist(), "shape": list(inputs.shape)},
               "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method,
+              "coupling_spread_cells": spread_cells,
               "state_labels": list(system.state_labels), "input_labels": list(system.input_labels)}
     stats = {"seconds": time.perf_counter() - t0, "engine": engine, **size}
     return Abstraction(system.name, states, inputs, tau, options.relation, relative, lo_arr, hi_arr, valid,

@@ -63,7 +63,8 @@ from .lyapunov import (
 from .model import ControlSystem, Network, _fname
 from .smallgain import SmallGain, small_gain
 
-__all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "jacobian_enclosure"]
+__all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "demote_to_growth",
+           "jacobian_enclosure"]
 
 
 @dataclass(frozen=True)
@@ -312,6 +313,26 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
     stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "distinct": len(cache),
              "subsystems": len(subs), "growth": sum(x.growth for x in subs)}
     return Certification(network, tuple(subs), sg, stats)
+
+
+def demote_to_growth(cert: Certification, names, *, reason: str,
+                     options: CertifyOptions = CertifyOptions()) -> Certification:
+    """The same certification with the subsystems ``names`` (and every copy sharing their structural key)
+    moved to the growth-bound relation, ``reason`` recorded; small gain re-run over the rest.
+
+    Sound for any subset: a δ-ISS certificate is never *needed* — the growth relation uses none, and
+    the certified subsystems keep theirs, with the demoted ones entering as bounded disturbances over
+    their X' (robust coupling, module docstring).  The pipeline uses it when the bisimulation's grids
+    (η from Cor. 1) would not fit the memory budget while a feedback-refinement abstraction would.
+    """
+    from dataclasses import replace as _replace
+
+    keys = {cert[n].key for n in names}
+    subs = tuple(_replace(x, certificate=None, relation="growth", reason=reason, psi=Bound(0.0, 0.0),
+                          psi_cw=Bound(0.0, 0.0)) if x.key in keys else x for x in cert.subsystems)
+    sg = _small_gain_certified(cert.network, subs, options)
+    stats = {**cert.stats, "growth": sum(x.growth for x in subs), "demoted": sorted(keys)}
+    return Certification(cert.network, subs, sg, stats)
 
 
 def _small_gain_certified(network: Network, subs, options: CertifyOptions) -> SmallGain:

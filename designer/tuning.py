@@ -71,7 +71,7 @@ from .conditions import eta_bound, intersample_factor
 from .errors import UserError
 from .linear import flow_operators, robust_input_gain
 
-__all__ = ["TuningOptions", "Design", "DesignInfeasible", "ConventionError", "TauEdgeWarning",
+__all__ = ["TuningOptions", "Design", "DesignInfeasible", "DesignTooLarge", "ConventionError", "TauEdgeWarning",
            "require_grid_convention", "time_scale", "scanned_tau_range", "tune"]
 
 #: the derived τ range is ``[TAU_LOWER · T, TAU_UPPER · T]`` with T from :func:`time_scale` (module docstring)
@@ -81,6 +81,14 @@ TAU_UPPER = 1 / 2
 
 class DesignInfeasible(UserError, ValueError):
     """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term."""
+
+
+class DesignTooLarge(DesignInfeasible):
+    """The tuned abstraction of subsystem ``name`` would not fit the memory budget."""
+
+    def __init__(self, name: str, message: str):
+        self.name = name
+        super().__init__(message)
 
 
 class TauEdgeWarning(UserWarning):
@@ -720,7 +728,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
                                    "transitions": pairs * post, "bytes": bytes_}
             binding[net.names[j]] = binding_g[gi]
         if bytes_ > options.memory_budget:
-            raise DesignInfeasible(
+            raise DesignTooLarge(
+                s.name,
                 f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
                 f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — enlarge the "
                 "targets (larger ε and η become admissible), shrink X'/U', or raise --memory-budget (fewer inputs "
