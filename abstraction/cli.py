@@ -288,13 +288,10 @@ def _scale_out_options(run_opts: dict) -> dict:
                        "--scheduler ADDRESS uses an existing one")
     if scale["cache"] is not None and scale["no_cache"]:
         raise CliError(f"--cache {scale['cache']} and --no-cache exclude each other — give one")
-    if scale["scheduler"] is not None:
-        from .executor import check_executor
-
-        check_executor(str(scale["scheduler"]))
-        if str(scale["scheduler"]).isdigit():
-            raise CliError(f"--scheduler {scale['scheduler']!r}: not an address — expected e.g. tcp://127.0.0.1:8786 "
-                           "(for workers on this machine use --workers N)")
+    addr = scale["scheduler"]
+    if addr is not None and ("://" not in addr and ":" not in addr or addr.isdigit()):
+        raise CliError(f"--scheduler {addr!r}: not a scheduler address — expected e.g. tcp://127.0.0.1:8786 "
+                       "(for workers on this machine use --workers N)")
     return scale
 
 

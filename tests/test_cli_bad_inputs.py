@@ -94,7 +94,9 @@ def _snapshot(root: Path, skip: set[str]) -> dict:
 def real_output(tmp_path_factory):
     """One real `dbsynth run` output (the cascade with one pair), reused by every §2 case."""
     root = tmp_path_factory.mktemp("real")
-    rc, _, err = _main(["run", "--pairs", "1", "--out", str(root / "out"), "--runs", "2"])
+    with pytest.MonkeyPatch.context() as mp:  # the result cache of this test, not the user's
+        mp.setenv("DBSYNTH_CACHE_DIR", str(root / "cache"))
+        rc, _, err = _main(["run", "--pairs", "1", "--out", str(root / "out"), "--runs", "2"])
     assert rc == 0, err
     # stderr is no terminal: timestamped progress, and the retry is shown when it happens
     assert "] certify: 1/1" in err and "] retry: winning domain below 20% of the safe set" in err
@@ -170,10 +172,12 @@ def workdir(tmp_path, monkeypatch, real_output):
     (w / "typo.toml").write_text("[tuning]\nmax_input = 11\n")
     (w / "wrongtype.toml").write_text('runs = "many"\n')
     (w / "rejected.toml").write_text("[tuning]\ntarget_fraction = 2.0\n")
+    (w / "badexec.toml").write_text("executor = 0\n")
     (w / "emptydir").mkdir()
     monkeypatch.chdir(w)
     monkeypatch.syspath_prepend(str(w))
     monkeypatch.setenv("DBSYNTH_LOG_DIR", str(tmp_path / "logs"))
+    monkeypatch.setenv("DBSYNTH_CACHE_DIR", str(tmp_path / "cache"))
     for mod in [m for m in sys.modules if m == "mymodels" or m.startswith("mymodels.")]:
         del sys.modules[mod]
     return w
@@ -240,6 +244,24 @@ CASES = [
     ("model-no-module", ["run", "nosuch.mod:f", "--out", "new"], 2, "cannot import module 'nosuch.mod'", "new"),
     ("model-no-function", ["run", f"{M}:nosuch", "--out", "new"], 2, "has no function 'nosuch'", "new"),
     ("model-malformed", ["run", "justaname", "--out", "new"], 2, "must look like package.module:function", "new"),
+    # issue 11: scale-out and cache options
+    ("workers-zero", ["run", "--workers", "0", "--out", "new"], 2, "--workers must be >= 1, got 0", "new"),
+    ("workers-not-int", ["run", "--workers", "two", "--out", "new"], 2, "Invalid value for '--workers'", "new"),
+    ("workers-and-scheduler", ["run", "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786", "--out", "new"], 2,
+     "--workers and --scheduler exclude each other", "new"),
+    ("scheduler-not-address", ["run", "--scheduler", "mycluster", "--out", "new"], 2,
+     "--scheduler 'mycluster': not a scheduler address", "new"),
+    ("scheduler-bare-number", ["run", "--scheduler", "8786", "--out", "new"], 2,
+     "--scheduler '8786': not a scheduler address", "new"),
+    ("scheduler-unreachable", ["run", "--scheduler", "tcp://127.0.0.1:9", "--out", "new"], 2,
+     "cannot reach the scheduler", "new"),
+    ("cache-is-file", ["run", "--cache", "afile", "--out", "new"], 2, "afile is a file, not a directory", "new"),
+    ("cache-under-file", ["run", "--cache", "afile/sub", "--out", "new"], 2, "is a file, not a directory", "new"),
+    ("cache-and-no-cache", ["run", "--cache", "c", "--no-cache", "--out", "new"], 2,
+     "--cache c and --no-cache exclude each other", "new"),
+    ("config-executor-bad", ["run", "--config", "badexec.toml", "--out", "new"], 2, "executor = 0: give", "new"),
+    ("cache-info-file", ["cache", "info", "--cache", "afile"], 2, "is a file, not a cache directory", "afile"),
+    ("cache-unknown-action", ["cache", "purge"], 2, "No such command 'purge'", None),
 ]
 
 
@@ -313,7 +335,7 @@ def test_verify_intact_output_is_fast(real_output):
 def test_signal_mid_run_leaves_nothing(tmp_path, sig):
     """The real console script, interrupted while it works: one line, 128+signal, no staging left."""
     exe = Path(sys.executable).with_name("dbsynth")
-    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs")}
+    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path.parent / "cache")}
     proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
