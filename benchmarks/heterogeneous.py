@@ -72,16 +72,18 @@ def main(K: int = 16) -> None:
           f"{sum(sizes):.3g} (state, input) pairs in all, τ = {design.tau:.4g}")
     times = {}
     keys = {}
-    for workers in (1, 2):
+    for label, workers in (("1", 1), ("2 (cold: starts the LocalCluster)", 2), ("2 (warm: cluster reused)", 2)):
         t0 = time.perf_counter()
         ctrls = synthesize_network(net, design, executor=workers)
-        times[workers] = time.perf_counter() - t0
-        keys[workers] = [loc.controller.key for loc in ctrls.distinct]
-        print(f"synthesis stage, --workers {workers}: {times[workers]:.2f} s wall "
-              f"({ctrls.stats['executor']})")
+        times[label] = time.perf_counter() - t0
+        keys[label] = [loc.controller.key for loc in ctrls.distinct]
+        print(f"synthesis stage, --workers {label}: {times[label]:.2f} s wall ({ctrls.stats['executor']})")
     close_executors()
-    assert keys[1] == keys[2], "serial and distributed controllers differ"
-    print(f"ratio workers 2 / workers 1: {times[2] / times[1]:.2f} (target ≤ 0.6)")
+    assert len({tuple(v) for v in keys.values()}) == 1, "serial and distributed controllers differ"
+    base = times["1"]
+    for label in list(times)[1:]:
+        print(f"ratio --workers {label} / --workers 1: {times[label] / base:.2f} (target ≤ 0.6)")
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as d:
         cache = ResultCache(d)
         t0 = time.perf_counter()
