@@ -28,6 +28,7 @@ is *recomputed from the returned P* by an eigenvalue computation, never read off
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -213,6 +214,122 @@ def _sqrtm_psd(P: np.ndarray) -> np.ndarray:
     return (U * np.sqrt(np.maximum(w, 0.0))) @ U.T
 
 
+def _vertex_count(lo, hi) -> int:
+    return 2 ** int(np.count_nonzero(np.asarray(hi, float) > np.asarray(lo, float)))
+
+
+def _norm_bounded_factors(lo, hi):
+    """``J = J_c + D F E`` with ``F = diag(δ)``, ``|δ| ≤ 1``: one column of D and row of E per uncertain entry
+    (k, l) of radius R_kl, ``D[:, q] = √R_kl e_k``, ``E[q, :] = √R_kl e_lᵀ`` (so ``D F E = Σ δ_q R_kl e_k e_lᵀ``)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    Jc, R = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    k, l = np.nonzero(R > 0)
+    n = lo.shape[0]
+    D = np.zeros((n, k.size))
+    E = np.zeros((k.size, n))
+    r = np.sqrt(R[k, l])
+    D[k, np.arange(k.size)] = r
+    E[np.arange(k.size), l] = r
+    return Jc, D, E
+
+
+def lambda_lower(P: np.ndarray, enc: JacobianEnclosure, max_vertices: int = 1024) -> float:
+    """A proven lower bound of the decay rate λ of ``V = ‖P^½(x − x')‖`` over the Jacobian enclosure.
+
+    Up to ``max_vertices`` vertices: the exact vertex test (:func:`certified_lambda`; the LMI is affine in
+    J, so the vertices of the interval matrix suffice).  Beyond: the norm-bounded form ``J = J_c + DFE``,
+    ``‖F‖ ≤ 1`` (:func:`_norm_bounded_factors`), and Petersen's lemma (Young's inequality
+    ``PDFE + EᵀFᵀDᵀP ≼ μ⁻¹PDDᵀP + μEᵀE`` for any μ > 0, since FFᵀ ≼ I): every J of the enclosure satisfies
+    ``JᵀP + PJ ≼ J_cᵀP + PJ_c + μ⁻¹PDDᵀP + μEᵀE =: Ψ(μ)``, so ``λ = −½ λ_max(L⁻¹Ψ(μ)L⁻ᵀ)`` (P = LLᵀ) is
+    certified for every μ; the best of a golden-section search over log μ is returned, with the same
+    rounding margin as the vertex test.  Conservative (F is really diagonal), never unsound.
+    """
+    if _vertex_count(enc.Jx_lo, enc.Jx_hi) <= max_vertices:
+        return certified_lambda(P, interval_vertices(enc.Jx_lo, enc.Jx_hi, max_vertices))
+    Jc, D, E = _norm_bounded_factors(enc.Jx_lo, enc.Jx_hi)
+    L = np.linalg.cholesky(P)
+    Li = np.linalg.inv(L)
+    base = Jc.T @ P + P @ Jc
+    PD = P @ D
+    A1, A2 = PD @ PD.T, E.T @ E
+    cond = np.linalg.cond(P)
+
+    def lam_at(logmu: float) -> float:
+        mu = float(np.exp(logmu))
+        S = Li @ (base + A1 / mu + mu * A2) @ Li.T
+        ev = np.linalg.eigvalsh(0.5 * (S + S.T))
+        return -0.5 * (float(ev[-1]) + 64 * np.finfo(float).eps * float(np.abs(ev).max() + 1.0) * cond)
+
+    a, b = -20.0, 20.0
+    g = (np.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = lam_at(c), lam_at(d)
+    best = max(fc, fd)
+    for _ in range(60):
+        if fc > fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = lam_at(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = lam_at(d)
+        best = max(best, fc, fd)
+    return best
+
+
+def _certify_norm_bounded(name: str, enc: JacobianEnclosure, *, options: LyapunovOptions, norm: Norm,
+                          t0: float) -> Certificate:
+    """The SDP for enclosures with more than ``max_vertices`` vertices: maximise λ by bisection subject to
+    the Schur complement of Petersen's bound (:func:`lambda_lower`),
+    ``[[J_cᵀP + PJ_c + 2λP + μEᵀE, PD], [DᵀP, −μI]] ≼ 0``, linear in (P, μ) for fixed λ."""
+    import cvxpy as cp
+
+    Jc, D, E = _norm_bounded_factors(enc.Jx_lo, enc.Jx_hi)
+    n, q = Jc.shape[0], D.shape[1]
+    I = np.eye(n)
+    P = cp.Variable((n, n), symmetric=True)
+    mu = cp.Variable(nonneg=True)
+    lam = cp.Parameter()
+    top = Jc.T @ P + P @ Jc + 2 * lam * P + mu * (E.T @ E)
+    blk = cp.bmat([[top, P @ D], [D.T @ P, -mu * np.eye(q)]])
+    prob = cp.Problem(cp.Minimize(0), [P >> I, P << options.max_condition * I, 0.5 * (blk + blk.T) << 0])
+    # bracket: the centre's spectral abscissa is an upper bound of any common quadratic λ; P = I gives
+    # a lower one (possibly negative)
+    lam_hi = -float(np.max(np.linalg.eigvals(Jc).real))
+    lam_lo = lambda_lower(I, enc, 0)
+    best_P = I.copy()
+    scale = max(1.0, abs(lam_lo), abs(lam_hi))
+    solves = it = 0
+    while lam_hi - lam_lo > options.bisection_tol * scale and it < options.max_bisection:
+        it += 1
+        mid = 0.5 * (lam_lo + lam_hi)
+        lam.value = mid
+        try:
+            with warnings.catch_warnings():  # an inaccurate P is re-checked soundly below
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                prob.solve(solver=options.solver)
+            ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
+        except cp.error.SolverError:
+            ok = False
+        solves += 1
+        if ok:
+            cand = 0.5 * (P.value + P.value.T)
+            if np.linalg.eigvalsh(cand)[0] > 0 and lambda_lower(cand, enc, 0) >= mid - 1e-6 * scale:
+                lam_lo, best_P = mid, cand
+                continue
+        lam_hi = mid
+    best_lam = lambda_lower(best_P, enc, 0)
+    if best_lam <= 0:
+        raise CertificateNotFound(name, best_lam)
+    stats = {"sdp_solves": solves, "seconds": time.perf_counter() - t0, "lambda_upper": lam_hi,
+             "lambda_max": best_lam, "vertices": _vertex_count(enc.Jx_lo, enc.Jx_hi),
+             "condition": float(np.linalg.cond(best_P)),
+             "method": f"norm-bounded LMI (Petersen's lemma, {q} uncertain entries; clarabel)"}
+    return certificate_from_P(name, best_P / np.linalg.eigvalsh(best_P)[0], enc, norm=norm,
+                              max_vertices=options.max_vertices, stats=stats)
+
+
 def certified_lambda(P: np.ndarray, Jx_vertices: np.ndarray) -> float:
     """Largest λ with ``JᵀP + PJ ≼ −2λP`` for all vertices — from eigenvalues, with a rounding margin."""
     L = np.linalg.cholesky(P)
@@ -235,8 +352,7 @@ def certificate_from_P(name: str, P: np.ndarray, enc: JacobianEnclosure, *, norm
     if np.linalg.eigvalsh(P)[0] <= 0:
         raise ValueError(f"subsystem {name!r}: P must be positive definite")
     Ph = _sqrtm_psd(P)
-    verts = interval_vertices(enc.Jx_lo, enc.Jx_hi, max_vertices)
-    lam = certified_lambda(P, verts)
+    lam = lambda_lower(P, enc, max_vertices)
     up, down = 1 + 1e-12, 1 - 1e-12
     if norm == "inf":
         alpha_lo = float(np.min(1.0 / np.sqrt(np.diag(np.linalg.inv(P))))) * down
@@ -269,6 +385,8 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
     import cvxpy as cp  # imported here: the abstraction side must not pay cvxpy's start-up time
 
     t0 = time.perf_counter()
+    if _vertex_count(enc.Jx_lo, enc.Jx_hi) > options.max_vertices:
+        return _certify_norm_bounded(name, enc, options=options, norm=norm, t0=t0)
     verts = interval_vertices(enc.Jx_lo, enc.Jx_hi, options.max_vertices)
     n = verts.shape[1]
     I = np.eye(n)
