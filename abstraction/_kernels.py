@@ -423,13 +423,15 @@ def _narrow_widths(hist: np.ndarray, total: int, quantile: float = 0.999) -> np.
     return np.maximum(np.argmax(cum >= quantile * total, axis=1), 1).astype(np.int64)
 
 
-def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z):
+def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z,
+                       quantile: float = 0.999):
     """νZ.Z₀ ∩ Pre(Z) in place on ``Z (S,)``; returns ``(alive (S, M), removed states)``.
 
     Memory: one int32 (int64 beyond 2³¹ pairs) per alive pair (listed under its box's lower corner)
     plus exact reverse edges only for the few pairs wider than the 99.9 % width quantile — not one
     entry per transition.  Work: the alive pass and the index are linear in the transitions; each
-    removed cell scans ∏W lower corners and the pairs listed there.
+    removed cell scans ∏W lower corners and the pairs listed there.  ``quantile`` (tests): 0 lists every
+    pair wider than 1 by reverse edges, 1 lists every pair by its lower corner.
     """
     shape = np.asarray(shape, np.int64)
     n = shape.size
@@ -442,7 +444,7 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     hist = np.zeros((n, int(shape.max()) + 2), np.int64)
     safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
                  alive, Z, hist, *scratch)
-    W = _narrow_widths(hist, int(hist[0].sum()))
+    W = _narrow_widths(hist, int(hist[0].sum()), quantile)
     itype = np.int32 if alive.size < 2**31 - 1 else np.int64
     lo_ptr = np.zeros(S + 1, np.int64)
     rev_ptr = np.zeros(S + 1, np.int64)

@@ -170,13 +170,17 @@ def _build(dispatcher, sigs: tuple[str, ...], ret: str, path: Path) -> dict:
            f"    except Exception:\n        return {_ERROR}\n    return {res}\n")
     ns = {"kern": dispatcher, "carray": numba.carray, **dtypes}
     exec(compile(src, "<dbsynth native wrapper>", "exec"), ns)
-    cf = numba.cfunc(types.int64(*argtypes), nogil=True, error_model="numpy")(ns["wrapper"])
-    ll, _ = _llvm()
-    ir = cf._library.get_llvm_str()
-    mod = ll.parse_assembly(ir)
-    undefined = sorted({f.name for f in mod.functions if f.is_declaration and not f.name.startswith("llvm.")}
-                       | {g.name for g in mod.global_variables if g.is_declaration})
-    obj = cf._library._codegen._tm.emit_object(mod)
+    from numba.core.compiler_lock import global_compiler_lock
+
+    # numba's target machine is not thread-safe: compile and emit under numba's compiler lock (another
+    # thread may be compiling through a dispatcher meanwhile; seen as "Target does not support MC emission")
+    with global_compiler_lock:
+        cf = numba.cfunc(types.int64(*argtypes), nogil=True, error_model="numpy")(ns["wrapper"])
+        ll, _ = _llvm()
+        mod = ll.parse_assembly(cf._library.get_llvm_str())
+        undefined = sorted({f.name for f in mod.functions if f.is_declaration and not f.name.startswith("llvm.")}
+                           | {g.name for g in mod.global_variables if g.is_declaration})
+        obj = cf._library._codegen._tm.emit_object(mod)
     meta = {"format": _FORMAT, "name": cf.native_name, "undefined": undefined}
     path.parent.mkdir(parents=True, exist_ok=True)
     for suffix, data in ((".o", obj), (".json", json.dumps(meta).encode())):

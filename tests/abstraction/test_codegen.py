@@ -180,3 +180,68 @@ def test_unsupported_operation_falls_back_to_numpy_with_one_warning(monkeypatch)
 def test_engine_option_is_validated():
     with pytest.raises(UserError, match="engine.*'gpu'"):
         AbstractionOptions(engine="gpu")
+
+
+# --- object code loaded without numba (abstraction._native) ------------------------------------------
+_NATIVE_CHILD = textwrap.dedent("""
+    import sys
+    import casadi as ca, numpy as np
+    from abstraction import AbstractionOptions, Grid, abstract, solve_reach, solve_safety, solve_reach_avoid
+    from designer import ControlSystem
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    f = ca.vertcat(-x[0] + 0.5 * x[1], ca.if_else(u > 0.5, -x[1] - 0.2 * ca.sin(x[0]), -0.8 * x[1] + 0.1 * x[0] * x[1])
+                   + 0.2 * (u - 0.5))
+    sysm = ControlSystem("native_child", x, u, ca.SX(0, 1), f, ([-1, -1], [1, 1]), ([0], [1]))
+    states, inputs = Grid.from_box([-1, -1], [1, 1], 0.02), Grid.from_box([0], [1], 0.25)
+    gb = lambda r, uu, tau: r * np.exp(0.5 * tau)
+    res = {}
+    for eng in ("auto", "numpy"):
+        opts = AbstractionOptions(relation="growth", integrator="rk4", substeps=3, growth_bound=gb, engine=eng)
+        res[eng] = abstract(sysm, states, inputs, tau=0.1, options=opts)
+    a, b = res["auto"], res["numpy"]
+    assert a.stats["engine"] == "numba" and b.stats["engine"] == "numpy"
+    assert np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi) and np.array_equal(a.valid, b.valid)
+    p = states.points()
+    safe = np.all(np.abs(p) <= 0.8, axis=1)
+    target = np.all(np.abs(p) <= 0.15, axis=1)
+    for solve, args in ((solve_safety, (safe,)), (solve_reach, (target,)), (solve_reach_avoid, (target, safe))):
+        c1, c2 = solve(a, *args), solve(a, *args, engine="numpy")
+        for k, v in c1.arrays().items():
+            assert np.array_equal(v, c2.arrays()[k]), (solve.__name__, k)
+    print("numba" in sys.modules, int(solve_safety(a, safe).domain_size))
+""")
+
+
+def test_kernels_load_without_numba_in_a_fresh_process(tmp_path):
+    """First process: numba compiles the post, safety and reach kernels and stores their object code;
+    second process: the same results (equal to the numpy engines) without importing numba."""
+    env = dict(os.environ, DBSYNTH_CACHE_DIR=str(tmp_path))
+    root = os.path.join(os.path.dirname(__file__), "..", "..")
+    env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(root), env.get("PYTHONPATH", "")])
+
+    def child():
+        r = subprocess.run([sys.executable, "-c", _NATIVE_CHILD], env=env, capture_output=True, text=True,
+                           timeout=600)
+        assert r.returncode == 0, r.stderr
+        loaded, won = r.stdout.split()
+        return loaded == "True", int(won)
+
+    first, second = child(), child()
+    assert first[0] and not second[0]          # numba compiled once, then never imported
+    assert first[1] == second[1] > 0
+    assert [f for f in os.listdir(tmp_path) if f.endswith(".o")]
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_native_kernel_refuses_objects_that_can_raise_or_allocate():
+    """An object file whose externals include numba's raise or allocation runtime is not loaded (the
+    dispatcher runs instead); the stubs and libm are accepted."""
+    from abstraction import _native
+
+    llvm = _native._llvm()
+    if llvm is None:
+        pytest.skip("llvmlite unavailable")
+    ll, _ = llvm
+    assert _native._resolvable(ll, "sin") and _native._resolvable(ll, "NRT_MemInfo_call_dtor")
+    for name in ("numba_do_raise", "NRT_MemInfo_alloc_aligned", "numba_unpickle", "no_such_symbol_xyz"):
+        assert not _native._resolvable(ll, name)

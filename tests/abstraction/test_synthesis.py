@@ -1,5 +1,7 @@
 """Fixed points against a naive set-based implementation on tiny random abstractions (hypothesis)."""
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -167,3 +169,68 @@ def test_save_load_and_hash_refusal(tmp_path):
     np.testing.assert_array_equal(d.winning, c.winning)
     with pytest.raises(HashMismatch, match="rebuild it"):
         load_controller(p, expect_key="0000")
+
+
+@st.composite
+def nd_abstractions(draw):
+    """2-D/3-D abstractions with random translation-invariant axes, narrow boxes and a few wide ones."""
+    n = draw(st.integers(2, 3))
+    shape = [draw(st.integers(2, 7)) for _ in range(n)]
+    rel = np.array([draw(st.booleans()) for _ in range(n)])
+    M = draw(st.integers(1, 3))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31)))
+    states = Grid.from_box([0] * n, [k - 1 for k in shape], 0.5)
+    inputs = Grid.from_box([0], [M - 1], 0.5)
+    slice_shape = [k for k, r in zip(shape, rel) if not r] or [1]
+    n_sl = int(np.prod(slice_shape))
+    sl_multi = np.zeros((n_sl, n), np.int64)   # the slice's index on its absolute axes (0 on relative ones)
+    sl_multi[:, ~rel] = np.stack(np.unravel_index(np.arange(n_sl), slice_shape), -1) if (~rel).any() else 0
+    lo = rng.integers(-1, 2, size=(n_sl, M, n)) + np.where(rel, 0, sl_multi)[:, None, :]
+    width = rng.integers(0, 2, size=(n_sl, M, n))
+    wide = rng.random((n_sl, M)) < 0.1
+    width[wide] += rng.integers(1, 4, size=(int(wide.sum()), n))
+    ab = Abstraction("nd", states, inputs, 1.0, "growth", rel, lo.astype(np.int32), (lo + width).astype(np.int32),
+                     rng.random((n_sl, M)) < 0.9, {}, "nd")
+    safe = rng.random(states.size) < draw(st.floats(0.6, 1.0))
+    allowed = rng.random((states.size, M)) < 0.95
+    return ab, safe, allowed
+
+
+def _explicit_posts(ab, allowed):
+    S, M = ab.n_states, ab.n_inputs
+    lo, hi, ok = ab.boxes(np.arange(S))
+    out = {}
+    for s in range(S):
+        for u in range(M):
+            if ok[s, u] and allowed[s, u]:
+                axes = [range(lo[s, u, k], hi[s, u, k] + 1) for k in range(ab.states.dim)]
+                out[(s, u)] = {int(np.ravel_multi_index(c, ab.states.shape)) for c in itertools.product(*axes)}
+    return out
+
+
+@settings(max_examples=120, deadline=None)
+@given(nd_abstractions(), st.sampled_from([0.0, 0.5, 0.999, 1.0]))
+def test_safety_worklist_lower_corner_index_matches_naive(case, quantile):
+    """The safety kernel lists narrow pairs by lower corner and wide ones by reverse edges: any split
+    (quantile 0: all but width-1 pairs exact; 1: all by corner) gives the naive fixed point and the
+    maximally permissive inputs, on relative and absolute axes."""
+    from abstraction import _kernels
+    from abstraction.synthesis import _slice_layout
+
+    ab, safe, allowed = case
+    posts = _explicit_posts(ab, allowed)
+    inv = _naive_safety(posts, safe)
+    Z = safe.copy()
+    dep, sl_strides = _slice_layout(ab)
+    alive, removed = _kernels.safety_fixed_point(np.array(ab.states.shape), ab.relative.copy(), dep, sl_strides,
+                                                 ab.lo, ab.hi, ab.valid, allowed, Z, quantile)
+    assert set(np.flatnonzero(Z).tolist()) == inv
+    assert removed == len(set(np.flatnonzero(safe).tolist()) - inv)
+    for s in range(ab.n_states):
+        want = {u for u in range(ab.n_inputs) if (s, u) in posts and posts[(s, u)] <= inv} if s in inv else set()
+        assert set(np.flatnonzero(alive[s]).tolist()) == want
+    # the public solver (default split) and the numpy engine agree
+    a = solve_safety(ab, safe, allowed=allowed)
+    b = solve_safety(ab, safe, allowed=allowed, engine="numpy")
+    np.testing.assert_array_equal(a.winning, b.winning)
+    np.testing.assert_array_equal(a.admissible, b.admissible)
