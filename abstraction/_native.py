@@ -37,7 +37,7 @@ import numpy as np
 
 __all__ = ["NativeKernel", "native_enabled", "num_threads", "cache_dir"]
 
-_FORMAT = "2"
+_FORMAT = "3"
 # externals an object file may reference: numba's cfunc error path (GIL helpers, the NRT destructor of
 # arrays it never owns here: carrays have no meminfo) and the Python C API it reports errors with
 _STUBBED = ("numba_gil_ensure", "numba_gil_release", "NRT_MemInfo_call_dtor")
@@ -115,14 +115,31 @@ def _llvm():
 
 
 def _host_tag() -> str:
+    """numba/llvmlite versions and the CPU (the object code uses the host's instruction set): from
+    /proc/cpuinfo, so a process that finds its kernels as shared libraries never imports llvmlite."""
+    if "host" in _STATE:
+        return _STATE["host"]
     import importlib.metadata as md
+    import platform
 
-    ll, _ = _llvm()
     try:
         versions = md.version("numba") + "/" + md.version("llvmlite")
     except md.PackageNotFoundError:  # pragma: no cover
         versions = "?"
-    return f"{versions}|{ll.get_process_triple()}|{ll.get_host_cpu_name()}|{ll.get_host_cpu_features().flatten()}"
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags", "Features", "CPU part")):
+                    cpu += line
+                elif not line.strip() and cpu:
+                    break
+    except OSError:  # pragma: no cover - not Linux: ask LLVM
+        llvm = _llvm()
+        if llvm is not None:
+            cpu = llvm[0].get_host_cpu_name() + llvm[0].get_host_cpu_features().flatten()
+    _STATE["host"] = f"{versions}|{platform.machine()}|{sys.platform}|{hashlib.sha256(cpu.encode()).hexdigest()}"
+    return _STATE["host"]
 
 
 # --- argument signatures -----------------------------------------------------------------------------
@@ -181,14 +198,62 @@ def _build(dispatcher, sigs: tuple[str, ...], ret: str, path: Path) -> dict:
         undefined = sorted({f.name for f in mod.functions if f.is_declaration and not f.name.startswith("llvm.")}
                            | {g.name for g in mod.global_variables if g.is_declaration})
         obj = cf._library._codegen._tm.emit_object(mod)
-    meta = {"format": _FORMAT, "name": cf.native_name, "undefined": undefined}
+    meta = {"format": _FORMAT, "name": cf.native_name, "undefined": undefined,
+            "ok": all(_resolvable(ll, name) for name in undefined)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    for suffix, data in ((".o", obj), (".json", json.dumps(meta).encode())):
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path.with_suffix(suffix))
+    files = [(".o", obj)]
+    if meta["ok"]:
+        so = _shared_library(ll, cf._library.get_llvm_str(), undefined, path)
+        if so is not None:
+            files.append((".so", so))
+            meta["so"] = True
+    files.append((".json", json.dumps(meta).encode()))     # last: its presence means the others are there
+    for suffix, data in files:
+        _write(path.with_suffix(suffix), data)
     return meta
+
+
+def _write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+# numba's cfunc references its array destructor on a path no kernel here takes (no array has a meminfo)
+_DTOR_STUB = """
+define void @NRT_MemInfo_call_dtor(ptr %mi) {
+  call void @llvm.trap()
+  unreachable
+}
+declare void @llvm.trap()
+"""
+
+
+def _shared_library(ll, ir: str, undefined: list[str], path: Path) -> bytes | None:
+    """The kernel as a shared library (position-independent object linked by the C compiler driver),
+    which :mod:`ctypes` loads without llvmlite (≈ 40 MiB and 30 ms less per process); None without a
+    C compiler driver or on any failure (the object file is loaded with llvmlite's MCJIT instead)."""
+    import shutil
+    import subprocess
+
+    cc = next((shutil.which(c) for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    if cc is None:
+        return None
+    try:
+        mod = ll.parse_assembly(ir)
+        if "NRT_MemInfo_call_dtor" in undefined:
+            mod.link_in(ll.parse_assembly(_DTOR_STUB))
+        target = ll.Target.from_triple(mod.triple)
+        tm = target.create_target_machine(cpu=ll.get_host_cpu_name(), features=ll.get_host_cpu_features().flatten(),
+                                          opt=3, reloc="pic", codemodel="default")
+        with tempfile.TemporaryDirectory(dir=path.parent) as d:
+            o, so = Path(d) / "k.o", Path(d) / "k.so"
+            o.write_bytes(tm.emit_object(mod))
+            r = subprocess.run([cc, "-shared", "-o", str(so), str(o), "-lm"], capture_output=True, timeout=120)
+            return so.read_bytes() if r.returncode == 0 else None
+    except Exception:
+        return None
 
 
 def _builder_key() -> str:
@@ -269,27 +334,17 @@ class NativeKernel:
                 pass
 
     def _load(self, sigs):
-        llvm = _llvm()
-        if llvm is None:
-            return None
-        ll, tm = llvm
         path = self._path(sigs)
         try:
             meta = json.loads(path.with_suffix(".json").read_text())
-            obj = path.read_bytes()
         except (OSError, ValueError):
             # a miss: compile and store it for the next process; this one (numba now loaded) uses the
             # dispatcher
-            _build(self._dispatcher, sigs, self._ret, path)
+            if _llvm() is not None:
+                _build(self._dispatcher, sigs, self._ret, path)
             return None
-        if meta.get("format") != _FORMAT or not all(_resolvable(ll, s) for s in meta["undefined"]):
-            return None  # an external MCJIT could not resolve would abort the process: use numba
-        ee = ll.create_mcjit_compiler(ll.parse_assembly(""), tm)
-        ee.add_object_file(ll.ObjectFileRef.from_data(obj))
-        ee.finalize_object()
-        addr = ee.get_function_address(meta["name"])
-        if not addr:
-            return None
+        if meta.get("format") != _FORMAT or not meta.get("ok"):
+            return None  # it could raise or allocate, or MCJIT could not resolve an external: use numba
         ctypes_args = []
         for s in sigs:
             if s == "i":
@@ -298,8 +353,28 @@ class NativeKernel:
                 ctypes_args.append(ctypes.c_double)
             else:
                 ctypes_args += [ctypes.c_void_p] + [ctypes.c_int64] * int(s.split(":")[1])
-        proto = ctypes.CFUNCTYPE(ctypes.c_int64, *ctypes_args)
-        fn = proto(addr)
+        if meta.get("so"):
+            try:
+                lib = ctypes.CDLL(str(path.with_suffix(".so")))
+                fn = lib[meta["name"]]
+                fn.restype, fn.argtypes = ctypes.c_int64, ctypes_args
+                fn._lib = lib  # keep the library mapped with the function
+                return fn
+            except OSError:
+                pass  # unreadable or unloadable here: the object file below
+        llvm = _llvm()
+        if llvm is None:
+            return None
+        ll, tm = llvm
+        if not all(_resolvable(ll, name) for name in meta["undefined"]):
+            return None  # an external MCJIT could not resolve would abort the process
+        ee = ll.create_mcjit_compiler(ll.parse_assembly(""), tm)
+        ee.add_object_file(ll.ObjectFileRef.from_data(path.read_bytes()))
+        ee.finalize_object()
+        addr = ee.get_function_address(meta["name"])
+        if not addr:
+            return None
+        fn = ctypes.CFUNCTYPE(ctypes.c_int64, *ctypes_args)(addr)
         fn._engine = ee  # the engine owns the code: keep it alive with the function
         return fn
 
