@@ -298,14 +298,17 @@ def _key(abs_, kind, *parts) -> str:
 
 
 def solve_reach_stay(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *,
-                     allowed: np.ndarray | None = None) -> GameController:
-    """◇□R ∧ □B: the attractor, inside ``safe``, of the maximal invariant of ``target ∩ safe``."""
+                     allowed: np.ndarray | None = None, stay_allowed: np.ndarray | None = None) -> GameController:
+    """◇□R ∧ □B: the attractor, inside ``safe``, of the maximal invariant of ``target ∩ safe``.
+
+    ``stay_allowed``: the pairs the stay phase may use (e.g. the inter-sample tube mask with safe =
+    R ∩ B, so that "stay in R" also holds between samples); default ``allowed``."""
     from .synthesis import solve_reach, solve_safety
 
     t0 = time.perf_counter()
     S = abs_.n_states
     R, B = _mask(target, S, "target"), _mask(safe, S, "safe")
-    stay = solve_safety(abs_, R & B, allowed=allowed, engine="numba")
+    stay = solve_safety(abs_, R & B, allowed=allowed if stay_allowed is None else stay_allowed, engine="numba")
     reach = solve_reach(abs_, stay.winning, avoid=~B, allowed=allowed, engine="numba")
     choice = reach.choice.copy()
     choice[stay.winning] = stay.choice[stay.winning]
@@ -314,7 +317,7 @@ def solve_reach_stay(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *,
     stats = {"seconds": time.perf_counter() - t0, "stay": int(stay.domain_size),
              "layers": reach.stats.get("layers", 0)}
     return _pack("reach-stay", abs_.name, prod, reach.winning.copy(), choice[None], steps[None], np.zeros((1, 1)),
-                 np.ones((1, S)), np.ones((1, 1)), 0, (), _key(abs_, "reach-stay", R, B, allowed), stats)
+                 np.ones((1, S)), np.ones((1, 1)), 0, (), _key(abs_, "reach-stay", R, B, allowed, stay_allowed), stats)
 
 
 def solve_recurrence(abs_: Abstraction, targets: Sequence[np.ndarray], safe: np.ndarray, *,

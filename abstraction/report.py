@@ -15,6 +15,32 @@ from .pipeline import RunResult, paper_hand_choice
 __all__ = ["write_outputs", "design_markdown"]
 
 
+def _specs_markdown(net, cl) -> list[str]:
+    """Each subsystem's spec in its own notation (□, ◇, the formula) and, after a closed loop, what its
+    monitor saw (recurrence visit counts, LTL acceptance, reach-and-stay at the end)."""
+    from designer.spec import spec_notation
+
+    checks = {} if cl is None else cl.stats.get("specs", {})
+    rows = []
+    for name in net.names:
+        sp = net.specs.get(name)
+        info = checks.get(name)
+        seen = ""
+        if info and info.get("kind") == "recurrence":
+            seen = (f"visits per target: min {info['visits_min']}, mean {info['visits_mean']} in "
+                    f"{info['horizon'] + 1} samples; longest gap {info['max_gap']} (bound {info['bound']})")
+        elif info and info.get("kind") == "ltl":
+            seen = (f"accepted {info['accepted']}/{info['runs']} runs; flloat's LTLf monitor disagrees on "
+                    f"{info['monitor_disagreements']}")
+        elif info and info.get("kind") == "reach-stay":
+            seen = f"in R at the last sample: {info['in_R_at_end']} runs"
+        rows.append(f"| {name} | {type(sp).__name__} | {spec_notation(sp)} | {seen} |")
+    note = ("Regions of LTL and recurrence specs are visited at sampling instants; □B (and ReachStay's stay "
+            "in R) hold in dense time through the inter-sample tubes.")
+    return ["## Specifications", "", note, "", "| subsystem | type | spec | closed loop |", "|---|---|---|---|",
+            *rows, ""]
+
+
 def _jsonable(o):
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}
@@ -119,6 +145,7 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
     md = [f"# dbsynth report — {meta.get('model', 'model')}", "",
           f"{len(net)} subsystems, {sum(s.n for s in net.systems)} states.", "",
           design_markdown(res, hc)]
+    md += _specs_markdown(net, res.closed_loop)
     if ctrls is not None:
         md += ["## Abstractions and controllers (one per distinct subsystem)", "",
                "| subsystem | relation | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "

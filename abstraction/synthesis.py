@@ -135,6 +135,10 @@ def load_controller(path: str | Path, *, expect_key: str | None = None) -> Contr
     except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, json.JSONDecodeError) as exc:
         raise IntegrityError(f"{path}: not a readable dbsynth controller archive ({type(exc).__name__}: "
                              f"{str(exc).splitlines()[0] if str(exc) else 'corrupt'}) — rerun `dbsynth run`") from None
+    if isinstance(meta, dict) and meta.get("type") == "game":  # a memory controller (abstraction.games)
+        from .games import load_game_controller
+
+        return load_game_controller(path, expect_key=expect_key)
     if not isinstance(meta, dict) or "sha256" not in meta or "arrays_sha256" not in meta:
         raise IntegrityError(f"{path}: no integrity record (written by an older dbsynth, or not by dbsynth) — "
                              "rerun `dbsynth run`")

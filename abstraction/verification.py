@@ -63,6 +63,7 @@ from designer.linear import flow_operators
 from designer.spec import BoxSet, Complement, Intersection, Polytope, Set, Union
 
 from .grid import Grid
+from .specs import game_pairs
 
 __all__ = ["margin", "SubsystemCheck", "StaticCheck", "static_check", "start_clearance", "Falsification",
            "falsify"]
@@ -329,6 +330,13 @@ def _pairs(ctrl, M: int):
     return uk // (M + 1), uk % (M + 1) - 1, (flags & 1) > 0, (flags & 2) > 0
 
 
+def _safe_region(spec, X) -> Set:
+    """B ∩ X' of any spec type (X' alone where it has no safe set)."""
+    safe = getattr(spec, "safe", None)
+    box = BoxSet(X.lower, X.upper)
+    return box if safe is None else safe & box
+
+
 def _rho0(cert, eps: float) -> np.ndarray:
     """Box hull radius of the relation set {V(x, x̂) ≤ αε}: αε·sqrt(diag P⁻¹)."""
     return cert.alpha_lo * eps * np.sqrt(np.diag(np.linalg.inv(cert.P)))
@@ -531,8 +539,14 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     eps = float(loc.epsilon)
     tau = float(design.tau)
     M = inputs.size
-    region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
-    s, u, reach, safe = _pairs(ctrl, M)
+    region = _safe_region(loc.spec, sysm.X)
+    game = not hasattr(ctrl, "invariant")          # a memory controller (abstraction.specs / games)
+    problem = getattr(loc.abstract_spec, "problem", None)
+    if game:   # every (state, chosen input) over the automaton states and modes; phase 2: the second tube
+        stay = (ctrl.steps[:, 0, 0] == 0) & ctrl.winning if ctrl.kind == "reach-stay" else None
+        s, u, reach, safe = game_pairs(ctrl, M, stay)
+    else:
+        s, u, reach, safe = _pairs(ctrl, M)
     P = s.size
     fail = {"input": np.zeros(P, bool), "post invalid": np.zeros(P, bool), "reach": np.zeros(P, bool),
             "invariant": np.zeros(P, bool), "target": np.zeros(P, bool), "post too small": np.zeros(P, bool),
@@ -546,21 +560,40 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     hi = np.where(ok[:, None], hi, 0)
     vol = np.prod(hi - lo + 1, axis=1)
     # 1) combinatorics with my own summed-area tables
-    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
-    t_inv = _Table(inv, grid.shape)
-    fail["invariant"] = safe & ok & (t_inv.count(lo, hi) != vol)
-    steps = ctrl.steps
-    lev = np.where(reach, steps[s], 0)
-    for L in np.unique(lev[reach]):
-        sel = np.flatnonzero(reach & (lev == L) & ok)
-        tab = _Table(ctrl.winning & (steps >= 0) & (steps < L), grid.shape)
-        fail["reach"][sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
     X = grid.points(s)
     growth = design.certification[name].relation == "growth"   # from the certification, not the abstraction
     rho0 = grid.eta.copy() if growth else _rho0(cert, eps)      # growth: the relation set is the cell
-    tmask = (ctrl.winning & (steps == 0)) | (loc.abstract_spec.target & inv)
-    tsel = np.flatnonzero(tmask[s])
-    fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
+    if game:
+        # memory controllers: the post must stay in the projection of the domain (every memory
+        # state's own steps are the solvers' business, checked against naive fixed points in the
+        # tests); phase 2 (Reach after the target, ReachStay's stay set) inside its own invariant
+        dom = (ctrl.steps >= 0).any(axis=(1, 2))
+        fail["reach"] = ok & (_Table(dom, grid.shape).count(lo, hi) != vol)
+        if ctrl.kind in ("reach", "reach-stay"):
+            inv2 = (ctrl.steps[:, 1, 0] >= 0) if ctrl.kind == "reach" else stay
+            fail["invariant"] = safe & ok & (_Table(inv2, grid.shape).count(lo, hi) != vol)
+        if ctrl.kind == "reach-stay":          # stay states: the relation set inside R
+            tsel = np.flatnonzero(safe)
+            fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
+    else:
+        inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+        t_inv = _Table(inv, grid.shape)
+        fail["invariant"] = safe & ok & (t_inv.count(lo, hi) != vol)
+        steps = ctrl.steps
+        lev = np.where(reach, steps[s], 0)
+        for L in np.unique(lev[reach]):
+            sel = np.flatnonzero(reach & (lev == L) & ok)
+            tab = _Table(ctrl.winning & (steps >= 0) & (steps < L), grid.shape)
+            fail["reach"][sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
+        tmask = (ctrl.winning & (steps == 0)) | (loc.abstract_spec.target & inv)
+        tsel = np.flatnonzero(tmask[s])
+        fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
+    # the tube of each pair against its phase's set: B ∩ X', or the second tube's set (ReachStay's
+    # stay phase: R ∩ B; Reach after the target: X')
+    phases = [(~safe if game and problem is not None and problem.phase_region is not None else np.ones(P, bool),
+               region)]
+    if game and problem is not None and problem.phase_region is not None:
+        phases.append((safe, problem.phase_region & BoxSet(sysm.X.lower, sysm.X.upper)))
     # 2) posts, computed independently
     Wl, Wu, wl, wu = _coupling_boxes(net, design, members, name)
     gain = None
@@ -582,23 +615,29 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     # 3) tubes
     if sysm.is_affine:
         tube = _AffineTube(sysm, inputs.points(), tau, cert, eps, Wl, Wu, cell=grid.eta if growth else None)
-        K = 16
-        todo = np.arange(P)
         clear = np.full(P, -np.inf)
         passed = np.zeros(P, bool)
         levels = []
-        while todo.size and K <= max_tube_substeps:
-            okk, cl = tube.check(region, X[todo], u[todo], K)
-            clear[todo] = cl
-            passed[todo[okk]] = True
-            levels.append(f"{K}:{todo.size}")
-            todo = todo[~okk]
-            K *= 4
+        for pmask, preg in phases:
+            K = 16
+            todo = np.flatnonzero(pmask)
+            while todo.size and K <= max_tube_substeps:
+                okk, cl = tube.check(preg, X[todo], u[todo], K)
+                clear[todo] = cl
+                passed[todo[okk]] = True
+                levels.append(f"{K}:{todo.size}")
+                todo = todo[~okk]
+                K *= 4
         fail["tube"] = ~passed
         methods["tubes"] = ("exact affine flow, " + ("the whole cell (|Φ(t)|η)" if growth else "relation-set hull")
                             + ", Lipschitz remainder; sub-samples (pairs) " + " ".join(levels))
     else:
-        fail["tube"], clear = _sampled_tubes(sysm, region, X, U, rho0, Wl, Wu, tau)
+        fail["tube"] = np.zeros(P, bool)
+        clear = np.full(P, np.inf)
+        for pmask, preg in phases:
+            sel = np.flatnonzero(pmask)
+            ft, cl = _sampled_tubes(sysm, preg, X[sel], U[sel], rho0, Wl, Wu, tau)
+            fail["tube"][sel], clear[sel] = ft, cl
         methods["tubes"] = ("sampled RK4 trajectories (necessary test only): centre and axis extremes of the "
                             "relation set's box, constant w at the corners of W', 32 sub-steps")
     # 4) relation (design-level)
@@ -638,7 +677,7 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
         lines.insert(0, f"{name}: the relation breaks: V after one period and snapping reaches {rel:.4f}·αε")
     # per state, the clearance of the pair a run starting there uses first (reach pair; safety pair in
     # the target): where a simulation should start to press the tube hardest
-    start = np.where(ctrl.steps[s] > 0, reach, safe) & ctrl.winning[s]
+    start = ((reach | safe) if game else np.where(ctrl.steps[s] > 0, reach, safe)) & ctrl.winning[s]
     per_state = np.full(grid.size, np.inf)
     np.minimum.at(per_state, s[start], np.where(bad, -np.inf, clear)[start])
     return SubsystemCheck(name, int(P), int(P - bad.sum()), int(reach.sum()), int(safe.sum()),
@@ -658,11 +697,15 @@ def start_clearance(ctrls, loc) -> np.ndarray:
     ctrl, grid = loc.controller, loc.grid
     growth = design.certification[name].relation == "growth"
     rho0 = grid.eta.copy() if growth else _rho0(cert, float(loc.epsilon))
-    region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
+    region = _safe_region(loc.spec, sysm.X)
     s = np.flatnonzero(ctrl.winning)
-    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
-    sc = ctrl.safe_choice if ctrl.safe_choice is not None else ctrl.choice
-    u = np.where(loc.abstract_spec.target[s] & inv[s], sc[s], ctrl.choice[s])
+    if not hasattr(ctrl, "invariant"):    # memory controller: the first input any memory state uses
+        ch = ctrl.choice[s].reshape(s.size, -1)
+        u = ch[np.arange(s.size), np.argmax(ch >= 0, axis=1)]
+    else:
+        inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+        sc = ctrl.safe_choice if ctrl.safe_choice is not None else ctrl.choice
+        u = np.where(loc.abstract_spec.target[s] & inv[s], sc[s], ctrl.choice[s])
     out = np.full(grid.size, np.inf)
     X = grid.points(s)
     if sysm.is_affine:
@@ -767,7 +810,7 @@ def falsify(ctrls, *, samples: int = 10**6, seed: int = 0, pieces: int = 4, dens
         if growth:  # feedback refinement: real states anywhere in the cell x̂ ± η (∞-ball, radius η)
             cert = None
         aeps = loc.epsilon if growth else cert.alpha_lo * loc.epsilon
-        region = loc.spec.safe & BoxSet(sysm.X.lower, sysm.X.upper)
+        region = _safe_region(loc.spec, sysm.X)
         s_all, u_all, _, _ = _pairs(ctrl, inputs.size)
         keep = u_all >= 0
         s_all, u_all = s_all[keep], u_all[keep]
