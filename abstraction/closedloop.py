@@ -148,14 +148,11 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     # ε: the bisimulation's relation radius; for the growth relation the cell itself, ε := η (so the
     # abstract spec keeps the cells inside the target / safe set, and the tube starts from the cell)
     eps = float(design.eta[i]) if relation == "growth" else float(design.epsilon[i])
-    if sysm.is_affine:
-        allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
-                                      w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
-        asp = abstract_spec(states, spec, epsilon=eps, name=name)
-    else:  # the paper's envelope: deflate the safe set by χτ/2
-        chi = design.certification[name].chi.upper
-        allowed = np.ones((states.size, inputs.size), bool)
-        asp = abstract_spec(states, spec, epsilon=eps, chi_tau_half=chi * design.tau / 2, name=name)
+    # the per-pair inter-sample tube (exact flow for affine f, the Euler enclosure for nonlinear f)
+    # replaces the paper's χτ/2 deflation: the sample-time safe set is deflated by ε only
+    allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
+                                  w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
+    asp = abstract_spec(states, spec, epsilon=eps, name=name)
     tb = time.perf_counter()
     return states, inputs, ab, allowed, spec, asp, eps, {"abstraction_s": ta - ts, "intersample_s": tb - ta}
 

@@ -89,9 +89,7 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
         #    (min_j(a_j + b_j) ≥ min_j a_j + min_j b_j: a larger, still enclosing box): most pairs pass it
         xlo = np.min([X @ Phi.T - rad for Phi, _, rad, _ in ops], axis=0)
         xhi = np.max([X @ Phi.T + rad for Phi, _, rad, _ in ops], axis=0)
-        hlo = xlo[:, None, :] + ulo[None]
-        hhi = xhi[:, None, :] + uhi[None]
-        ok = region.contains_ball(((hlo + hhi) / 2).reshape(-1, n), ((hhi - hlo) / 2).reshape(-1, n))
+        ok = region.contains_box(xlo[:, None, :] + ulo[None], xhi[:, None, :] + uhi[None]).reshape(-1)
         # 2) the exact per-sub-sample test for the pairs whose hull touches the boundary
         redo = np.flatnonzero(~ok)
         if redo.size:
@@ -99,7 +97,8 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
             live = np.arange(redo.size)
             for Phi, uterm, rad, mg in ops[::-1]:  # the end of the period fails most often: test it first
                 cen = X[si[live]] @ Phi.T + uterm[ui[live]]
-                live = live[region.contains_ball(cen, rad[None, :] + mg[ui[live]])]
+                r = rad[None, :] + mg[ui[live]]
+                live = live[region.contains_box(cen - r, cen + r)]
                 if live.size == 0:
                     break
             good = np.zeros(redo.size, bool)
@@ -140,8 +139,7 @@ def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: 
             ok &= np.all((c >= es.Kin_lo) & (c <= es.Kin_hi), axis=-1)
         # 1) the hull of the period's boxes: most pairs pass this one test
         hlo, hhi = blo.min(0), bhi.max(0)
-        inside = region.contains_ball(((hlo + hhi) / 2).reshape(-1, n), ((hhi - hlo) / 2).reshape(-1, n))
-        inside = inside.reshape(k, Mi)
+        inside = region.contains_box(hlo, hhi)
         # 2) box by box for the pairs whose hull touches the boundary
         redo = np.flatnonzero(ok & ~inside)
         if redo.size:
@@ -149,7 +147,7 @@ def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: 
             live = np.arange(redo.size)
             for j in range(substeps - 1, -1, -1):  # the end of the period fails most often: test it first
                 lo_j, hi_j = blo[j, si[live], ui[live]], bhi[j, si[live], ui[live]]
-                live = live[region.contains_ball((lo_j + hi_j) / 2, (hi_j - lo_j) / 2)]
+                live = live[region.contains_box(lo_j, hi_j)]
                 if live.size == 0:
                     break
             good = np.zeros(redo.size, bool)

@@ -19,11 +19,13 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
-from designer.certify import Certification, CertifyOptions, certify
+import numpy as np
+
+from designer.certify import Certification, CertifyOptions, certify, demote_to_growth
 from designer.conditions import eta_bound
 from designer.model import Network
 from designer.spec import ReachAvoid, SpecError
-from designer.tuning import Design, DesignInfeasible, TuningOptions, tune
+from designer.tuning import Design, DesignInfeasible, DesignTooLarge, TuningOptions, tune
 
 from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, simulate, synthesize_network
 from .grid import SizeError
@@ -96,6 +98,87 @@ def check_specs(network: Network) -> None:
                         "(use safe as the target too for a pure safety spec)")
 
 
+def diagnose_domain(loc) -> str:
+    """Why a distinct subsystem's winning domain is small, with the numbers (one phrase).
+
+    Three stages can lose states, measured on the built solution: the inter-sample tube (pairs whose
+    dense-time trajectory may leave the safe set over τ — a property of τ and ε), the invariance (posts
+    too wide to stay inside the safe set: the abstraction is coarse, or, when the spread that the
+    neighbours' X' adds to every post is what makes them wide, the compositional assumption is the
+    cause), and the reachability of the target inside the invariant.  The largest loss is named.
+    """
+    asp, ctrl, ab = loc.abstract_spec, loc.controller, loc.abstraction
+    safe = np.asarray(asp.safe, bool)
+    n_safe = max(1, int(safe.sum()))
+    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+    tube = float(np.asarray(loc.allowed)[safe].mean()) if safe.any() else 0.0
+    inv_frac = float(inv.sum()) / n_safe
+    reach_frac = ctrl.domain_size / max(1, int(inv.sum()))
+    ok = ab.valid
+    width = (ab.hi.astype(np.int64) - ab.lo.astype(np.int64) + 1)[ok] if ok.any() else np.ones((1, ab.states.dim))
+    mean_w = np.round(width.mean(0), 1).tolist()
+    if tube < 0.5 and tube <= inv_frac:
+        return (f"the inter-sample tube keeps only {tube:.0%} of the pairs on the safe set's cells: τ (and ε) "
+                "too large for the dense-time guarantee")
+    if inv_frac < 0.5:
+        spread = ab.params.get("coupling_spread_cells")
+        comp = (f"; the neighbours' X' alone spreads each post by {spread} cells — the compositional "
+                "assumption is what makes them wide") if spread else ""
+        return (f"only {inv_frac:.0%} of the safe set's cells can stay inside it: posts are {mean_w} cells wide "
+                f"per axis{comp}")
+    return (f"the target is reached from {reach_frac:.0%} of the invariant ({int(inv.sum())} cells; posts "
+            f"{mean_w} cells wide): the abstraction is too coarse for the target, or the target is far for the "
+            "dynamics")
+
+
+def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptions, options: RunOptions,
+                        log: list[str], progress: Progress | None, attempt: int) -> tuple[Certification, Design]:
+    """Tune, and predict the whole run's peak memory before anything is built (:mod:`abstraction.memory`).
+
+    When the design does not fit ``options.memory_budget`` and ``CertifyOptions.relation == 'auto'``, the
+    largest certified subsystem is moved to the growth-bound relation (its η is then free instead of
+    fixed by Cor. 1; :func:`designer.certify.demote_to_growth`) and the design tuned again — one subsystem
+    at a time, each step logged, until it fits or none is left; then :class:`SizeError`.  A retry never
+    grows the problem past the budget.
+    """
+    while True:
+        too_big, plan = None, None
+        try:
+            design = tune(cert, options=topt)
+        except DesignTooLarge as exc:
+            too_big, why = exc.name, str(exc)
+        else:
+            log.append(f"tuned: {design.status}")
+            plan = plan_memory(network, design, runs=options.runs)
+            log.append(f"memory: {plan.status}")
+            try:
+                check_budget(plan, options.memory_budget, what=f"the design of tuning {attempt + 1}")
+                return cert, design
+            except SizeError as exc:
+                why = str(exc)
+                z = plan.subsystems
+                largest = max(z, key=lambda n: z[n]["persistent"] + z[n]["synthesis"])
+                if not cert[largest].growth:
+                    too_big = largest
+                else:
+                    # growth subsystems' η is free: shrink their size target in proportion to the excess
+                    room = max(0.0, options.memory_budget - plan.baseline - plan.runtime)
+                    need = max(1.0, plan.peak - plan.baseline - plan.runtime)
+                    pairs = int(topt.growth_pairs * min(0.8, max(0.05, room / need)))
+                    if pairs >= 1024:
+                        topt = replace(topt, growth_pairs=pairs)
+                        _note(log, progress, f"memory: {plan.status} > budget; growth-bound size target lowered "
+                                             f"to {pairs} pairs")
+                        continue
+        if too_big is None or options.certify.relation != "auto" or cert[too_big].growth:
+            raise SizeError(why)
+        cert = demote_to_growth(cert, [too_big], options=options.certify,
+                                reason="growth: the bisimulation's grids (η from Cor. 1) do not fit the memory "
+                                       "budget")
+        _note(log, progress, f"relation: {too_big!r} moved to the growth-bound relation — with its δ-ISS "
+                             f"certificate the grids would not fit --memory-budget ({why.split(' — ')[0]})")
+
+
 def design_network(network: Network, *, options: RunOptions = RunOptions(),
                    progress: Progress | None = None) -> tuple[Certification, Design, NetworkControllers, list[str]]:
     """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small."""
@@ -112,14 +195,8 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
     for attempt in range(options.retries + 1):
         if progress:
             progress("tune", attempt, options.retries + 1)
-        design = tune(cert, options=topt)
-        log.append(f"tuned: {design.status}")
-        # the whole run's peak, predicted from the design before anything is built: refuse now, not after
-        # the abstractions, and never let a retry grow the problem past the budget
-        plan = plan_memory(network, design, runs=options.runs)
-        log.append(f"memory: {plan.status}")
         try:
-            check_budget(plan, options.memory_budget, what=f"the design of tuning {attempt + 1}")
+            cert, design = _tune_within_budget(network, cert, topt, options, log, progress, attempt)
         except SizeError as exc:
             if attempt == 0:
                 raise
@@ -140,7 +217,7 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             for loc in ctrls.distinct:
                 frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
                 if frac < options.min_domain_fraction:
-                    small.append(f"{loc.name} ({frac:.1%})")
+                    small.append(f"{loc.name} ({frac:.1%}; {diagnose_domain(loc)})")
         if not small:
             return cert, design, ctrls, log
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)

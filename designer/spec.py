@@ -49,6 +49,24 @@ class Set:
     def intersects_ball(self, x, r=0.0) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def contains_box(self, lo, hi) -> np.ndarray:
+        """``[lo, hi] ⊆ self`` for boxes given by their corners, arrays ``(..., n)`` that broadcast
+        (the inter-sample tubes test ``(states, inputs)`` pairs without building the pair array's centres).
+        Default: the ∞-ball of the box's centre and half-width; sets with an exact box test override it."""
+        lo, hi = np.broadcast_arrays(np.asarray(lo, float), np.asarray(hi, float))
+        shp = lo.shape[:-1]
+        c = (0.5 * (lo + hi)).reshape(-1, lo.shape[-1])
+        r = (0.5 * (hi - lo)).reshape(-1, lo.shape[-1])
+        return self.contains_ball(c, r).reshape(shp)
+
+    def intersects_box(self, lo, hi) -> np.ndarray:
+        """``[lo, hi] ∩ self ≠ ∅`` (boxes as in :meth:`contains_box`)."""
+        lo, hi = np.broadcast_arrays(np.asarray(lo, float), np.asarray(hi, float))
+        shp = lo.shape[:-1]
+        c = (0.5 * (lo + hi)).reshape(-1, lo.shape[-1])
+        r = (0.5 * (hi - lo)).reshape(-1, lo.shape[-1])
+        return self.intersects_ball(c, r).reshape(shp)
+
     def centres(self) -> np.ndarray:
         """Candidate centres of inscribed balls, shape ``(k, dim)`` (the set's own centres; may be empty).
 
@@ -105,6 +123,23 @@ class BoxSet(Set):
     def intersects_ball(self, x, r=0.0):
         x = _pts(x)
         return np.all((x + r >= self.lower) & (x - r <= self.upper), axis=1)
+
+    def contains_box(self, lo, hi):
+        # axis by axis on the corners: boolean temporaries only, no centre/radius arrays
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        out = None
+        for k in range(self.dim):
+            t = (lo[..., k] >= self.lower[k]) & (hi[..., k] <= self.upper[k])
+            out = t if out is None else (out & t)
+        return out
+
+    def intersects_box(self, lo, hi):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        out = None
+        for k in range(self.dim):
+            t = (hi[..., k] >= self.lower[k]) & (lo[..., k] <= self.upper[k])
+            out = t if out is None else (out & t)
+        return out
 
     def inradius(self, hint=None):
         return float(0.5 * np.min(self.upper - self.lower))
@@ -220,6 +255,12 @@ class Complement(Set):
     def intersects_ball(self, x, r=0.0):
         return ~self.inner.contains_ball(x, r)
 
+    def contains_box(self, lo, hi):
+        return ~self.inner.intersects_box(lo, hi)
+
+    def intersects_box(self, lo, hi):
+        return ~self.inner.contains_box(lo, hi)
+
     def __repr__(self):
         return f"¬{self.inner!r}"
 
@@ -237,6 +278,12 @@ class Intersection(Set):
 
     def intersects_ball(self, x, r=0.0):
         return np.logical_and.reduce([p.intersects_ball(x, r) for p in self.parts])
+
+    def contains_box(self, lo, hi):
+        out = self.parts[0].contains_box(lo, hi)
+        for p in self.parts[1:]:
+            out = out & p.contains_box(lo, hi)
+        return out
 
     def _flat(self) -> list:
         out = []

@@ -1,0 +1,51 @@
+"""The design loop under a memory budget: refuse before work, or move a subsystem to the growth-bound
+relation when only its δ-ISS grids are too fine; the diagnosis of small domains names the cause."""
+
+import numpy as np
+import pytest
+
+from abstraction.grid import SizeError
+from abstraction.memory import current_rss
+from abstraction.pipeline import RunOptions, diagnose_domain, run
+from designer import CertifyOptions, cascade
+from designer.tuning import TuningOptions
+
+TAU = TuningOptions(tau_range=(0.15, 0.15))
+
+
+def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth():
+    budget = current_rss() + (450 << 20)
+    res = run(cascade(1), options=RunOptions(memory_budget=budget, runs=12, tuning=TAU))
+    cert = res.certification
+    assert [n for n in cert.network.names if cert[n].growth] == ["s2_1"]          # the largest one only
+    assert "memory budget" in cert["s2_1"].reason
+    assert any("moved to the growth-bound relation" in line for line in res.log)
+    assert res.design.coupling == "robust" and res.design.relation("s2_1") == "growth"
+    assert res.closed_loop.ok, res.closed_loop.status
+
+
+def test_no_fallback_when_the_relation_is_forced():
+    budget = current_rss() + (450 << 20)
+    opts = RunOptions(memory_budget=budget, tuning=TAU, certify=CertifyOptions(relation="bisimulation"))
+    with pytest.raises(SizeError, match="memory-budget"):
+        run(cascade(1), options=opts)
+
+
+def test_diagnosis_names_the_stage_that_loses_the_states():
+    """The classifier on a built solution: the full one is a reachability phrase; with the tube mask cut
+    to 20 % it names the tube with that figure; with the invariant cut it names the posts' widths."""
+    from dataclasses import replace
+
+    res = run(cascade(1), options=RunOptions(runs=2, tuning=TuningOptions(tau_range=(0.2, 0.2))), verify=False)
+    loc = res.controllers.distinct[0]
+    assert "target is reached from" in diagnose_domain(loc)
+    rng = np.random.default_rng(0)
+    cut = np.asarray(loc.allowed) & (rng.random(np.shape(loc.allowed)) < 0.2)
+    t = diagnose_domain(replace(loc, allowed=cut))
+    frac = float(cut[loc.abstract_spec.safe].mean())
+    assert "inter-sample tube" in t and f"{frac:.0%}" in t
+    inv = loc.controller.invariant.copy()
+    inv[np.flatnonzero(inv)[::3]] = False
+    inv[np.flatnonzero(inv)[::2]] = False
+    t = diagnose_domain(replace(loc, controller=replace(loc.controller, invariant=inv)))
+    assert "can stay inside it" in t and "cells wide" in t
