@@ -218,7 +218,13 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
     P = S * M
     n = len(shape)
     nxt = np.full(P, -1, np.int32 if P < 2**31 - 1 else np.int64)
-    widest = int(np.max(hi_arr.astype(np.int64) - lo_arr.astype(np.int64), initial=0)) + 1
+    # widest box, in blocks of slices: a whole-array int64 difference would be 16 bytes per pair and axis
+    # (1.6 GiB on the 10⁶ × 51 benchmark, the peak of its run)
+    widest = 1
+    step = max(1, (1 << 20) // max(1, M * n))
+    for a in range(0, lo_arr.shape[0], step):
+        d = hi_arr[a:a + step].astype(np.int64) - lo_arr[a:a + step]
+        widest = max(widest, int(d.max(initial=0)) + 1)
     wdt = np.uint8 if widest < 255 else (np.int16 if widest < 2**15 - 1 else np.int32)
     wid = np.zeros((P, n), wdt)
     off = np.zeros((P, n), wdt)

@@ -10,6 +10,15 @@ import resource
 import sys
 import time
 
+
+def vm(key: str = "VmHWM") -> float:
+    """This process's peak (VmHWM) or current (VmRSS) resident memory in GiB."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
+
 from abstraction import (
     AbstractionOptions,
     Grid,
@@ -37,22 +46,27 @@ def main(k: int = 1000, m: int = 50) -> dict:
           f"predicted: post arrays {pred['post_bytes'] / 2**20:.0f} MiB, synthesis work arrays "
           f"{pred['synthesis_bytes'] / 2**20:.0f} MiB")
     t0 = time.perf_counter()
+    c0 = time.process_time()
     ab = abstract(s, states, inputs, tau=tau, w_lower=W.lower, w_upper=W.upper,
                   options=AbstractionOptions(coupling="robust"))
     t1 = time.perf_counter()
+    c1, m1 = time.process_time(), vm()
     allowed = intersample_allowed(s, states, inputs, tau=tau, epsilon=eps, safe=spec.safe, w_lower=W.lower,
                                   w_upper=W.upper)
     asp = abstract_spec(states, spec, epsilon=eps)
     t2 = time.perf_counter()
+    c2, m2 = time.process_time(), vm()
     ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
     t3 = time.perf_counter()
+    c3, m3 = time.process_time(), vm()
     trans = ab.transition_count()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"transitions   {trans:.4g}")
-    print(f"abstraction s {t1 - t0:.1f}")
-    print(f"tube check s  {t2 - t1:.1f}  (allowed {allowed.mean():.2%})")
+    print(f"abstraction s {t1 - t0:.1f} wall, {c1 - c0:.1f} CPU; peak so far {m1:.2f} GiB")
+    print(f"tube check s  {t2 - t1:.1f} wall, {c2 - c1:.1f} CPU; peak so far {m2:.2f} GiB  (allowed {allowed.mean():.2%})")
     st = ctrl.stats
-    print(f"synthesis s   {t3 - t2:.1f}  ({st['layers']} layers, {st['safety_iterations']} safety iterations)")
+    print(f"synthesis s   {t3 - t2:.1f} wall, {c3 - c2:.1f} CPU; peak so far {m3:.2f} GiB  ({st['layers']} layers, "
+          f"{st['safety_iterations']} states removed by the safety worklist)")
     print(f"winning       {ctrl.domain_size} of {states.size}")
     print(f"total s       {t3 - t0:.1f}")
     print(f"peak RSS GiB  {rss:.2f}")
