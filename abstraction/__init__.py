@@ -23,7 +23,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
         solve_reach_stay,
         solve_recurrence,
     )
-    from .grid import Grid, SizeError
+    from .grid import FiniteInputs, Grid, SizeError
     from .intersample import intersample_allowed
     from .spec import AbstractSpec, EmptySpecError, abstract_spec, cell_mask
     from .synthesis import Controller, HashMismatch, load_controller, solve_reach, solve_reach_avoid, solve_safety
@@ -33,6 +33,7 @@ _WHERE = {
     'flow_operators': 'designer.linear',
     'robust_input_gain': 'designer.linear',
     'Grid': '.grid',
+    'FiniteInputs': '.grid',
     'SizeError': '.grid',
     'intersample_allowed': '.intersample',
     'AbstractSpec': '.spec',
@@ -64,7 +65,8 @@ _WHERE = {
 }
 
 __all__ = [
-    "Grid", "SizeError", "intersample_allowed", "AbstractSpec", "EmptySpecError", "abstract_spec", "cell_mask",
+    "Grid", "FiniteInputs", "SizeError", "intersample_allowed", "AbstractSpec", "EmptySpecError", "abstract_spec",
+    "cell_mask",
     "Controller",
     "HashMismatch", "load_controller", "solve_reach", "solve_reach_avoid", "solve_safety", "Abstraction",
     "AbstractionOptions", "abstract", "flow_operators", "robust_input_gain", "predict_size",

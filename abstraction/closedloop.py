@@ -129,7 +129,7 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
         raise ValueError(f"subsystem {name!r}: no ReachAvoid spec in network.specs")
     members = np.flatnonzero(design.groups == design.groups[i])
     states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
-    inputs = Grid.spanning(sysm.U.lower, sysm.U.upper, design.omega[i])  # the bounds are inputs too
+    inputs = Grid.for_inputs(sysm, design.omega[i])  # finite modes as given, or U's lattice with its bounds
     W = network.W(name) if sysm.p else None
     if W is None:
         wl = wu = None

@@ -61,7 +61,7 @@ class Job:
 def _reduce_system(s):
     from designer.model import ControlSystem
 
-    return ControlSystem, (s.name, s.x, s.u, s.w, s.f, s.X, s.U, s.state_names, s.input_names)
+    return ControlSystem, (s.name, s.x, s.u, s.w, s.f, s.X, s.U, s.state_names, s.input_names, s.inputs)
 
 
 class _Pickler(pickle.Pickler):

@@ -15,7 +15,7 @@ import numpy as np
 from designer.errors import UserError
 from designer.model import GRID_TOL, grid_index_range, spanning_counts
 
-__all__ = ["Grid", "SizeError"]
+__all__ = ["Grid", "FiniteInputs", "SizeError"]
 
 _TOL = GRID_TOL
 
@@ -70,6 +70,25 @@ class Grid:
         eta = np.where(k > 1, (hi - lo) / (2 * np.maximum(k - 1, 1)), r)
         return cls(lo, hi, eta, lo.copy(), tuple(int(v) for v in k))
 
+    @classmethod
+    def finite(cls, points) -> "FiniteInputs":
+        """The finite input set of exactly these ``(K, m)`` points (:class:`FiniteInputs`)."""
+        return FiniteInputs(points)
+
+    @classmethod
+    def for_inputs(cls, system, omega) -> "Grid | FiniteInputs":
+        """The abstraction's input set of ``system``: its finite ``inputs`` (modes) when it has them
+        (ω is then unused, the tuner sets it to 0), else the lattice of U' spanning both bounds with
+        covering radius ≤ ``omega`` — the one place closed loop, memory plan and benchmarks choose it."""
+        if getattr(system, "inputs", None) is not None:
+            return FiniteInputs(system.inputs)
+        return cls.spanning(system.U.lower, system.U.upper, omega)
+
+    def describe(self) -> dict:
+        """JSON-able record of the grid (saved with an abstraction's params)."""
+        return {"lower": self.lower.tolist(), "upper": self.upper.tolist(), "first": self.first.tolist(),
+                "shape": list(self.shape)}
+
     # -- sizes -------------------------------------------------------------------------------------
     @property
     def dim(self) -> int:
@@ -117,3 +136,90 @@ class Grid:
 
     def __repr__(self) -> str:
         return f"Grid({'×'.join(map(str, self.shape))} = {self.size} points, η={np.round(self.eta, 6).tolist()})"
+
+
+@dataclass(frozen=True, eq=False)
+class FiniteInputs:
+    """A finite input set (modes): exactly the ``(K, m)`` points given, nothing in between.
+
+    It has the interface the abstraction, synthesis and closed loop use of an input :class:`Grid`:
+    flat index k ↔ ``points[k]`` (in the given order), ``size`` K, ``dim`` m, ``lower``/``upper`` the
+    points' box hull and ``eta`` = 0 (ω = 0: the closed loop applies the abstract input itself, which
+    *is* a real input, so there is no input mismatch; ``designer.tuning``).  ``shape`` is ``(K,)``: the
+    flat index is the only index, so ``len(shape)`` may differ from ``dim``.
+    """
+
+    pts: np.ndarray
+
+    def __post_init__(self) -> None:
+        P = np.array(self.pts, dtype=float)
+        if P.ndim == 1:
+            P = P[:, None]
+        if P.ndim != 2 or P.shape[0] == 0 or not np.all(np.isfinite(P)):
+            raise ValueError(f"FiniteInputs: expected a non-empty finite (K, m) array, got shape {P.shape}")
+        if np.unique(P, axis=0).shape[0] != P.shape[0]:
+            raise ValueError("FiniteInputs: the points must be distinct")
+        P.setflags(write=False)
+        object.__setattr__(self, "pts", P)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.pts.min(axis=0)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.pts.max(axis=0)
+
+    @property
+    def eta(self) -> np.ndarray:
+        return np.zeros(self.dim)
+
+    @property
+    def spacing(self) -> np.ndarray:
+        return np.zeros(self.dim)
+
+    @property
+    def first(self) -> np.ndarray:
+        return self.pts[0].copy()
+
+    @property
+    def shape(self) -> tuple[int]:
+        return (int(self.pts.shape[0]),)
+
+    @property
+    def dim(self) -> int:
+        return int(self.pts.shape[1])
+
+    @property
+    def size(self) -> int:
+        return int(self.pts.shape[0])
+
+    def covers(self) -> bool:
+        """Every input of the set is one of the points (trivially)."""
+        return True
+
+    def points(self, flat=None) -> np.ndarray:
+        """Coordinates of flat indices (default: all), shape ``(k, dim)``."""
+        if flat is None:
+            return self.pts.copy()
+        return self.pts[np.asarray(flat, np.int64)]
+
+    def multi_index(self, flat) -> np.ndarray:
+        return np.asarray(flat, np.int64)[..., None]
+
+    def flat_index(self, multi) -> np.ndarray:
+        return np.asarray(multi, np.int64).reshape(-1)
+
+    def nearest(self, u) -> np.ndarray:
+        """Index ``(k, 1)`` of the nearest point (∞-norm; the first on ties) of each row of ``u``."""
+        u = np.atleast_2d(np.asarray(u, float))
+        d = np.max(np.abs(u[:, None, :] - self.pts[None]), axis=-1)
+        return np.argmin(d, axis=1)[:, None]
+
+    def describe(self) -> dict:
+        """JSON-able record (saved with an abstraction's params): the points themselves."""
+        return {"lower": self.lower.tolist(), "upper": self.upper.tolist(), "points": self.pts.tolist(),
+                "shape": list(self.shape), "finite": True}
+
+    def __repr__(self) -> str:
+        return f"FiniteInputs({self.size} points: {np.round(self.pts, 6).tolist()})"

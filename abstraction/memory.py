@@ -205,7 +205,7 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
         name = network.names[i]
         sysm = network.systems[i]
         states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
-        inputs = Grid.spanning(sysm.U.lower, sysm.U.upper, design.omega[i])
+        inputs = Grid.for_inputs(sysm, design.omega[i])
         z = subsystem_bytes(sysm, states, inputs, transitions=_transitions(network, design, i, states, inputs),
                             chunk_pairs=chunk_pairs)
         subs[name] = z

@@ -415,8 +415,7 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
               "coupling": options.coupling,
               "states_grid": {"lower": states.lower.tolist(), "upper": states.upper.tolist(),
                               "first": states.first.tolist(), "shape": list(states.shape)},
-              "inputs_grid": {"lower": inputs.lower.tolist(), "upper": inputs.upper.tolist(),
-                              "first": inputs.first.tolist(), "shape": list(inputs.shape)},
+              "inputs_grid": inputs.describe(),  # a finite input set stores its points
               "w_lower": wl.tolist(), "w_upper": wu.tolist(), "method": method,
               "coupling_spread_cells": spread_cells,
               "state_labels": list(system.state_labels), "input_labels": list(system.input_labels)}

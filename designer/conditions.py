@@ -40,6 +40,14 @@ with no coupling term at all: every subsystem is tuned on its own, no small-gain
 needed, and Def. 3 holds for every ε̃ (the posts ignore ŵ).  The price is posts sized for W' rather
 than for the neighbours' grid hull — the same boxes up to O(τ²).
 
+*Finite input sets (modes, ``ControlSystem(..., inputs=...)``): ω = 0.*  ω bounds the mismatch
+between the input applied to the plant and the abstract input of the transition.  The closed loop
+refines the abstract controller by applying the chosen abstract input itself (u := û), and with a
+finite input set û is one of the plant's own inputs, so the mismatch is 0 and the σ_u·ω term
+vanishes: ``eta_bound(..., omega=0)`` on those rows is Cor. 1 for that system, in both directions of
+the relation (every real input is an abstract one).  The constants σ_u, α, … come from certificates
+computed over the points' box hull U' ⊇ the points, so they hold on the points.
+
 *Why the assume–guarantee argument closes (no circularity).*  Each local guarantee assumes its
 neighbours' states stay in their X'_j, i.e. ``w_i(t) ∈ W'_i``, and delivers ``x_i(t) ∈ B_i ⊆ X'_i``.
 "At the first exit time nobody has left" needs one step more than continuity, because after that

@@ -139,6 +139,32 @@ def _rows(A, k: int, d: int) -> np.ndarray:
     return np.broadcast_to(np.asarray(A, float).reshape(-1, d), (k, d))
 
 
+def _input_points(points, u: ca.SX, name: str) -> np.ndarray:
+    """``inputs=`` as a read-only ``(K, m)`` float array: finite, no duplicate rows, m = u's length."""
+    m = int(u.numel()) if isinstance(u, ca.SX) else None
+    try:
+        P = np.array(points, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"system {name!r}: inputs must be a (K, m) array of numbers, got {points!r} ({exc})") \
+            from None
+    if P.ndim == 1 and m == 1:
+        P = P[:, None]  # [1, 2] for a scalar input: K points of one coordinate
+    if P.ndim != 2 or P.shape[0] == 0 or (m is not None and P.shape[1] != m):
+        raise ModelError(f"system {name!r}: inputs must have shape (K, m) = (K, {m}) with K >= 1, got shape "
+                         f"{P.shape} — one row per input point, e.g. inputs=[[1], [2]] for a scalar u")
+    if not np.all(np.isfinite(P)):
+        k = int(np.argmax(~np.all(np.isfinite(P), axis=1)))
+        raise ModelError(f"system {name!r}: input point {k} = {P[k].tolist()} is not finite")
+    _, first, counts = np.unique(P, axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        dup = P[first[np.argmax(counts > 1)]]
+        rows = np.flatnonzero(np.all(P == dup, axis=1)).tolist()
+        raise ModelError(f"system {name!r}: input point {dup.tolist()} is given {len(rows)} times (rows {rows}) — "
+                         "list every input once")
+    P.setflags(write=False)
+    return P
+
+
 def _as_box(b: Box | tuple | Sequence, what: str) -> Box:
     if isinstance(b, Box):
         return b
@@ -160,6 +186,14 @@ class ControlSystem:
 
     ``state_names`` / ``input_names``: optional labels with units for reports and plots, e.g.
     ``("T [°C]",)``; the defaults are ``x0, x1, …`` and ``u0, …``.
+
+    ``inputs``: a *finite* input set (modes), a ``(K, m)`` array-like of input points, e.g.
+    ``[[1], [2]]`` for a switched system written with ``if_else(u[0] == 1, f1, f2)``.  The
+    abstraction then uses exactly these points, nothing in between (``abstraction.grid.FiniteInputs``)
+    and the tuner has no ω to choose (ω = 0, K inputs).  ``U`` defaults to the points' box hull; a
+    given ``U`` must contain every point.  Certificates and bounds are computed over ``U`` (a superset
+    of the points, so every constant stays valid on them).  ``inputs=None`` (default): U' is a box and
+    the abstraction's inputs are a lattice of it.
     """
 
     name: str
@@ -168,9 +202,10 @@ class ControlSystem:
     w: ca.SX
     f: ca.SX
     X: Box
-    U: Box
+    U: Box | None = None
     state_names: Sequence[str] | None = None
     input_names: Sequence[str] | None = None
+    inputs: np.ndarray | Sequence[Sequence[float]] | None = None
     fn: ca.Function = field(init=False, repr=False)
 
     @property
@@ -181,8 +216,20 @@ class ControlSystem:
     def input_labels(self) -> tuple[str, ...]:
         return tuple(self.input_names) if self.input_names is not None else tuple(f"u{k}" for k in range(self.m))
 
+    @property
+    def finite_inputs(self) -> bool:
+        """True when the input set is the finite ``inputs`` (modes), not the box U'."""
+        return self.inputs is not None
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "X", _as_box(self.X, f"system {self.name!r}: X"))
+        if self.inputs is not None:
+            object.__setattr__(self, "inputs", _input_points(self.inputs, self.u, self.name))
+            if self.U is None:  # the box hull of the points: certificates over a superset stay sound
+                object.__setattr__(self, "U", Box(self.inputs.min(axis=0), self.inputs.max(axis=0)))
+        elif self.U is None:
+            raise ModelError(f"system {self.name!r}: give the input box U=Box(lower, upper) or a finite input "
+                             "set inputs=[[...], ...]")
         object.__setattr__(self, "U", _as_box(self.U, f"system {self.name!r}: U"))
         for sym, what in ((self.x, "x"), (self.u, "u"), (self.w, "w")):
             if not isinstance(sym, ca.SX) or (sym.numel() and not sym.is_valid_input()):
@@ -199,6 +246,12 @@ class ControlSystem:
             raise ModelError(f"system {self.name!r}: X' has dimension {self.X.dim} but x has {self.n}")
         if self.U.dim != self.m:
             raise ModelError(f"system {self.name!r}: U' has dimension {self.U.dim} but u has {self.m}")
+        if self.inputs is not None:
+            out = ~np.all((self.inputs >= self.U.lower - GRID_TOL) & (self.inputs <= self.U.upper + GRID_TOL), axis=1)
+            if np.any(out):
+                k = int(np.argmax(out))
+                raise ModelError(f"system {self.name!r}: input point {k} = {self.inputs[k].tolist()} lies outside "
+                                 f"U = {self.U!r} — enlarge U or leave it out (it defaults to the points' box hull)")
         free = ca.symvar(f)
         known = {s.name() for s in ca.symvar(ca.vertcat(self.x, self.u, self.w))}
         stray = [s.name() for s in free if s.name() not in known]
@@ -214,16 +267,16 @@ class ControlSystem:
         object.__setattr__(self, "fn", ca.Function(_fname(f"f_{self.name}"), [self.x, self.u, self.w], [f],
                                                    ["x", "u", "w"], ["xdot"]))
 
-    # -- sizes ---------------------------------------------------------------------------------
-    @property
+    # -- sizes (cached: a CasADi numel call costs µs, and networks of 10⁵ systems ask often) ---------
+    @cached_property
     def n(self) -> int:
         return int(self.x.numel())
 
-    @property
+    @cached_property
     def m(self) -> int:
         return int(self.u.numel())
 
-    @property
+    @cached_property
     def p(self) -> int:
         return int(self.w.numel())
 
@@ -273,16 +326,44 @@ class ControlSystem:
             mask[j] = sp.colind()[j + 1] > sp.colind()[j] and not col.is_zero()
         return mask
 
-    def structural_key(self, W: Box | None = None) -> str:
-        """Content hash of (f up to symbol renaming, X', U', W'): identical subsystems share it."""
+    @cached_property
+    def _f_text(self) -> bytes:
+        """f printed with canonical symbol names (x, u, w) — the model part of :meth:`structural_key`.
+
+        Cached per instance (the CasADi substitution costs ~0.5 ms); copies made with :meth:`renamed`
+        share it, so a network of 10⁵ copies of one template prints f once."""
         xs = ca.SX.sym("x", self.n)
         us = ca.SX.sym("u", self.m)
         ws = ca.SX.sym("w", self.p)
-        g = ca.substitute(self.f, ca.vertcat(self.x, self.u, self.w), ca.vertcat(xs, us, ws))
-        h = hashlib.sha256(str(g).encode())
+        return str(ca.substitute(self.f, ca.vertcat(self.x, self.u, self.w), ca.vertcat(xs, us, ws))).encode()
+
+    def renamed(self, name: str) -> "ControlSystem":
+        """A copy of this system under another ``name``, sharing its symbols, ``f``, the compiled
+        ``fn`` and every cached derivation (structural key text, numpy kernel, affine matrices).
+
+        Building 10⁵ identical subsystems this way costs microseconds each instead of the ~1 ms of
+        CasADi work that :meth:`__post_init__` does (symvar, vertcat, Function).  Copies share the
+        *same* SX symbols; everything downstream treats each system's expressions separately, and
+        :meth:`Network.compose` gives members with shared symbols fresh ones."""
+        if not isinstance(name, str) or not name:
+            raise ModelError(f"renamed: name must be a non-empty string, got {name!r}")
+        self._f_text  # noqa: B018 - computed once on the template, inherited by every copy
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        object.__setattr__(new, "name", name)
+        return new
+
+    def structural_key(self, W: Box | None = None) -> str:
+        """Content hash of (f up to symbol renaming, X', U', W', the finite input points if any):
+        identical subsystems share it (and so certificates and abstractions) only if their input sets
+        are equal too."""
+        h = hashlib.sha256(self._f_text)
         for b in (self.X, self.U) + ((W,) if W is not None else ()):
             h.update(np.ascontiguousarray(b.lower).tobytes())
             h.update(np.ascontiguousarray(b.upper).tobytes())
+        if self.inputs is not None:  # hashed only when given, so the keys of box-input systems stay as they were
+            h.update(f"|inputs{self.inputs.shape}|".encode())
+            h.update(np.ascontiguousarray(self.inputs).tobytes())
         return h.hexdigest()[:20]
 
     def check_finite(self, W: Box | None, *, samples: int = 256, seed: int = 0) -> None:
@@ -294,6 +375,9 @@ class ControlSystem:
         pts = Z.sample(rng, samples)
         if Z.dim <= 10:
             pts = np.vstack([pts, Z.vertices(), Z.center[None]])
+        if self.inputs is not None:  # the abstraction evaluates f at the input points only: check those
+            k = pts.shape[0]
+            pts[:, self.n:self.n + self.m] = self.inputs[np.arange(k) % self.inputs.shape[0]]
         vals = self.fn_batch(pts[:, : self.n], pts[:, self.n : self.n + self.m], pts[:, self.n + self.m :])
         bad = ~np.all(np.isfinite(vals), axis=1)
         if np.any(bad):
@@ -325,6 +409,14 @@ def _fingerprint(obj) -> str:
         return type(obj).__name__ + "(" + ",".join(
             f"{f.name}={_fingerprint(getattr(obj, f.name))}" for f in dataclasses.fields(obj)) + ")"
     return f"{type(obj).__name__}:{obj!r}"
+
+
+def _fingerprints(objs) -> list[str]:
+    """``_fingerprint`` of each object, computed once per distinct object (a network of 10⁵ copies
+    shares a few spec objects; the recursive text costs ~0.5 ms each).  The memo lives for one call
+    while ``objs`` keeps every object alive, so an ``id`` is never reused within it."""
+    memo: dict[int, str] = {}
+    return [memo[id(o)] if id(o) in memo else memo.setdefault(id(o), _fingerprint(o)) for o in objs]
 
 
 @dataclass(frozen=True, eq=False)
@@ -436,13 +528,37 @@ class Network:
         that ``dbsynth verify`` notices a changed model without rebuilding anything.
         """
         h = hashlib.sha256()
-        for s in self.systems:
-            W = self.W(s.name) if s.p else None
-            h.update(f"{s.name}|{s.structural_key(W)}|{self.couplings[s.name]}|".encode())
-            h.update(_fingerprint(self.specs.get(s.name)).encode())
+        fps = _fingerprints([self.specs.get(n) for n in self.names])
+        for s, key, fp in zip(self.systems, self.structural_keys, fps):
+            h.update(f"{s.name}|{key}|{self.couplings[s.name]}|".encode())
+            h.update(fp.encode())
         if self.time_unit != "s":
             h.update(f"|time_unit:{self.time_unit}".encode())
         return h.hexdigest()
+
+    @cached_property
+    def structural_keys(self) -> tuple[str, ...]:
+        """``structural_key(W'_i)`` of every system, in network order, each distinct one computed once.
+
+        Systems whose fields are the *same objects* (copies from :meth:`ControlSystem.renamed`) and whose
+        couplings read the same components of the same X' objects share one computation; anything else
+        is hashed on its own, so equal keys still mean equal content, never merely equal identity."""
+        import dataclasses
+
+        from operator import attrgetter
+
+        memo: dict = {}
+        out = []
+        fields = attrgetter(*[f.name for f in dataclasses.fields(ControlSystem) if f.name not in ("name", "fn")])
+        by = self._by_name  # type: ignore[attr-defined]
+        for s in self.systems:
+            cpl = self.couplings[s.name]
+            ident = (tuple(map(id, fields(s))), tuple((id(by[j].X), k) for j, k in cpl))
+            key = memo.get(ident)
+            if key is None:
+                key = memo[ident] = s.structural_key(self.W(s.name) if s.p else None)
+            out.append(key)
+        return tuple(out)
 
     def validate(self) -> None:
         """Finite-ness of every f on its X'×U'×W' (raises :class:`ModelError`)."""
@@ -450,10 +566,19 @@ class Network:
             s.check_finite(self.W(s.name))
 
     def edges(self) -> np.ndarray:
-        """Array ``(E, 2)`` of ``(i, j)`` index pairs, j ∈ N(i)."""
-        idx = {n: k for k, n in enumerate(self.names)}
-        out = [(idx[s.name], idx[j]) for s in self.systems for j in self.neighbours(s.name)]
-        return np.array(out, dtype=np.int64).reshape(-1, 2)
+        """Array ``(E, 2)`` of ``(i, j)`` index pairs, j ∈ N(i) (read-only, computed once)."""
+        return self._edges
+
+    @cached_property
+    def _edges(self) -> np.ndarray:
+        # every coupling entry as (i, j), then the first appearance of each pair in w_i's order
+        idx = self._index
+        pairs = np.array([(k, idx[j]) for k, s in enumerate(self.systems) for j, _ in self.couplings[s.name]],
+                         dtype=np.int64).reshape(-1, 2)
+        _, first = np.unique(pairs[:, 0] * max(1, len(self.systems)) + pairs[:, 1], return_index=True)
+        out = pairs[np.sort(first)]
+        out.setflags(write=False)
+        return out
 
     # -- composition (Sec. V-A) ---------------------------------------------------------------------
     def compose(self, subset: Iterable[str], name: str | None = None) -> tuple[ControlSystem, tuple[Coupling, ...]]:
@@ -466,6 +591,16 @@ class Network:
         if not subset:
             raise ModelError("compose: the subset I' is empty")
         members = [self[n] for n in subset]
+        seen: set = set()
+        for k, s in enumerate(members):  # copies from ControlSystem.renamed share symbols: give them fresh ones
+            ids = {v.element_hash() for v in ca.symvar(ca.vertcat(s.x, s.u, s.w))}
+            if ids & seen:
+                z = ca.vertcat(s.x, s.u, s.w)
+                x_, u_, w_ = (ca.SX.sym(f"{c}_{s.name}", d) for c, d in (("x", s.n), ("u", s.m), ("w", s.p)))
+                f_ = ca.substitute(s.f, z, ca.vertcat(x_, u_, w_))
+                s = members[k] = ControlSystem(s.name, x_, u_, w_, f_, s.X, s.U, inputs=s.inputs)
+            seen |= {v.element_hash() for v in ca.symvar(ca.vertcat(s.x, s.u, s.w))}
+        by = {s.name: s for s in members}
         inside = set(subset)
         ext: list[Coupling] = []
         ext_sym: list[ca.SX] = []
@@ -474,7 +609,7 @@ class Network:
             repl = []
             for j, k in self.couplings[s.name]:
                 if j in inside:
-                    repl.append(self[j].x[k])
+                    repl.append(by[j].x[k])
                 else:
                     if (j, k) not in ext:
                         ext.append((j, k))
@@ -487,6 +622,15 @@ class Network:
         X = Box(np.concatenate([s.X.lower for s in members]), np.concatenate([s.X.upper for s in members]))
         U = Box(np.concatenate([s.U.lower for s in members]), np.concatenate([s.U.upper for s in members]))
         w = ca.vertcat(*ext_sym) if ext_sym else ca.SX(0, 1)
+        finite = [s.inputs is not None for s in members]
+        if any(finite) and not all(finite):
+            raise ModelError(f"compose: {[s.name for s, f in zip(members, finite) if f]} have finite input sets and "
+                             f"{[s.name for s, f in zip(members, finite) if not f]} input boxes — the composition's "
+                             "input set would be neither; give every member inputs= or none")
+        points = None
+        if all(finite):  # the product of the members' finite sets, C-order over the members
+            grids = np.meshgrid(*[np.arange(s.inputs.shape[0]) for s in members], indexing="ij")
+            points = np.hstack([s.inputs[g.ravel()] for s, g in zip(members, grids)])
         sys = ControlSystem(name or "+".join(subset), ca.vertcat(*[s.x for s in members]),
-                            ca.vertcat(*[s.u for s in members]), w, ca.vertcat(*fs), X, U)
+                            ca.vertcat(*[s.u for s in members]), w, ca.vertcat(*fs), X, U, inputs=points)
         return sys, tuple(ext)

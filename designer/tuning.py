@@ -3,7 +3,8 @@ r"""Automatic choice of τ, ε_i, ω_i, η_i (Cor. 1 for all subsystems at once)
 For a fixed τ the conditions are: the η bound of Cor. 1 with ``‖ε̃_i‖∞ = max_{j∈N(i)} ε_j`` (an
 epigraph variable per subsystem); surjectivity ``η ≤ αε/ᾱ``; the reach-avoid target surviving the
 deflation, ``ε_i + η_i ≤ frac·inradius∞(R_i ∩ B_i ∩ X'_i)`` (the ε-deflated target keeps an ∞-ball
-of radius η, so it contains a grid point); the user's input cap (``|U'|/2ω + 1 ≤ max_inputs``); an
+of radius η, so it contains a grid point); the user's input cap (``|U'|/2ω + 1 ≤ max_inputs``; a
+subsystem with a finite input set has ω = 0 and K inputs instead, :func:`_input_count`); an
 optional ε cap.  The objective is the predicted number of transitions summed over *distinct*
 subsystems.  Per pair the post holds the grid points within η of a box of radius r (the coupling's
 spread over τ: ``|Γ_w| w_r``, or ``∫₀^τ|e^{As}E|ds · w_r`` for the robust coupling), about
@@ -363,12 +364,12 @@ def _groups(cert: Certification) -> np.ndarray:
     rooms with different targets need two controllers (the certificate, which depends only on the
     model, is still computed once).
     """
-    from .model import _fingerprint
+    from .model import _fingerprints
 
     net = cert.network
     uniq: dict = {}
-    return np.array([uniq.setdefault((s.key, _fingerprint(net.specs.get(n))), len(uniq))
-                     for s, n in zip(cert.subsystems, net.names)])
+    fps = _fingerprints([net.specs.get(n) for n in net.names])  # once per distinct spec object
+    return np.array([uniq.setdefault((s.key, fp), len(uniq)) for s, fp in zip(cert.subsystems, fps)])
 
 
 def _spread(cert: Certification, i: int, tau: float, coupling: str) -> np.ndarray:
@@ -430,7 +431,7 @@ class _FixedTauProgram:
         self.g = cp.Parameter(G, pos=True)
         self.psiI = cp.Parameter(G, pos=True)
         self.cons = cons = []
-        nb_pairs = {(int(groups[i]), int(groups[j])) for i, j in net.edges()}
+        nb_pairs = set(map(tuple, np.unique(groups[net.edges()], axis=0).tolist()))  # (group, group) once
         if coupling == "grid":
             for a_, b_ in nb_pairs:
                 cons.append(t[a_] >= eps[b_])
@@ -440,8 +441,11 @@ class _FixedTauProgram:
         for gi, i in enumerate(rows):
             s = net.systems[i]
             c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
-            # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint)
-            lhs = c["gamma"] * eta[gi] + c["sigma_u"] * self.g[gi] * om[gi]
+            # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint);
+            # a finite input set has ω = 0 (no σ_u·ω term, :func:`_input_count`): its ω variable is pinned to 1
+            # and reported as 0
+            finite = _is_finite(s)
+            lhs = c["gamma"] * eta[gi] + (0 if finite else c["sigma_u"] * self.g[gi] * om[gi])
             if coupling == "grid" and c[opts.psi] > 0:
                 lhs = lhs + self.psiI[gi]
             if coupling == "grid" and c["sigma_d"] > 0 and any(a_ == gi for a_, _ in nb_pairs):
@@ -452,13 +456,17 @@ class _FixedTauProgram:
             if math.isfinite(room[gi]):
                 cons.append(eps[gi] + eta[gi] <= opts.target_fraction * room[gi])
             wU = 2 * s.U.radius
-            cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
+            if finite:
+                cons += [om[gi] >= 1.0, om[gi] <= 1.0]
+            else:
+                cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
             if opts.epsilon_max is not None:
                 cons.append(eps[gi] <= opts.epsilon_max)
             if opts.eta_max is not None:
                 cons.append(eta[gi] <= opts.eta_max)
             # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
-            n, m = s.n, s.m
+            # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly)
+            n, m = s.n, (0 if finite else s.m)
             for j in range(len(pattern[gi])):
                 if pattern[gi][j]:
                     par = cp.Parameter(pos=True)
@@ -476,7 +484,8 @@ class _FixedTauProgram:
             poly = np.array([1.0])
             for rk in r:
                 poly = np.convolve(poly, [2.0, rk])
-            out.append(float(np.prod(s.X.radius) * np.prod(s.U.radius)) * poly)
+            inputs = s.inputs.shape[0] if _is_finite(s) else np.prod(s.U.radius)  # × ω^{-m} in the program
+            out.append(float(np.prod(s.X.radius) * inputs) * poly)
         return out
 
     def solve(self, tau: float, polys):
@@ -553,7 +562,7 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
         if math.isfinite(room_cap) and room_cap <= (opts.epsilon_max or np.inf):
             capped[i] = room[gi]
         eps_g.append(cap if math.isfinite(cap) else float(2 * s.X.radius.max()))
-        om_g.append(float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1)))
+        om_g.append(0.0 if _is_finite(s) else float(2 * s.U.radius.max()) / (2 * (opts.max_inputs - 1)))
     eps, om = np.array(eps_g)[groups], np.array(om_g)[groups]
     eb = eta_bound(arrays, net.names, net.edges(), tau=tau, epsilon=eps, omega=om,
                    intersample=opts.intersample, psi_key=opts.psi, coupling=coupling)
@@ -694,6 +703,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     binding_g = {}
     for k, gi in enumerate(crow):
         eps_g[gi], om_g[gi], eta_g[gi] = eps_c[k], om_c[k], eta_c[k]
+        if _is_finite(net.systems[rows[gi]]):
+            om_g[gi] = 0.0   # the program's pinned ω: a finite input set has no input mismatch
         binding_g[gi] = binding_c[k]
     for gi in grow:
         eta_g[gi], om_g[gi], binding_g[gi] = _growth_grid(net.systems[rows[gi]], room[gi], options)
@@ -716,7 +727,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     for gi, i in enumerate(rows):
         s = net.systems[i]
         n_states = s.X.grid_size(eta[i])
-        n_inputs = s.U.spanning_size(om[i])  # input grids include their bounds (closedloop)
+        n_inputs = _input_count(s, om[i])  # input grids include their bounds; finite sets: K (closedloop)
         r = _spread(cert, i, tau, coupling)
         if is_growth[i]:  # the post of the whole cell: + |Φ|η (affine), ≈ e^{Lτ}η (nonlinear)
             r = r + _cell_growth(cert, i, tau) * eta[i]
@@ -762,6 +773,30 @@ def _predicted_bytes(n: int, pairs: int) -> int:
     return pairs * ((2 * n * 2 + 1) + (4 * 2 ** n + 4 + 1) + (1 + 4 + 2 * n * 2))
 
 
+def _is_finite(s) -> bool:
+    """Does subsystem ``s`` have a finite input set (``ControlSystem(..., inputs=...)``)?"""
+    return getattr(s, "inputs", None) is not None
+
+
+def _input_count(s, omega: float) -> int:
+    r"""The abstraction's number of inputs of subsystem ``s`` at ω (what ``Grid.for_inputs`` builds).
+
+    *Finite input sets have ω = 0, soundly.*  ω is the covering radius of the input lattice: in
+    Cor. 1 it bounds the mismatch ‖u − û‖ between a real input u ∈ U' and the abstract input û that
+    stands for it, entering the Lyapunov decrease as σ_u·ω.  With ``inputs=`` the real system's input
+    set *is* the K points, and the abstraction's inputs are the same K points, so each real input is
+    its own abstract input: u = û, ‖u − û‖ = 0.  In particular, in the direction the closed loop uses
+    (controller refinement: the controller picks û from the abstraction and applies u := û to the
+    plant, :mod:`abstraction.closedloop`), the comparison lemma runs with ``V̇ ≤ −λV + σ_d‖ε̃‖ + ψt``
+    and no input term, so Cor. 1 at ω = 0 keeps the relation; the certificate's constants hold on
+    U' ⊇ the points, hence on the points.  (The growth-bound relation never uses ω: feedback
+    refinement applies the abstract input itself too.)  The size objective's Π|U'_l|/2ω becomes K.
+    """
+    if _is_finite(s):
+        return int(s.inputs.shape[0])
+    return s.U.spanning_size(omega)
+
+
 def _cell_growth(cert: Certification, i: int, tau: float) -> np.ndarray:
     """Per axis, the factor g with post radius ≈ g·η from the cell alone: ``|Φ|·1`` (affine, exact) or
     ``e^{Lτ}`` with L = max‖∂f/∂x‖∞ over the Jacobian enclosure (nonlinear; a size estimate only)."""
@@ -779,15 +814,19 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
     """(η, ω, binding) of a growth-bound subsystem: no ε and no Cor. 1 condition, so the grid is set by
 
     * ω: ``min(growth_inputs, max_inputs)`` input points on the widest input axis (the bounds included);
+      a finite input set keeps its K points, ω = 0;
     * η: the cubic cell that gives ``growth_pairs`` (state, input) pairs, refined where the spec needs
       it — the target must keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
       (then the η-deflated target contains a grid point) — and coarsened to fit ``memory_budget``;
       a target too small for the budget is refused here, naming both.
     """
-    k = max(2, min(options.growth_inputs, options.max_inputs))
-    wU = 2 * s.U.radius
-    om = float(wU.max()) / (2 * (k - 1)) if wU.max() > 0 else 1.0
-    n_in = s.U.spanning_size(om)
+    if _is_finite(s):  # the given modes: no ω to choose, growth_inputs does not apply
+        om = 0.0
+    else:
+        k = max(2, min(options.growth_inputs, options.max_inputs))
+        wU = 2 * s.U.radius
+        om = float(wU.max()) / (2 * (k - 1)) if wU.max() > 0 else 1.0
+    n_in = _input_count(s, om)
     width = 2 * s.X.radius
     live = width > 0
     states = max(1.0, options.growth_pairs / n_in)
