@@ -98,6 +98,39 @@ def check_specs(network: Network) -> None:
                         "(use safe as the target too for a pure safety spec)")
 
 
+def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 256, seed: int = 0) -> tuple[int, int]:
+    """A sampled test on the *real* system, independent of any abstraction: from how many of ``samples``
+    points of R ∩ B ∩ X' does some input of the grid keep the trajectory in B ∩ X' for one period (RK4,
+    32 sub-steps, w constant at the centre and the corners of W', all of them)?  Returns (found, tried).
+    None found is evidence — not proof — that the spec is infeasible for the real system itself (the
+    target lies where the dynamics cannot be held inside B), whatever the abstraction."""
+    from designer.integrate import rk4
+    from designer.spec import BoxSet
+
+    rng = np.random.default_rng(seed)
+    box = BoxSet(sysm.X.lower, sysm.X.upper)
+    region = spec.safe & box
+    goal = spec.target & region
+    pts = sysm.X.sample(rng, 64 * samples)
+    pts = pts[goal.contains(pts)][:samples]
+    if pts.shape[0] == 0:
+        return 0, 0
+    U = inputs.points()
+    k, M = pts.shape[0], U.shape[0]
+    X = np.repeat(pts, M, axis=0)
+    Us = np.tile(U, (k, 1))
+    wpts = [np.zeros(0)] if W is None else [W.center, W.lower, W.upper]
+    ok = np.ones(k * M, bool)
+    for w in wpts:
+        Ws = np.broadcast_to(w, (X.shape[0], w.size))
+
+        def each(Y):
+            ok[:] &= region.contains(Y)
+
+        rk4(sysm.fn_batch, X, Us, Ws, tau, 32, each=each)
+    return int(ok.reshape(k, M).any(1).sum()), k
+
+
 def diagnose_domain(loc) -> str:
     """Why a distinct subsystem's winning domain is small, with the numbers (one phrase).
 
@@ -217,7 +250,17 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             for loc in ctrls.distinct:
                 frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
                 if frac < options.min_domain_fraction:
-                    small.append(f"{loc.name} ({frac:.1%}; {diagnose_domain(loc)})")
+                    why = diagnose_domain(loc)
+                    if isinstance(loc.spec, ReachAvoid):
+                        i = network.index(loc.name)
+                        sysm = network.systems[i]
+                        found, tried = real_system_can_stay(sysm, loc.spec, network.W(loc.name) if sysm.p
+                                                            else None, design.tau, loc.inputs)
+                        if tried and found == 0:
+                            why = (f"the spec looks infeasible for the real system: from none of {tried} sampled "
+                                   f"target states does any input keep it safe for one period (τ = "
+                                   f"{design.tau:.3g}); {why}")
+                    small.append(f"{loc.name} ({frac:.1%}; {why})")
         if not small:
             return cert, design, ctrls, log
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)

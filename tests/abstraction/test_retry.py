@@ -49,3 +49,21 @@ def test_diagnosis_names_the_stage_that_loses_the_states():
     inv[np.flatnonzero(inv)[::2]] = False
     t = diagnose_domain(replace(loc, controller=replace(loc.controller, invariant=inv)))
     assert "can stay inside it" in t and "cells wide" in t
+
+
+def test_real_system_test_tells_an_infeasible_spec_from_a_feasible_one():
+    import casadi as ca
+
+    from abstraction.grid import Grid
+    from abstraction.pipeline import real_system_can_stay
+    from designer import Box, BoxSet, ControlSystem, ReachAvoid
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    drift = ControlSystem("drift", x, u, ca.SX.sym("w", 0), 1 + 0.1 * u, Box([0], [10]), Box([-1], [1]))
+    spec = ReachAvoid(BoxSet([4.5], [5]), BoxSet([0], [5.2]))
+    inputs = Grid.spanning(drift.U.lower, drift.U.upper, np.array([0.1]))
+    found, tried = real_system_can_stay(drift, spec, None, 1.0, inputs)
+    assert tried > 100 and found == 0                  # moving right at ≥ 0.9: B is left within τ = 1
+    stable = ControlSystem("stable", x, u, ca.SX.sym("w", 0), -x + u, Box([0], [10]), Box([-1], [1]))
+    found, tried = real_system_can_stay(stable, spec, None, 1.0, inputs)
+    assert found == tried > 100                        # u = x-ish holds it: every sampled state can stay
