@@ -320,7 +320,7 @@ def _resolve_scale_out(opts, scale: dict, cfg: dict | None):
 
 
 def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None = None,
-         log_json: Path | None = None, run_opts: dict, tuning_opts: dict):
+         log_json: Path | None = None, run_opts: dict, tuning_opts: dict, certify_opts: dict | None = None):
     from .config import build_options, load_config, parse_bytes
     from .outdir import check_out_dir, staged_output
 
@@ -336,11 +336,15 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         raise CliError(f"--min-domain must be in [0, 1), got {run_opts['min_domain_fraction']}")
     if tuning_opts.get("coupling") not in (None, "auto", "grid", "robust"):
         raise CliError(f"--coupling must be auto, grid or robust, got {tuning_opts['coupling']!r}")
+    certify_opts = dict(certify_opts or {})
+    if certify_opts.get("relation") not in (None, "auto", "bisimulation", "growth"):
+        raise CliError(f"--relation must be auto, bisimulation or growth, got {certify_opts['relation']!r} — auto "
+                       "uses the growth-bound relation where no δ-ISS certificate exists")
     if run_opts.get("memory_budget") is not None:
         run_opts["memory_budget"] = parse_bytes(run_opts["memory_budget"], what="--memory-budget")
         tuning_opts["memory_budget"] = run_opts["memory_budget"]
     cfg = load_config(config) if config is not None else None
-    opts = build_options(cfg, run=run_opts, tuning=tuning_opts)
+    opts = build_options(cfg, run=run_opts, tuning=tuning_opts, certify=certify_opts)
     opts = _resolve_scale_out(opts, scale, cfg)  # before any work: the cache dir, the scheduler's address
     out_abs = check_out_dir(out, force=force)  # before any work
     if log_json is not None:
@@ -348,7 +352,7 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
     t0 = time.perf_counter()
     net = load_model(model, pairs)
     meta = {"model": model or DEFAULT_MODEL, "model_cwd": os.getcwd(), "pairs": pairs, "runs": opts.runs,
-            "seed": opts.seed,
+            "seed": opts.seed, "relation": opts.certify.relation,  # `verify --rebuild` certifies alike
             "max_inputs": opts.tuning.max_inputs, "config": None if config is None else str(config),
             "command": "run" if stop_after == "verify" else "design", "model_key": net.content_key()}
     with staged_output(out, force=force, manifest={"command": meta["command"], "model": meta["model"]}) as stage:
@@ -409,6 +413,8 @@ _ETA = typer.Option(None, "--eta-max", help="cap on every η (state grid radius)
 _MAXIN = typer.Option(None, "--max-inputs", help="cap on input grid points per input axis (>= 2; sets ω)")
 _MEM = typer.Option(None, "--memory-budget", help="largest abstraction allowed, e.g. 4GiB or 512M (default 12GiB)")
 _COUPLING = typer.Option(None, "--coupling", help="auto (default), grid (the paper's Cor. 1) or robust")
+_RELATION = typer.Option(None, "--relation", help="auto (default: bisimulation where a δ-ISS certificate exists, "
+                         "else the growth-bound relation), bisimulation (refuse without a certificate) or growth")
 _LOGJSON = typer.Option(None, "--log-json", help="also write progress as JSON lines to this file")
 
 
@@ -427,6 +433,7 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
             max_inputs: Optional[int] = _MAXIN,
             memory_budget: Optional[str] = _MEM,
             coupling: Optional[str] = _COUPLING,
+            relation: Optional[str] = _RELATION,
             min_domain: Optional[float] = typer.Option(None, "--min-domain", help="retry when a winning domain "
                                                        "covers less than this fraction of its safe set (default 0.2)"),
             runs: Optional[int] = typer.Option(None, help="closed-loop simulation runs per subsystem"),
@@ -451,7 +458,8 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
                                 "memory_budget": memory_budget, "workers": workers, "scheduler": scheduler,
                                 "cache": None if cache is None else str(cache), "no_cache": no_cache},
                       tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
-                                   "max_inputs": max_inputs, "coupling": coupling})
+                                   "max_inputs": max_inputs, "coupling": coupling},
+                      certify_opts={"relation": relation})
     cl = res.closed_loop
     typer.echo(res.certification.table())
     sg = res.certification.smallgain
@@ -475,7 +483,8 @@ def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth
                out: Path = _OUT, force: bool = _FORCE, config: Optional[Path] = _CONFIG,
                tau: Optional[str] = _TAU, epsilon_max: Optional[float] = _EPS, eta_max: Optional[float] = _ETA,
                max_inputs: Optional[int] = _MAXIN, memory_budget: Optional[str] = _MEM,
-               coupling: Optional[str] = _COUPLING, log_json: Optional[Path] = _LOGJSON) -> None:
+               coupling: Optional[str] = _COUPLING, relation: Optional[str] = _RELATION,
+               log_json: Optional[Path] = _LOGJSON) -> None:
     """Certify and tune only: the Design (τ, ε, ω, η, predicted sizes) and its report; nothing is built.
 
     `run` may still lower τ afterwards, when a winning domain comes out too small.
@@ -483,7 +492,8 @@ def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth
     res, final = _run(model, pairs, out, "tune", force, config=config, log_json=log_json,
                       run_opts={"memory_budget": memory_budget, "no_cache": True},
                       tuning_opts={"tau_range": _parse_tau(tau), "epsilon_max": epsilon_max, "eta_max": eta_max,
-                                   "max_inputs": max_inputs, "coupling": coupling})
+                                   "max_inputs": max_inputs, "coupling": coupling},
+                      certify_opts={"relation": relation})
     typer.echo(res.certification.table())
     typer.echo(res.design.table())
     typer.echo(res.design.status)
@@ -569,13 +579,13 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     import numpy as np
 
     from abstraction.closedloop import simulate, synthesize_network
-    from designer.certify import certify
+    from designer.certify import CertifyOptions, certify
     from designer.conditions import eta_bound
     from designer.tuning import Design, _groups
 
     meta, d = rep["meta"], rep["design"]
     net = _load_recorded_model(meta)
-    cert = certify(net)
+    cert = certify(net, options=CertifyOptions(relation=meta.get("relation", "auto")))
     groups = _groups(cert)
     par = d["subsystems"]
     rows = {int(groups[net.index(n)]): n for n in par}

@@ -14,8 +14,10 @@ Top-level keys are ``RunOptions`` fields; the tables ``[tuning]`` and ``[certify
     max_inputs = 41
     coupling = "robust"
 
-Unknown keys, wrong types and values the options reject are one error each, naming the key, the
-value and what is allowed.  Command-line options override the file.
+Unknown keys are one error that lists every unknown key of the file (with the valid keys of each
+section); wrong types and values the options reject are one error each, naming the key, the value and
+what is allowed.  Command-line options override the file (``--relation`` the ``[certify]`` table's
+``relation``).
 """
 
 from __future__ import annotations
@@ -84,8 +86,33 @@ def _coerce(cls, name: str, value, where: str):
     raise ConfigError(f"{where}{name} = {value!r}: expected {t}".replace("typing.", ""))
 
 
+def _fields(cls, skip=()) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)} - set(skip)
+
+
+def _unknown(path, sections) -> None:
+    """One error naming every unknown key of the file, so a file with several typos is fixed in one go.
+
+    ``sections``: ``(cls, table, label, skip)`` with label ``""`` (top level) or e.g. ``"[tuning] "``.  One
+    unknown key keeps the one-key form ``FILE: [tuning] key: unknown option — valid keys are …``."""
+    found = []
+    for cls, table, label, skip in sections:
+        fields = _fields(cls, skip)
+        bad = [k for k in table if k not in fields]
+        if bad:
+            found.append((label, bad, sorted(fields)))
+    if not found:
+        return
+    if len(found) == 1 and len(found[0][1]) == 1:
+        label, bad, fields = found[0]
+        raise ConfigError(f"{path}: {label}{bad[0]}: unknown option — valid keys are {', '.join(fields)}")
+    keys = ", ".join(f"{label}{k}" for label, bad, _ in found for k in bad)
+    valid = "; ".join(f"{label.strip() or 'top level'}: {', '.join(fields)}" for label, _, fields in found)
+    raise ConfigError(f"{path}: unknown options {keys} — valid keys are ({valid})")
+
+
 def _make(cls, table: dict, where: str, skip=()):
-    fields = {f.name for f in dataclasses.fields(cls)} - set(skip)
+    fields = _fields(cls, skip)
     kw = {}
     for k, v in table.items():
         if k not in fields:
@@ -115,13 +142,16 @@ def load_config(path: Path) -> dict:
     certify = raw.pop("certify", {})
     if not isinstance(tuning, dict) or not isinstance(certify, dict):
         raise ConfigError(f"--config {path}: 'tuning' and 'certify' must be tables ([tuning], [certify])")
+    _unknown(path, [(RunOptions, raw, "", ("tuning", "certify")), (TuningOptions, tuning, "[tuning] ", ()),
+                    (CertifyOptions, certify, "[certify] ", ("lyapunov", "bounds", "P"))])
     return {"run": _make(RunOptions, raw, f"{path}: ", skip=("tuning", "certify")),
             "tuning": _make(TuningOptions, tuning, f"{path}: [tuning] "),
             "certify": _make(CertifyOptions, certify, f"{path}: [certify] ", skip=("lyapunov", "bounds", "P"))}
 
 
-def build_options(config: dict | None, *, run: dict, tuning: dict):
-    """RunOptions from the file's values overridden by the command line's (``None`` = not given)."""
+def build_options(config: dict | None, *, run: dict, tuning: dict, certify: dict | None = None):
+    """RunOptions from the file's values overridden by the command line's (``None`` = not given);
+    ``certify``: command-line ``CertifyOptions`` fields (e.g. ``relation`` from ``--relation``)."""
     from designer.certify import CertifyOptions
     from designer.tuning import TuningOptions
 
@@ -134,7 +164,7 @@ def build_options(config: dict | None, *, run: dict, tuning: dict):
         t["memory_budget"] = r["memory_budget"]  # one budget: the tuner refuses what synthesis could not build
     try:
         topt = TuningOptions(**t)
-        copt = CertifyOptions(**config["certify"])
+        copt = CertifyOptions(**{**config["certify"], **{k: v for k, v in (certify or {}).items() if v is not None}})
         return RunOptions(certify=copt, tuning=topt, **r)
     except ValueError as exc:  # the options' own validation: one line naming the field
         raise ConfigError(str(exc).splitlines()[0]) from None

@@ -93,7 +93,8 @@ class GameController:
     def status(self) -> str:
         if self.domain_size == 0:
             return (f"{self.name}: the {self.kind} winning domain is empty — the abstract spec is unsatisfiable on "
-                    "this grid (refine eta/omega, shrink epsilon, or enlarge the regions)")
+                    "this grid (refine η/ω: eta_max/max_inputs, --eta-max/--max-inputs; shrink ε: epsilon_max, "
+                    "--epsilon-max; or enlarge the regions)")
         return (f"{self.name}: {self.domain_size} winning states ({self.kind}), max {int(self.steps.max())} steps "
                 "between visits" if self.kind in ("recurrence", "buchi") else
                 f"{self.name}: {self.domain_size} winning states ({self.kind}), max {int(self.steps.max())} steps")

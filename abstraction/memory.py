@@ -239,5 +239,6 @@ def check_budget(plan: MemoryPlan, budget: int, *, what: str = "the run") -> Non
         who = (f"; largest: {big[0]!r} with {z['states']} states × {z['inputs']} inputs "
                f"({(z['persistent'] + z['synthesis']) / _MiB:.0f} MiB for its arrays and synthesis)")
     raise SizeError(f"{what} would need {plan.peak / 2**30:.2f} GiB at its peak ({plan.peak_stage}) > "
-                    f"--memory-budget {budget / 2**30:.2f} GiB{who} — raise --memory-budget, lower --max-inputs, "
+                    f"memory_budget {budget / 2**30:.2f} GiB{who} — raise memory_budget (--memory-budget), lower "
+                    "max_inputs (--max-inputs), "
                     "or give the spec more room (larger target and safe sets let ε and η grow)")

@@ -283,7 +283,8 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
         why = f"; the paper's coupling mode is out too: {grid_reason}"
     raise DesignInfeasible(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
                            f"after {attempt} retries ({last_error}){why} — enlarge the target/safe sets, allow more "
-                           "inputs (--max-inputs), or lower RunOptions.min_domain_fraction")
+                           "inputs (TuningOptions.max_inputs, --max-inputs), or lower RunOptions.min_domain_fraction "
+                           "(--min-domain)")
 
 
 def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,

@@ -81,7 +81,8 @@ class Controller:
     def status(self) -> str:
         if self.domain_size == 0:
             return (f"{self.name}: the winning domain is empty — the abstract spec is unsatisfiable on this grid "
-                    "(refine eta/omega, shrink epsilon, or enlarge the target)")
+                    "(refine η/ω: eta_max/max_inputs, --eta-max/--max-inputs; shrink ε: epsilon_max, --epsilon-max; "
+                    "or enlarge the target)")
         return f"{self.name}: {self.domain_size} winning states, max {int(self.steps.max())} steps"
 
     def admissible_inputs(self, state: int) -> np.ndarray:

@@ -321,7 +321,7 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
         raise SizeError(
             f"system {system.name!r}: the abstraction and its synthesis need {need / 2**30:.2f} GiB for "
             f"{size['pairs']:.3g} (state, input) pairs > memory_budget {options.memory_budget / 2**30:.2f} GiB — "
-            "coarsen eta/omega or raise the budget"
+            "coarsen η/ω or raise the budget (memory_budget, --memory-budget)"
         )
     n_slices = size["slices"]
     # one representative state per slice: index 0 along relative axes.  Slice s is the C-order ravel of

@@ -343,15 +343,16 @@ def _edge(tau: float, rng: tuple[float, float], src: str, options: "TuningOption
         return None, None  # τ fixed by the user
     if tau <= lo * (1 + 1e-9):
         return (f"τ = {tau:.4g} {unit} is the lower end of the {what} range {shown}: a smaller τ may give a "
-                f"smaller abstraction — widen TuningOptions.tau_range (e.g. ({lo / 10:.3g}, {hi:.3g}))"), None
+                f"smaller abstraction — widen TuningOptions.tau_range (--tau lo:hi, e.g. {lo / 10:.3g}:{hi:.3g})"), None
     if tau >= hi * (1 - 1e-9):
         if options.tau_cap is not None and hi >= options.tau_cap * (1 - 1e-12):
             return None, "tau_cap"
         if src == "derived":
             return None, "time scale"
         return (f"τ = {tau:.4g} {unit} is the upper end of the scanned range {shown}: a larger τ may give a "
-                f"smaller abstraction — widen TuningOptions.tau_range (e.g. ({lo:.3g}, {hi * 4:.3g})) or leave "
-                "it None to derive it from the dynamics; to cap τ on purpose, set TuningOptions.tau_cap instead"), None
+                f"smaller abstraction — widen TuningOptions.tau_range (--tau lo:hi, e.g. {lo:.3g}:{hi * 4:.3g}) or "
+                "leave it None (no --tau) to derive it from the dynamics; to cap τ on purpose, set "
+                "TuningOptions.tau_cap instead"), None
     return None, None
 
 
@@ -572,9 +573,11 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     terms = {labels[k]: float(eb.terms[k][i]) for k in labels}
     term = labels[eb.binding_term(i)]
     shown = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
-    hint = {"σ_u·ω": "allow more input grid points (max_inputs) or a smaller U'",
-            "σ_d·‖ε̃‖": "weaken the coupling, or use the robust coupling mode",
-            "ψ·τ": "lower τ's range, weaken the coupling, or use the robust coupling mode"}[term]
+    hint = {"σ_u·ω": "allow more input grid points (TuningOptions.max_inputs, --max-inputs), a smaller U', or a "
+                     "finite input set (ControlSystem(inputs=...): ω = 0)",
+            "σ_d·‖ε̃‖": "weaken the coupling, or use the robust coupling mode (coupling='robust', --coupling robust)",
+            "ψ·τ": "lower τ's range (tau_range, --tau lo:hi), weaken the coupling, or use the robust coupling mode "
+                   "(coupling='robust', --coupling robust)"}[term]
     largest = f"at its largest ε = {eps[i]:.3g}"
     if i in capped:  # ε is capped by the target's size: a larger target is a remedy too
         largest += (f" (ε + η may use {opts.target_fraction:g} of the target's ∞-inradius {capped[i]:.3g})")
@@ -674,7 +677,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         if options.coupling == "grid":
             raise DesignInfeasible(
                 f"coupling='grid' (Cor. 1) needs ε̃ and a small-gain row for every coupled subsystem, but {shown} "
-                "use the growth-bound relation (no δ-ISS certificate) — use coupling='robust' or 'auto'")
+                "use the growth-bound relation (no δ-ISS certificate) — use coupling='robust' or 'auto' "
+                "(--coupling robust|auto)")
         modes: tuple[str, ...] = ("robust",)
     else:
         modes = ("grid", "robust") if options.coupling == "auto" else (options.coupling,)
@@ -722,7 +726,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     cert_rows = ~is_growth
     if np.any(eta <= 0) or np.any(eta[cert_rows] > eb.eta[cert_rows]):
         raise DesignInfeasible("tuning produced η outside the Cor. 1 bound (numerical failure); "
-                               "narrow TuningOptions.tau_range")
+                               "narrow TuningOptions.tau_range (--tau lo:hi)")
     sizes, binding = {}, {}
     for gi, i in enumerate(rows):
         s = net.systems[i]
@@ -743,8 +747,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
                 s.name,
                 f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
                 f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — enlarge the "
-                "targets (larger ε and η become admissible), shrink X'/U', or raise --memory-budget (fewer inputs "
-                "raise ω and so force a finer η)")
+                "targets (larger ε and η become admissible), shrink X'/U', or raise memory_budget "
+                "(--memory-budget; fewer inputs raise ω and so force a finer η)")
     if not crow:
         objv = float(sum(sizes[net.names[rows[gi]]]["transitions"] for gi in grow))
         results[coupling] = ((tau, (objv,) + results[coupling][0][1][1:]), scan)
@@ -846,7 +850,8 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
                 f"subsystem {s.name!r} (growth-bound relation): cells small enough for its target (η ≤ {cap:.3g}) "
                 f"need {_predicted_bytes(s.n, s.X.grid_size(eta) * n_in) / 2**30:.1f} GiB > memory_budget "
                 f"{options.memory_budget / 2**30:.1f} GiB — enlarge the target, shrink X', use fewer inputs "
-                "(growth_inputs) or raise --memory-budget")
+                "(TuningOptions.growth_inputs, [tuning] growth_inputs in --config) or raise memory_budget "
+                "(--memory-budget)")
         eta *= 1.05
         why = "growth: η coarsened to fit memory_budget"
     return float(eta), float(om), why
