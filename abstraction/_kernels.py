@@ -241,9 +241,11 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
 
 
 def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
-                     has_allowed, alive, Z, hist, multi, lo, hi, cur):
-    """The pairs alive in Z₀: usable, box inside the grid and every cell of it in Z₀ (the raster scan
-    stops at the first cell outside).  ``hist[k, w]`` counts the alive pairs of width w on axis k."""
+                     has_allowed, alive, Z, table, pstrides, hist, multi, lo, hi, cur):
+    """The pairs alive in Z₀: usable, box inside the grid and every cell of it in Z₀ — the count of Z₀'s
+    cells in the box from the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front,
+    strides ``pstrides``) equals its volume: O(2ⁿ) per pair whatever the box size.  ``hist[k, w]``
+    counts the alive pairs of width w on axis k."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
@@ -256,27 +258,24 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                 continue
             if not _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi):
                 continue
-            cell = 0
+            vol = 1
             for k in range(n):
-                cur[k] = lo[k]
-                cell += lo[k] * strides[k]
-            ok = True
-            while True:
-                if not Z[cell]:
-                    ok = False
-                    break
-                k = n - 1
-                while k >= 0:
-                    cur[k] += 1
-                    cell += strides[k]
-                    if cur[k] <= hi[k]:
-                        break
-                    cell -= (hi[k] - lo[k] + 1) * strides[k]
-                    cur[k] = lo[k]
-                    k -= 1
-                if k < 0:
-                    break
-            if ok:
+                vol *= hi[k] - lo[k] + 1
+            cnt = 0
+            for b in range(1 << n):
+                idx = 0
+                neg = n
+                for k in range(n):
+                    if (b >> k) & 1:
+                        idx += (hi[k] + 1) * pstrides[k]
+                        neg -= 1
+                    else:
+                        idx += lo[k] * pstrides[k]
+                if neg & 1:
+                    cnt -= table[idx]
+                else:
+                    cnt += table[idx]
+            if cnt == vol:
                 alive[s, u] = True
                 for k in range(n):
                     hist[k, hi[k] - lo[k] + 1] += 1
@@ -448,8 +447,13 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     scratch = [np.zeros(n, np.int64) for _ in range(4)]
     alive = np.zeros((S, M), bool)
     hist = np.zeros((n, int(shape.max()) + 2), np.int64)
+    table = Z.reshape(tuple(shape)).astype(np.int64 if S >= 2**31 else np.int32)
+    for k in range(n):
+        np.cumsum(table, axis=k, out=table)
+    table = np.pad(table, [(1, 0)] * n).ravel()
     safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
-                 alive, Z, hist, *scratch)
+                 alive, Z, table, _strides(shape + 1), hist, *scratch)
+    del table
     W = _narrow_widths(hist, int(hist[0].sum()), quantile)
     itype = np.int32 if alive.size < 2**31 - 1 else np.int64
     lo_ptr = np.zeros(S + 1, np.int64)
