@@ -240,15 +240,29 @@ def reach_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
     return steps, choice, adm
 
 
+def _width_hist_py(lo_arr, hi_arr, valid, hist, step):
+    """``hist[k, w]``: the valid boxes of width w on axis k (clipped to the last bin) of every
+    ``step``-th slice (a sample: W only steers the work, any W gives the same fixed point)."""
+    last = hist.shape[1] - 1
+    for sl in range(0, lo_arr.shape[0], step):
+        for u in range(lo_arr.shape[1]):
+            if valid[sl, u]:
+                for k in range(lo_arr.shape[2]):
+                    w = hi_arr[sl, u, k] - lo_arr[sl, u, k] + 1
+                    hist[k, min(max(w, 0), last)] += 1
+
+
 def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
-                     has_allowed, alive, Z, table, pstrides, hist, multi, lo, hi, cur):
-    """The pairs alive in Z₀: usable, box inside the grid and every cell of it in Z₀ — the count of Z₀'s
-    cells in the box from the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front,
-    strides ``pstrides``) equals its volume: O(2ⁿ) per pair whatever the box size.  ``hist[k, w]``
-    counts the alive pairs of width w on axis k."""
+                     has_allowed, alive, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur):
+    """The pairs alive in Z₀ — usable, box inside the grid, and the count of Z₀'s cells in the box, from
+    the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front, strides ``pstrides``),
+    equals its volume: O(2ⁿ) per pair whatever the box size — counted for the worklist's index in the
+    same pass: a pair within ``W`` (per axis) into ``lo_ptr[c + 2]`` of its box's lower corner c, a wider
+    one into ``rev_ptr[c + 2]`` of every cell c of its box.  Returns the number of wide pairs."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
+    wide = 0
     for s in range(S):
         if not Z[s]:
             continue
@@ -259,8 +273,11 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
             if not _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi):
                 continue
             vol = 1
+            narrow = True
             for k in range(n):
                 vol *= hi[k] - lo[k] + 1
+                if hi[k] - lo[k] + 1 > W[k]:
+                    narrow = False
             cnt = 0
             for b in range(1 << n):
                 idx = 0
@@ -275,18 +292,38 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                     cnt -= table[idx]
                 else:
                     cnt += table[idx]
-            if cnt == vol:
-                alive[s, u] = True
-                for k in range(n):
-                    hist[k, hi[k] - lo[k] + 1] += 1
+            if cnt != vol:
+                continue
+            alive[s, u] = True
+            cell = 0
+            for k in range(n):
+                cur[k] = lo[k]
+                cell += lo[k] * strides[k]
+            if narrow:
+                lo_ptr[cell + 2] += 1
+                continue
+            wide += 1
+            while True:
+                rev_ptr[cell + 2] += 1
+                k = n - 1
+                while k >= 0:
+                    cur[k] += 1
+                    cell += strides[k]
+                    if cur[k] <= hi[k]:
+                        break
+                    cell -= (hi[k] - lo[k] + 1) * strides[k]
+                    cur[k] = lo[k]
+                    k -= 1
+                if k < 0:
+                    break
+    return wide
 
 
-def _safety_index_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
-                     lo_idx, rev_ptr, rev_idx, fill, multi, lo, hi, cur):
-    """Index the alive pairs for the worklist: a pair whose widths are ≤ ``W`` (per axis) is listed once,
-    under the cell of its box's lower corner (``lo_ptr``/``lo_idx``, CSR by cell); a wider one under every
-    cell of its box (``rev_ptr``/``rev_idx``, the exact reverse edges).  ``fill=False`` counts into
-    ``ptr[c + 1]``; ``fill=True`` writes the pair ids at ``ptr[c]`` (advanced)."""
+def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
+                    lo_idx, rev_ptr, rev_idx, multi, lo, hi, cur):
+    """Write the pair ids of the index counted by :func:`_safety_alive_py`: ``ptr[c + 1]`` (after the
+    prefix sum: the start of cell c) is advanced per entry, so that afterwards ``ptr[c]:ptr[c + 1]`` is
+    cell c's list — CSR without a copy of the pointers."""
     n = shape.size
     S = Z.size
     M = alive.shape[1]
@@ -307,18 +344,12 @@ def _safety_index_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                 cur[k] = lo[k]
                 cell += lo[k] * strides[k]
             if narrow:
-                if fill:
-                    lo_idx[lo_ptr[cell]] = p
-                    lo_ptr[cell] += 1
-                else:
-                    lo_ptr[cell + 1] += 1
+                lo_idx[lo_ptr[cell + 1]] = p
+                lo_ptr[cell + 1] += 1
                 continue
             while True:
-                if fill:
-                    rev_idx[rev_ptr[cell]] = p
-                    rev_ptr[cell] += 1
-                else:
-                    rev_ptr[cell + 1] += 1
+                rev_idx[rev_ptr[cell + 1]] = p
+                rev_ptr[cell + 1] += 1
                 k = n - 1
                 while k >= 0:
                     cur[k] += 1
@@ -413,13 +444,14 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
     return qt
 
 
-safety_alive = _kernel(_safety_alive_py)
-safety_index = _kernel(_safety_index_py)
+width_hist = _kernel(_width_hist_py)
+safety_alive = _kernel(_safety_alive_py, ret="i")
+safety_fill = _kernel(_safety_fill_py)
 safety_worklist = _kernel(_safety_worklist_py, ret="i")
 
 
 def _narrow_widths(hist: np.ndarray, total: int, quantile: float = 0.999) -> np.ndarray:
-    """Per axis the width W that ``quantile`` of the alive pairs do not exceed: pairs within W on every
+    """Per axis the width W that ``quantile`` of the valid boxes do not exceed: pairs within W on every
     axis are listed once (by lower corner), the rest get exact reverse edges.  A removed cell scans a
     window of ∏W lower corners, so W follows the bulk of the widths, not the widest outlier."""
     if total == 0:
@@ -445,28 +477,28 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     M = valid.shape[1]
     geo = (shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr)
     scratch = [np.zeros(n, np.int64) for _ in range(4)]
-    alive = np.zeros((S, M), bool)
+    # W from the widths of the valid boxes (a cheap pass over the slices), so that the alive pass can
+    # count the index in the same sweep
     hist = np.zeros((n, int(shape.max()) + 2), np.int64)
+    width_hist(lo_arr, hi_arr, valid, hist, max(1, lo_arr.shape[0] // (1 << 16)))
+    W = _narrow_widths(hist, int(hist[0].sum()), quantile)
+    alive = np.zeros((S, M), bool)
     table = Z.reshape(tuple(shape)).astype(np.int64 if S >= 2**31 else np.int32)
     for k in range(n):
         np.cumsum(table, axis=k, out=table)
     table = np.pad(table, [(1, 0)] * n).ravel()
-    safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
-                 alive, Z, table, _strides(shape + 1), hist, *scratch)
+    lo_ptr = np.zeros(S + 2, np.int64)
+    rev_ptr = np.zeros(S + 2, np.int64)
+    wide = safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
+                        alive, Z, table, _strides(shape + 1), W, lo_ptr, rev_ptr, *scratch)
     del table
-    W = _narrow_widths(hist, int(hist[0].sum()), quantile)
     itype = np.int32 if alive.size < 2**31 - 1 else np.int64
-    lo_ptr = np.zeros(S + 1, np.int64)
-    rev_ptr = np.zeros(S + 1, np.int64)
-    empty = np.empty(0, itype)
-    safety_index(*geo, alive, Z, W, lo_ptr, empty, rev_ptr, empty, False, *scratch)
     np.cumsum(lo_ptr, out=lo_ptr)
-    np.cumsum(rev_ptr, out=rev_ptr)
+    if wide:
+        np.cumsum(rev_ptr, out=rev_ptr)
     lo_idx = np.empty(int(lo_ptr[-1]), itype)
     rev_idx = np.empty(int(rev_ptr[-1]), itype)
-    lo_fill, rev_fill = lo_ptr[:-1].copy(), rev_ptr[:-1].copy()
-    safety_index(*geo, alive, Z, W, lo_fill, lo_idx, rev_fill, rev_idx, True, *scratch)
-    del lo_fill, rev_fill
+    safety_fill(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, *scratch)
     removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, np.zeros(S, np.int32),
                               np.empty(S, np.int64), *scratch, *[np.zeros(n, np.int64) for _ in range(2)])
     return alive, int(removed)

@@ -11,9 +11,12 @@ Cases (``--case NAME``, default ``dcdc``):
 * ``nl3d``: a 3-D nonlinear system (no translation invariance), 10⁶ states × 10 inputs, the derived
   sound Euler enclosure, a safety spec.
 
-One case prints its sizes, the time of each phase, the compute CPU after imports, the winning count
-and the peak RSS (VmHWM) of this process.  ``--threads T`` sets ``numba.set_num_threads``; ``--engine
-numpy`` uses the numpy posts instead of the compiled ones.  With
+One case prints its sizes, the time of each phase, the compute CPU after imports, the winning count,
+the synthesis time as a ratio to one numpy pass over an int32 array with one entry per transition
+(``synthesis_ratio``) and the peak RSS (VmHWM) of this process.  ``--threads T`` sets the kernels'
+thread count (``NUMBA_NUM_THREADS``, read by :mod:`abstraction._native` — importing numba to call
+``numba.set_num_threads`` would load numba, which the cached kernels avoid); ``--engine numpy`` uses
+the numpy posts instead of the compiled ones.  With
 ``--repeat K`` it re-runs itself K times per case and thread count (1 and 2) in fresh processes and
 prints the median whole-process wall time.
 """
@@ -123,10 +126,24 @@ def run(case: str = "dcdc") -> dict:
     ctrl = solve_safety(ab, safe)
     t3 = time.perf_counter()
     c3 = time.process_time()
+    transitions = ab.transition_count()
+    pass_s = numpy_pass_s(transitions)
     return {"case": case, "states": states.size, "inputs": inputs.size, "engine": ab.stats.get("engine", "?"),
-            "transitions": ab.transition_count(), "winning": ctrl.domain_size,
+            "transitions": transitions, "winning": ctrl.domain_size,
             "abstraction_s": t1 - t0, "spec_s": t2 - t1, "synthesis_s": t3 - t2, "compute_cpu_s": c3 - c0,
-            "import_s": t0 - T_START, "total_s": time.perf_counter() - T_START, "peak_rss_mib": vmhwm_mib()}
+            "import_s": t0 - T_START, "total_s": time.perf_counter() - T_START, "peak_rss_mib": vmhwm_mib(),
+            "numpy_pass_s": pass_s, "synthesis_ratio": (t3 - t2) / pass_s}
+
+
+def numpy_pass_s(transitions: int) -> float:
+    """Seconds of one numpy pass (a sum) over an int32 array with one entry per transition, in 4 M-entry
+    blocks so that the measurement does not raise the peak RSS (the same yardstick as benchmarks/vehicle.py)."""
+    block = np.ones(1 << 22, np.int32)
+    t = time.perf_counter()
+    for _ in range(transitions // block.size):
+        block.sum()
+    block[: transitions % block.size].sum()
+    return time.perf_counter() - t
 
 
 def _arg(name: str, default):
@@ -136,9 +153,9 @@ def _arg(name: str, default):
 if __name__ == "__main__":
     threads = _arg("--threads", 0)
     if threads:
-        import numba
+        import os
 
-        numba.set_num_threads(threads)
+        os.environ["NUMBA_NUM_THREADS"] = str(threads)
     if "--repeat" in sys.argv:
         k = _arg("--repeat", 3)
         cases = [_arg("--case", "")] if "--case" in sys.argv else list(CASES)
@@ -158,7 +175,8 @@ if __name__ == "__main__":
                 r = rows[-1]
                 print(f"{case:>9} threads={th}: whole process median {statistics.median(walls):.2f} s wall "
                       f"(min {min(walls):.2f}), compute {med('compute_cpu_s'):.3f} s CPU, abstraction "
-                      f"{med('abstraction_s'):.3f} s, synthesis {med('synthesis_s'):.3f} s, peak "
+                      f"{med('abstraction_s'):.3f} s, synthesis {med('synthesis_s'):.3f} s "
+                      f"({med('synthesis_ratio'):.1f}x one numpy pass), peak "
                       f"{max(float(x['peak_rss_mib']) for x in rows):.0f} MiB; {r['states']} states x {r['inputs']} "
                       f"inputs, {r['transitions']} transitions, {r['winning']} winning ({r['engine']})", flush=True)
     else:
