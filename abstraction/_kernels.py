@@ -253,7 +253,8 @@ def _width_hist_py(lo_arr, hi_arr, valid, hist, step):
 
 
 def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
-                     has_allowed, alive, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur):
+                     has_allowed, alive, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur, corners,
+                     parity):
     """The pairs alive in Z₀ — usable, box inside the grid, and the count of Z₀'s cells in the box, from
     the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front, strides ``pstrides``),
     equals its volume: O(2ⁿ) per pair whatever the box size — counted for the worklist's index in the
@@ -274,24 +275,28 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                 continue
             vol = 1
             narrow = True
+            base = 0
             for k in range(n):
                 vol *= hi[k] - lo[k] + 1
                 if hi[k] - lo[k] + 1 > W[k]:
                     narrow = False
-            cnt = 0
-            for b in range(1 << n):
-                idx = 0
-                neg = n
-                for k in range(n):
-                    if (b >> k) & 1:
-                        idx += (hi[k] + 1) * pstrides[k]
-                        neg -= 1
-                    else:
-                        idx += lo[k] * pstrides[k]
-                if neg & 1:
-                    cnt -= table[idx]
+                base += lo[k] * pstrides[k]
+                cur[k] = (hi[k] + 1 - lo[k]) * pstrides[k]   # the box's extent in the padded table
+            # inclusion–exclusion over the 2ⁿ corners: corner b = base + Σ_{k ∈ b} extent_k, sign
+            # (−1)^(n − |b|); each corner from the one without b's lowest bit (corners[], parity[])
+            corners[0] = base
+            parity[0] = n & 1
+            cnt = -table[base] if n & 1 else table[base]
+            for b in range(1, 1 << n):
+                k = 0
+                while not (b >> k) & 1:
+                    k += 1
+                corners[b] = corners[b ^ (1 << k)] + cur[k]
+                parity[b] = parity[b ^ (1 << k)] ^ 1
+                if parity[b]:
+                    cnt -= table[corners[b]]
                 else:
-                    cnt += table[idx]
+                    cnt += table[corners[b]]
             if cnt != vol:
                 continue
             alive[s, u] = True
@@ -490,7 +495,8 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     lo_ptr = np.zeros(S + 2, np.int64)
     rev_ptr = np.zeros(S + 2, np.int64)
     wide = safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
-                        alive, Z, table, _strides(shape + 1), W, lo_ptr, rev_ptr, *scratch)
+                        alive, Z, table, _strides(shape + 1), W, lo_ptr, rev_ptr, *scratch,
+                        np.zeros(1 << n, np.int64), np.zeros(1 << n, np.int64))
     del table
     itype = np.int32 if alive.size < 2**31 - 1 else np.int64
     np.cumsum(lo_ptr, out=lo_ptr)

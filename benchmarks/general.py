@@ -123,27 +123,30 @@ def run(case: str = "dcdc") -> dict:
     t1 = time.perf_counter()
     safe = cell_mask(states, safe_set, mode="inside", radius=states.eta)
     t2 = time.perf_counter()
+    c2 = time.process_time()
     ctrl = solve_safety(ab, safe)
     t3 = time.perf_counter()
     c3 = time.process_time()
     transitions = ab.transition_count()
-    pass_s = numpy_pass_s(transitions)
+    pass_s, pass_cpu = numpy_pass_s(transitions)
     return {"case": case, "states": states.size, "inputs": inputs.size, "engine": ab.stats.get("engine", "?"),
             "transitions": transitions, "winning": ctrl.domain_size,
             "abstraction_s": t1 - t0, "spec_s": t2 - t1, "synthesis_s": t3 - t2, "compute_cpu_s": c3 - c0,
             "import_s": t0 - T_START, "total_s": time.perf_counter() - T_START, "peak_rss_mib": vmhwm_mib(),
-            "numpy_pass_s": pass_s, "synthesis_ratio": (t3 - t2) / pass_s}
+            "synthesis_cpu_s": c3 - c2, "numpy_pass_s": pass_s, "synthesis_ratio": (t3 - t2) / pass_s,
+            "synthesis_cpu_ratio": (c3 - c2) / max(pass_cpu, 1e-9)}
 
 
-def numpy_pass_s(transitions: int) -> float:
-    """Seconds of one numpy pass (a sum) over an int32 array with one entry per transition, in 4 M-entry
-    blocks so that the measurement does not raise the peak RSS (the same yardstick as benchmarks/vehicle.py)."""
+def numpy_pass_s(transitions: int) -> tuple[float, float]:
+    """Wall and CPU seconds of one numpy pass (a sum) over an int32 array with one entry per transition,
+    in 4 M-entry blocks so that the measurement does not raise the peak RSS (the same yardstick as
+    benchmarks/vehicle.py).  On a shared machine the CPU ratio is the steadier one."""
     block = np.ones(1 << 22, np.int32)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(transitions // block.size):
         block.sum()
     block[: transitions % block.size].sum()
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.process_time() - c
 
 
 def _arg(name: str, default):
@@ -176,7 +179,8 @@ if __name__ == "__main__":
                 print(f"{case:>9} threads={th}: whole process median {statistics.median(walls):.2f} s wall "
                       f"(min {min(walls):.2f}), compute {med('compute_cpu_s'):.3f} s CPU, abstraction "
                       f"{med('abstraction_s'):.3f} s, synthesis {med('synthesis_s'):.3f} s "
-                      f"({med('synthesis_ratio'):.1f}x one numpy pass), peak "
+                      f"({med('synthesis_ratio'):.1f}x one numpy pass wall, {med('synthesis_cpu_ratio'):.1f}x CPU), "
+                      f"peak "
                       f"{max(float(x['peak_rss_mib']) for x in rows):.0f} MiB; {r['states']} states x {r['inputs']} "
                       f"inputs, {r['transitions']} transitions, {r['winning']} winning ({r['engine']})", flush=True)
     else:
