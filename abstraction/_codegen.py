@@ -18,11 +18,13 @@ from numpy's SIMD loops there; they can differ in the last bit, which moves a bo
 ``(c ± r ± η − first)/spacing`` lies within ~1e−15 of the ±1e−9 tie threshold — and then either
 box is sound (the threshold itself is a tolerance).
 
-*Cache.*  The source is written to ``$DBSYNTH_CACHE_DIR`` (default ``~/.cache/dbsynth/kernels``)
-under a name hashed from the model's structural key, the kernel kind and the source itself, via a
-temporary file and ``os.replace`` (concurrent writers of the same kernel write the same bytes), and
-imported from there, so numba's own on-disk cache (``cache=True``) makes the second process skip the
-compilation.
+*Cache.*  The source is hashed from the model's structural key, the kernel kind and the source itself.
+The post kernel is called through :class:`abstraction._native.NativeKernel`: its machine code is kept
+in ``$DBSYNTH_CACHE_DIR`` (default ``~/.cache/dbsynth/kernels``) as a shared library / object file, so a
+later process loads it without importing numba (whose import and first dispatch cost 3× the DC-DC work
+itself).  Only on a miss (or for ``rows``/``vf``) is the source written there, via a temporary file and
+``os.replace`` (concurrent writers of the same kernel write the same bytes), and imported, and numba
+compiles it (its own ``cache=True`` cache serves the dispatchers).
 
 *Unsupported operations* (a call to another Function, erfinv, …) make :func:`compile_system` return
 ``None`` with a one-time warning naming the operation: the caller keeps the numpy engine.

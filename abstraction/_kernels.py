@@ -13,14 +13,21 @@ its minimal worst-case steps (the same value as the layered BFS).  Each pair's s
 moves forward, so the total work is Σ post sizes = the number of transitions, plus O(pairs).
 
 *Safety by predecessor counting* (:func:`safety_fixed_point`).  A pair is *alive* while its whole post
-lies in Z; a state stays while it has an alive pair.  The initial alive set is one summed-area pass
-over Z₀ = B (done by the caller, vectorized).  The reverse edges of the alive pairs (cell → pairs
-whose post contains it) are built in two compiled passes (count, fill) as CSR arrays, transitions × 4
-bytes.  Each state that loses its last alive pair is removed and queued once; popping it kills every
-alive pair on its reverse list.  Work and memory are linear in the transitions, whatever the drift
-of the dynamics (a window search around removed cells would pay for the distance posts travel).  The
-result is νZ.B ∩ Pre(Z) with the maximally permissive alive pairs, the same as the sweeping numpy
-engine (tested).
+lies in Z; a state stays while it has an alive pair.  The initial alive set (Z₀ = B) is one compiled
+pass, O(2ⁿ) per pair from Z₀'s summed-area table.  Each state that loses its last alive pair is removed
+and queued once; popping cell c must kill every alive pair whose box contains c.  A reverse edge per
+transition (cell → pair) would cost 4 bytes × transitions (364 MiB on the 10⁶ × 10 benchmark, 3 GiB on
+the 10⁶ × 51 one), so the pairs are indexed by the *lower corner* of their box instead — one entry per
+pair: a box of widths ≤ W that contains c has its lower corner in the window [c − W + 1, c], so popping
+c scans ∏W corner lists and checks each listed pair's upper corner.  W is the 99.9 % quantile of the
+box widths per axis; the few wider pairs keep exact reverse edges (else one wide box would make every
+window large).  Work is linear in the transitions plus ∏W per removed cell; the result is νZ.B ∩ Pre(Z)
+with the maximally permissive alive pairs, the same as the sweeping numpy engine and a naive fixed point
+(tested for every split between the two indices).
+
+*No numba at run time.*  Every kernel takes its buffers from the caller and is called through
+:class:`abstraction._native.NativeKernel`: a process that finds the kernels' cached machine code loads
+it with :mod:`ctypes` and never imports numba (numba compiles on a cache miss).
 """
 
 # ruff: noqa: F821 - the kernels call _source_slice/_pair_box, module globals bound by _jit_helpers

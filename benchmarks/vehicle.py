@@ -1,7 +1,7 @@
 """SCOTS v0.2 vehicle reach-avoid (../shared/benchmarks/vehicle.md): growth-bound abstraction + reach game.
 
 Prints states, inputs, transitions, winning states, abstraction and synthesis seconds (the first call
-also loads numba's cached kernel; a second, warm call is timed too), the synthesis time as a ratio to
+also loads the cached kernel's machine code, abstraction._native; a second, warm call is timed too), the synthesis time as a ratio to
 one numpy pass over the transition array, and peak RSS.  Run under
 ``/usr/bin/time -v python benchmarks/vehicle.py`` for whole-process figures.
 ``--derived`` also builds the model-derived (sound, interval-bound) growth bound and reports its sizes.
@@ -56,7 +56,7 @@ def run(derived: bool = False) -> dict:
     t1 = time.perf_counter()
     ctrl = solve_reach(ab, target, avoid=avoid)
     t2 = time.perf_counter()
-    # once more: the first call also loads numba's cached machine code (≈ 0.2 s, once per process)
+    # once more: the first call also loads the kernel's cached machine code (a shared library, ≈ 1 ms)
     tw = time.perf_counter()
     solve_reach(ab, target, avoid=avoid)
     t_warm = time.perf_counter() - tw
@@ -85,6 +85,7 @@ def run(derived: bool = False) -> dict:
 def main() -> None:
     r = run(derived="--derived" in sys.argv)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    cpu = time.process_time()
     print(f"states        {r['states']}")
     print(f"inputs        {r['inputs']}")
     print(f"transitions   {r['transitions']}")
@@ -100,6 +101,7 @@ def main() -> None:
         print(f"derived growth bound (interval-sound): transitions {d['transitions']}, winning {d['winning']}, "
               f"{d['seconds']:.2f} s")
     print(f"peak RSS MiB  {rss:.0f}")
+    print(f"process CPU s {cpu:.2f} (imports included)")
 
 
 if __name__ == "__main__":
