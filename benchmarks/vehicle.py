@@ -1,8 +1,8 @@
 """SCOTS v0.2 vehicle reach-avoid (../shared/benchmarks/vehicle.md): growth-bound abstraction + reach game.
 
 Prints states, inputs, transitions, winning states, abstraction and synthesis seconds (the first call
-also loads the cached kernel's machine code, abstraction._native; a second, warm call is timed too), the synthesis time as a ratio to
-one numpy pass over the transition array, and peak RSS.  Run under
+also loads the cached kernel's machine code, abstraction._native; a second, warm call is timed too),
+the synthesis time as a ratio to one numpy pass over the transition array, and peak RSS.  Run under
 ``/usr/bin/time -v python benchmarks/vehicle.py`` for whole-process figures.
 ``--derived`` also builds the model-derived (sound, interval-bound) growth bound and reports its sizes.
 """
