@@ -351,10 +351,12 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         _check_log_json(log_json, out_abs)
     t0 = time.perf_counter()
     net = load_model(model, pairs)
+    model_key = net.content_key()
+    t_model = time.perf_counter() - t0
     meta = {"model": model or DEFAULT_MODEL, "model_cwd": os.getcwd(), "pairs": pairs, "runs": opts.runs,
             "seed": opts.seed, "relation": opts.certify.relation,  # `verify --rebuild` certifies alike
             "max_inputs": opts.tuning.max_inputs, "config": None if config is None else str(config),
-            "command": "run" if stop_after == "verify" else "design", "model_key": net.content_key()}
+            "command": "run" if stop_after == "verify" else "design", "model_key": model_key}
     with staged_output(out, force=force, manifest={"command": meta["command"], "model": meta["model"]}) as stage:
         import warnings
 
@@ -374,6 +376,7 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         for w in {str(w.message): w for w in caught if issubclass(w.category, UserWarning)}.values():
             typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)  # one line, no source dump
         meta["seconds"] = time.perf_counter() - t0
+        res.times["model_s"] = t_model  # building the Network and its content key (report.json times)
         failed = write_outputs(res, stage, meta=meta)
     for f, why, tb in failed:
         log = _write_log(RuntimeError(f"figure {f}: {why}\n{tb}"))

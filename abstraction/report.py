@@ -11,6 +11,7 @@ from designer.examples import CASCADE_MODEL as PAPER_MODEL
 from designer.tuning import TAU_LOWER, TAU_UPPER
 
 from .pipeline import RunResult, paper_hand_choice
+from .summary import LARGE_NETWORK, sample_result, summary_figure, summary_markdown
 
 __all__ = ["write_outputs", "design_markdown"]
 
@@ -22,7 +23,15 @@ def _specs_markdown(net, cl) -> list[str]:
 
     checks = {} if cl is None else cl.stats.get("specs", {})
     rows = []
-    for name in net.names:
+    if len(net) > LARGE_NETWORK:  # one row per distinct spec object, with its count, not 10⁵ rows
+        by: dict[int, list[str]] = {}
+        for name in net.names:
+            by.setdefault(id(net.specs.get(name)), []).append(name)
+        for members in by.values():
+            sp = net.specs.get(members[0])
+            who = ", ".join(members[:3]) + (f" … ({len(members)} subsystems)" if len(members) > 3 else "")
+            rows.append(f"| {who} | {type(sp).__name__} | {spec_notation(sp)} | |")
+    for name in (net.names if len(net) <= LARGE_NETWORK else ()):
         sp = net.specs.get(name)
         info = checks.get(name)
         seen = ""
@@ -106,7 +115,7 @@ def _figure(figs: list, failed: list, fn, path: Path, caption: str, **kw) -> Non
     from . import plotting  # matplotlib only here, never in the algorithm modules
 
     try:
-        getattr(plotting, fn)(path=path, **kw)
+        (fn if callable(fn) else getattr(plotting, fn))(path=path, **kw)
         figs.append((path.name, caption))
     except Exception as exc:  # noqa: BLE001 - any plotting bug must not cost the user the report
         import traceback
@@ -123,6 +132,9 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
     lists them instead of the figure.
     """
 
+    import time
+
+    t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     ctrls = res.controllers
     net = res.certification.network
@@ -150,9 +162,11 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
         md += ["## Abstractions and controllers (one per distinct subsystem)", "",
                "| subsystem | relation | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
                "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
+    t_text = time.perf_counter()
     cl = res.closed_loop
     figs: list = []
     failed: list = []
+    summary = None
     if cl is not None:
         md += ["## Closed-loop verification", "", cl.status, ""]
         rs = cl.reach_step
@@ -161,18 +175,33 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
             md.append(f"Reach times: mean {rs[rs >= 0].mean() * tau:.3g} {unit}, max {rs.max() * tau:.3g} {unit} "
                       f"(τ = {tau:.4g} {unit}).")
             md.append("")
-        show = cl.names[: min(len(cl.names), 6)]
+        large = len(net) > LARGE_NETWORK
+        if large:  # histograms and worst cases over every subsystem; the figures draw a sample
+            lines, summary = summary_markdown(net, cl, res.design.tau, res.design.time_unit)
+            md += lines
+            _figure(figs, failed, summary_figure, out / "summary.png",
+                    f"Per-subsystem reach times and margins ({len(net)} subsystems)", cl=cl, tau=res.design.tau,
+                    unit=res.design.time_unit)
+        drawn = sample_result(cl) if large else cl
+        show = drawn.names[: min(len(drawn.names), 6)]
         _figure(figs, failed, "closed_loop", out / "fig4_closed_loop.png",
                 "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and abstract (blue) "
-                "trajectories", result=cl, names=show)
+                "trajectories", result=drawn, names=show)
         _figure(figs, failed, "all_trajectories", out / "fig5_all_trajectories.png",
-                f"Fig. 5: all recorded trajectories ({len(cl.names)} subsystems)", result=cl)
+                f"Fig. 5: all recorded trajectories ({len(drawn.names)} subsystems"
+                + (f", a sample of the {len(net)}" if large else "") + ")", result=drawn)
     _figure(figs, failed, "design_sizes", out / "design.png",
             "Tuned parameters and the τ scan of predicted abstraction size", design=res.design)
     md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs]
     md += [f"- {f} could not be drawn ({why}) — a bug in dbsynth's plotting; the results above are unaffected"
            for f, why, _ in failed]
     md += ["", "## Log", ""]
+    res.times.update(stage_times(res))
+    t_now = time.perf_counter()
+    # report_s: the markdown text and the figures; writing_s: what came before them (the paper's hand
+    # choice, the controllers .npz); report.md/report.json themselves are written after this measure
+    res.times["report_s"] = t_now - t_text
+    res.times["writing_s"] = t_text - t_start
     times = ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())
     md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
     (out / "report.md").write_text("\n".join(md) + "\n")
@@ -180,5 +209,28 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
               "paper_hand_choice": hc,
               "abstractions": None if ctrls is None else {loc.name: loc.stats for loc in ctrls.distinct},
               "closed_loop": None if cl is None else cl.to_dict(), "log": res.log, "times": res.times}
+    if summary is not None:
+        report["summary"] = summary
     (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))
     return failed
+
+
+def stage_times(res: RunResult) -> dict[str, float]:
+    """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
+    test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
+    inside it.  A stage that did not run is left out."""
+    t: dict[str, float] = {}
+    cs = res.certification.stats
+    t["certify_s"] = float(cs.get("seconds", 0.0)) - float(cs.get("smallgain_seconds", 0.0))
+    if "smallgain_seconds" in cs:
+        t["small_gain_s"] = float(cs["smallgain_seconds"])
+    if "seconds" in res.design.stats:
+        t["tune_s"] = float(res.design.stats["seconds"])
+    if res.controllers is not None and "seconds" in res.controllers.stats:
+        t["synthesis_s"] = float(res.controllers.stats["seconds"])
+    cl = res.closed_loop
+    if cl is not None:
+        static = cl.stats.get("static_s") or 0.0
+        t["simulation_s"] = float(cl.stats["seconds"]) - float(static)
+        t["static_check_s"] = float(static)
+    return t

@@ -256,13 +256,12 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
     t0 = time.perf_counter()
     cache: dict[str, tuple] = {}
     keys = []
-    for s in network.systems:
-        W = network.W(s.name)
-        key = s.structural_key(W) + (f"|P:{hash(np.asarray(options.P[s.name]).tobytes())}"
-                                     if s.name in options.P else "")
+    for s, skey in zip(network.systems, network.structural_keys):  # each distinct key hashed once
+        key = skey + (f"|P:{hash(np.asarray(options.P[s.name]).tobytes())}" if s.name in options.P else "")
         keys.append(key)
         if key in cache:
             continue
+        W = network.W(s.name)
         if options.validate:  # identical subsystems (same key) are checked once
             s.check_finite(W)
         enc = jacobian_enclosure(s, W, options=options.bounds)
@@ -278,30 +277,25 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
                     raise
                 best = float(exc.best_lambda)
                 reason = "growth: no quadratic δ-ISS certificate, best λ = " + f"{best:.2g}".replace("-", "−")
-        cache[key] = (enc, cert, _rates(s, W, options.bounds), best, reason)
+        rt = _rates(s, W, options.bounds)
+        chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
+        cache[key] = (enc, cert, rt, best, reason, chi)
     t_cert = time.perf_counter() - t0
     # ψ needs the neighbours' rates on the coupled components
     rates = {s.name: cache[k][2] for s, k in zip(network.systems, keys)}
+    # ψ, ψ_cw depend only on (the subsystem's class, its neighbours' rates): one computation per such
+    # class (an ∞→2 norm over the vertices of the Jacobian enclosure each), shared by the copies
+    psi_memo: dict = {}
     subs = []
     for s, key in zip(network.systems, keys):
-        enc, cert, rt, best, reason = cache[key]
+        enc, cert, rt, best, reason, chi = cache[key]
         cpl = network.couplings[s.name]
-        r_up = np.array([rates[j][c].upper for j, c in cpl])
-        r_sm = np.array([rates[j][c].sampled for j, c in cpl])
-        if cpl and cert is not None:
-            # sup ‖ẇ‖ in the certificate's norm: max_k r_k (∞) or ‖r‖₂ (paper's Euclidean convention)
-            nrm = (lambda r: float(r.max())) if cert.norm == "inf" else (lambda r: float(np.linalg.norm(r)))
-            psi = Bound(cert.sigma_d * nrm(r_up), cert.sigma_d * nrm(r_sm))
-            Ph = cert.P_half
-            if cert.norm == "inf":
-                up = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_up) * (1 + 1e-12)
-                sm = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_sm)
-                psi_cw = Bound(min(up, psi.upper), min(sm, psi.sampled))
-            else:
-                psi_cw = psi
-        else:
-            psi = psi_cw = Bound(0.0, 0.0)
-        chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
+        r_up_t = tuple(rates[j][c].upper for j, c in cpl)
+        r_sm_t = tuple(rates[j][c].sampled for j, c in cpl)
+        memo_key = (key, r_up_t, r_sm_t)
+        if memo_key not in psi_memo:
+            psi_memo[memo_key] = _psi(cert, enc, np.array(r_up_t), np.array(r_sm_t))
+        psi, psi_cw = psi_memo[memo_key]
         if cert is None:
             subs.append(SubsystemCertificate(s.name, None, enc, chi, rt, psi, psi_cw, key, "growth", reason, best))
             continue
@@ -309,10 +303,31 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
         subs.append(SubsystemCertificate(s.name, cert if cert.name == s.name else _renamed(cert, s.name),
                                          enc, chi, rt, psi, psi_cw, key, "bisimulation",
                                          f"bisimulation: δ-ISS certificate, λ = {cert.lam:.3g}", float(lam_best)))
+    t_sg = time.perf_counter()
     sg = _small_gain_certified(network, subs, options)
-    stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "distinct": len(cache),
-             "subsystems": len(subs), "growth": sum(x.growth for x in subs)}
+    t_sg = time.perf_counter() - t_sg
+    stats = {"seconds": time.perf_counter() - t0, "certify_seconds": t_cert, "smallgain_seconds": t_sg,
+             "distinct": len(cache),
+             "subsystems": len(subs), "growth": sum(x.growth for x in subs), "psi_classes": len(psi_memo)}
     return Certification(network, tuple(subs), sg, stats)
+
+
+def _psi(cert, enc, r_up: np.ndarray, r_sm: np.ndarray) -> tuple[Bound, Bound]:
+    """ψ (paper form) and ψ_cw (componentwise) of one subsystem from its neighbours' rates (module
+    docstring); both 0 without coupling or certificate."""
+    if r_up.size and cert is not None:
+        # sup ‖ẇ‖ in the certificate's norm: max_k r_k (∞) or ‖r‖₂ (paper's Euclidean convention)
+        nrm = (lambda r: float(r.max())) if cert.norm == "inf" else (lambda r: float(np.linalg.norm(r)))
+        psi = Bound(cert.sigma_d * nrm(r_up), cert.sigma_d * nrm(r_sm))
+        Ph = cert.P_half
+        if cert.norm == "inf":
+            up = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_up) * (1 + 1e-12)
+            sm = inf_to_2_norm(Ph, enc.Jw_lo, enc.Jw_hi, scale=r_sm)
+            psi_cw = Bound(min(up, psi.upper), min(sm, psi.sampled))
+        else:
+            psi_cw = psi
+        return psi, psi_cw
+    return Bound(0.0, 0.0), Bound(0.0, 0.0)
 
 
 def demote_to_growth(cert: Certification, names, *, reason: str,
@@ -356,6 +371,9 @@ def _small_gain_certified(network: Network, subs, options: CertifyOptions) -> Sm
 
 
 def _renamed(cert: Certificate, name: str) -> Certificate:
-    from dataclasses import replace
-
-    return replace(cert, name=name)
+    """The class's certificate under a copy's name: a shallow copy (the arrays are shared and read-only
+    in use); ``dataclasses.replace`` would re-run the constructor, 50 µs × 10⁵ copies."""
+    new = object.__new__(type(cert))
+    new.__dict__.update(cert.__dict__)
+    object.__setattr__(new, "name", name)
+    return new

@@ -61,10 +61,70 @@ def _rho_block(M: sp.csr_matrix) -> float:
         return 0.0
     if k <= 400:
         return float(np.max(np.abs(np.linalg.eigvals(M.toarray()))))
-    from scipy.sparse.linalg import eigs
+    from scipy.sparse.linalg import ArpackNoConvergence, eigs
 
-    vals = eigs(M.astype(float), k=1, which="LM", return_eigenvectors=False, maxiter=10000)
+    try:
+        vals = eigs(M.astype(float), k=1, which="LM", return_eigenvectors=False, maxiter=10000)
+    except ArpackNoConvergence:  # e.g. a pure cycle: all eigenvalues share the modulus ρ
+        if k > 5000:
+            raise
+        return float(np.max(np.abs(np.linalg.eigvals(M.toarray()))))
     return float(np.abs(vals).max())
+
+
+_BATCH_FLOATS = 1 << 22  # dense blocks per batched eigvals call (32 MiB of float64)
+
+
+def _rho_components(M: sp.csr_matrix, ncomp: int, label: np.ndarray) -> np.ndarray:
+    """ρ of each irreducible diagonal block ``M[C, C]`` (C a strongly connected component), vectorized
+    over the components: no Python loop per component, which matters for a cascade of 10⁵ pairs
+    (10⁵ blocks of size 2).
+
+    Size 1: ``|M_ii|`` (0 without a self-loop).  Size 2: the closed form of the 2×2 eigenvalues
+    ``(a+d)/2 ± √(((a−d)/2)² + bc)`` (a complex pair has modulus ``√|ad − bc|``).  Sizes 3..400: the
+    blocks of one size are gathered into a dense stack (entries scattered by each node's position
+    inside its component) and batched ``np.linalg.eigvals`` calls give all of them.  Larger blocks
+    (few, by the node count) go to :func:`_rho_block` one by one.
+    """
+    N = M.shape[0]
+    size = np.bincount(label, minlength=ncomp)
+    order = np.argsort(label, kind="stable")
+    start = np.concatenate([[0], np.cumsum(size)[:-1]])
+    pos = np.empty(N, np.int64)
+    pos[order] = np.arange(N) - start[label[order]]    # each node's index inside its component
+    coo = M.tocoo()
+    inside = label[coo.row] == label[coo.col]
+    r, c, v, lab = coo.row[inside], coo.col[inside], coo.data[inside], label[coo.row[inside]]
+    rho = np.zeros(ncomp)
+    one = inside & (coo.row == coo.col) & (size[label[coo.row]] == 1)
+    rho[label[coo.row[one]]] = np.abs(coo.data[one])
+    for k in np.unique(size[size > 1]):
+        comps = np.flatnonzero(size == k)
+        sel = size[lab] == k
+        if k == 2:
+            blk = np.zeros((comps.size, 2, 2))
+            where = np.searchsorted(comps, lab[sel])
+            np.add.at(blk, (where, pos[r[sel]], pos[c[sel]]), v[sel])
+            a, b, cc, d = blk[:, 0, 0], blk[:, 0, 1], blk[:, 1, 0], blk[:, 1, 1]
+            h, disc = 0.5 * (a + d), 0.25 * (a - d) ** 2 + b * cc
+            root = np.sqrt(np.maximum(disc, 0.0))
+            # real pair h ± √disc, or a complex pair of modulus √det
+            rho[comps] = np.where(disc >= 0, np.maximum(np.abs(h + root), np.abs(h - root)),
+                                  np.sqrt(np.abs(a * d - b * cc)))
+        elif k <= 400:
+            per = max(1, _BATCH_FLOATS // int(k * k))
+            rs, cs, vs, ls = r[sel], c[sel], v[sel], lab[sel]
+            for lo in range(0, comps.size, per):  # chunks bound the dense stack's memory
+                part = comps[lo:lo + per]
+                m = (ls >= part[0]) & (ls <= part[-1])
+                blk = np.zeros((part.size, k, k))
+                np.add.at(blk, (np.searchsorted(part, ls[m]), pos[rs[m]], pos[cs[m]]), vs[m])
+                rho[part] = np.abs(np.linalg.eigvals(blk)).max(axis=1)
+        else:
+            for comp in comps:
+                idx = order[start[comp]:start[comp] + k]
+                rho[comp] = _rho_block(M[idx][:, idx].tocsr())
+    return rho
 
 
 def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
@@ -87,10 +147,7 @@ def small_gain(names, lam, c_alpha, c_sigma, edges) -> SmallGain:
     from scipy.sparse.csgraph import connected_components
 
     ncomp, label = connected_components(B, directed=True, connection="strong")
-    rho_comp = np.zeros(ncomp)
-    for c in np.unique(label[np.bincount(label, minlength=ncomp)[label] > 1]):
-        idx = np.flatnonzero(label == c)
-        rho_comp[c] = _rho_block(AiB[idx][:, idx].tocsr())
+    rho_comp = _rho_components(AiB.tocsr(), ncomp, label)
     rho = float(rho_comp.max()) if ncomp else 0.0
     failing = tuple(names[i] for i in np.flatnonzero(rho_comp[label] >= 1.0))
     # LP: find s ≥ 1 with (A − B) s ≥ 1 (homogeneous, so this normalisation loses nothing)
