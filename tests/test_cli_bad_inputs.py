@@ -173,6 +173,8 @@ def workdir(tmp_path, monkeypatch, real_output):
     (w / "wrongtype.toml").write_text('runs = "many"\n')
     (w / "rejected.toml").write_text("[tuning]\ntarget_fraction = 2.0\n")
     (w / "badexec.toml").write_text("executor = 0\n")
+    (w / "typos.toml").write_text("runz = 3\n[tuning]\nmax_input = 11\ncupling = 'robust'\n")
+    (w / "badrel.toml").write_text("[certify]\nrelation = 'sometimes'\n")
     (w / "emptydir").mkdir()
     monkeypatch.chdir(w)
     monkeypatch.syspath_prepend(str(w))
@@ -216,6 +218,15 @@ CASES = [
     ("config-unknown-key", ["run", "--config", "typo.toml", "--out", "new"], 2, "[tuning] max_input: unknown option",
      "new"),
     ("config-wrong-type", ["run", "--config", "wrongtype.toml", "--out", "new"], 2, "runs = 'many': expected", "new"),
+    # issue 8 §8: every unknown key of the file in one line; --relation and its config key
+    ("config-unknown-keys", ["run", "--config", "typos.toml", "--out", "new"], 2,
+     "unknown options runz, [tuning] max_input, [tuning] cupling — valid keys are (top level: cache", "new"),
+    ("relation-unknown", ["run", "--relation", "sometimes", "--out", "new"], 2,
+     "--relation must be auto, bisimulation or growth, got 'sometimes'", "new"),
+    ("relation-unknown-design", ["design", "--relation", "bisim", "--out", "new"], 2,
+     "--relation must be auto, bisimulation or growth, got 'bisim'", "new"),
+    ("config-relation-rejected", ["run", "--config", "badrel.toml", "--out", "new"], 2,
+     "[certify] relation = 'sometimes': expected", "new"),
     ("config-rejected", ["run", "--config", "rejected.toml", "--out", "new"], 2, "target_fraction must be in (0, 1]",
      "new"),
     ("log-json-foreign", ["run", "--log-json", "notes.txt", "--out", "new"], 2, "was not written by dbsynth", "new"),
