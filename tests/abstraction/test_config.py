@@ -52,6 +52,29 @@ def test_config_errors_name_the_key(tmp_path, text, needle):
     assert needle in str(ei.value)
 
 
+def test_relation_from_config_and_command_line(tmp_path):
+    """[certify] relation mirrors CertifyOptions.relation; --relation (the ``certify`` overrides) wins."""
+    f = tmp_path / "c.toml"
+    f.write_text('[certify]\nrelation = "bisimulation"\n')
+    cfg = load_config(f)
+    assert build_options(cfg, run={}, tuning={}).certify.relation == "bisimulation"
+    assert build_options(cfg, run={}, tuning={}, certify={"relation": "growth"}).certify.relation == "growth"
+    assert build_options(cfg, run={}, tuning={}, certify={"relation": None}).certify.relation == "bisimulation"
+    assert build_options(None, run={}, tuning={}).certify.relation == "auto"
+
+
+def test_several_unknown_keys_in_one_error(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("bogus = 1\nrunz = 2\n[tuning]\nmax_input = 3\n[certify]\nrelashun = 'auto'\n")
+    with pytest.raises(ConfigError) as ei:
+        load_config(f)
+    msg = str(ei.value)
+    assert "\n" not in msg
+    assert "unknown options bogus, runz, [tuning] max_input, [certify] relashun — valid keys are" in msg
+    for section, key in (("top level", "min_domain_fraction"), ("[tuning]", "max_inputs"), ("[certify]", "relation")):
+        assert section in msg and key in msg
+
+
 def _dbsynth(*args, cwd):
     exe = Path(sys.executable).with_name("dbsynth")
     return subprocess.run([str(exe), *args], cwd=cwd, capture_output=True, text=True, timeout=300)
