@@ -41,12 +41,13 @@ from designer.errors import UserError
 from designer.integrate import rk4, rk4_step
 from designer.linear import flow_operators
 from designer.model import Network
-from designer.spec import BoxSet, ReachAvoid
+from designer.spec import LTL, BoxSet, Reach, ReachAvoid, Recurrence
 from designer.tuning import Design, require_grid_convention
 
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
+from .specs import SpecMonitor, build_problem, check_spec, policy_for, safe_region, solve_problem
 from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
 from .verification import StaticCheck, _powers, margin, start_clearance, static_check
@@ -125,8 +126,7 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     name = network.names[i]
     sysm = network.systems[i]
     spec = network.specs.get(name)
-    if not isinstance(spec, ReachAvoid):
-        raise ValueError(f"subsystem {name!r}: no ReachAvoid spec in network.specs")
+    check_spec(name, spec)
     members = np.flatnonzero(design.groups == design.groups[i])
     states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
     inputs = Grid.for_inputs(sysm, design.omega[i])  # finite modes as given, or U's lattice with its bounds
@@ -150,9 +150,13 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     eps = float(design.eta[i]) if relation == "growth" else float(design.epsilon[i])
     # the per-pair inter-sample tube (exact flow for affine f, the Euler enclosure for nonlinear f)
     # replaces the paper's χτ/2 deflation: the sample-time safe set is deflated by ε only
-    allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=spec.safe,
+    safe = spec.safe if getattr(spec, "safe", None) is not None else BoxSet(sysm.X.lower, sysm.X.upper)
+    allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=safe,
                                   w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
-    asp = abstract_spec(states, spec, epsilon=eps, name=name)
+    if isinstance(spec, ReachAvoid):
+        asp = abstract_spec(states, spec, epsilon=eps, name=name)
+    else:  # the other spec types: masks, a second tube mask where the spec needs one, the automaton
+        asp = build_problem(sysm, states, inputs, spec, eps=eps, tau=design.tau, W=W, name=name, allowed=allowed)
     tb = time.perf_counter()
     return states, inputs, ab, allowed, spec, asp, eps, {"abstraction_s": ta - ts, "intersample_s": tb - ta}
 
@@ -172,14 +176,18 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
     tb = time.perf_counter()
     if progress:
         progress(f"synthesis {name}", k, n)
+    game = getattr(asp, "problem", None)   # a memory-controller spec (abstraction.specs)
     if controller is not None:
         ctrl = controller
-        expect = controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed)
+        expect = (controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed) if game is None
+                  else solve_problem(ab, game).key)
         if ctrl.key != expect:
             raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
                                f"now hash to {expect} — rerun `dbsynth run`")
-    else:
+    elif game is None:
         ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
+    else:
+        ctrl = solve_problem(ab, game)
     if ctrl.domain_size == 0:
         raise EmptyDomain(name, ctrl.status)
     te = time.perf_counter()
@@ -187,7 +195,9 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
         name, states, inputs, ab, allowed, spec, asp, ctrl, eps,
         {**st, "synthesis_s": te - tb, "pairs": ab.stats["pairs"], "domain": ctrl.domain_size,
          "states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
-         "invariant": int(ctrl.invariant.sum()), "allowed_fraction": float(allowed.mean())})
+         "invariant": int(ctrl.invariant.sum()) if game is None else
+         int(ctrl.stats.get("invariant", ctrl.stats.get("stay", ctrl.domain_size))),
+         "allowed_fraction": float(allowed.mean())})
 
 
 def synthesize_network(network: Network, design: Design, *, progress: Progress | None = None,
@@ -289,11 +299,17 @@ class ClosedLoopResult:
     margin_lower: float = float("inf")
     margin_at: str = ""
     static: StaticCheck | None = None
+    # non-ReachAvoid specs (stats['specs'] per subsystem): recurrence gaps longer than the controller's
+    # bound, LTL traces the independent monitor (flloat) judges otherwise than the automaton
+    spec_violations: int = 0
+    # (N,): each subsystem's smallest dense-time margin over all runs (the report's histogram, worst cases)
+    subsystem_margin: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
         return (self.relation_violations == 0 and self.safety_violations == 0 and self.unreached == 0
-                and self.late == 0 and self.domain_violations == 0 and (self.static is None or self.static.ok))
+                and self.late == 0 and self.domain_violations == 0 and self.spec_violations == 0
+                and (self.static is None or self.static.ok))
 
     @property
     def status(self) -> str:
@@ -312,6 +328,10 @@ class ClosedLoopResult:
                f"{self.domain_violations}, max V/(αε) = {self.max_relation_ratio:.4f}, min distance to unsafe "
                f"{self.min_margin:.4f} ({self.margin_at}; ≥ {self.margin_lower:.4f} between sub-samples, "
                f"speed·h ≤ {res:.3g}·margin)")
+        if st.get("specs"):
+            from .specs import monitor_summary
+
+            out += f"; spec checks: {monitor_summary(st['specs'])}, spec violations {self.spec_violations}"
         if self.static is not None:
             out += "; " + self.static.status
         return out
@@ -320,7 +340,8 @@ class ClosedLoopResult:
         rs = self.reach_step
         return {"ok": self.ok, "status": self.status, "relation_violations": self.relation_violations,
                 "safety_violations": self.safety_violations, "unreached": self.unreached, "late": self.late,
-                "domain_violations": self.domain_violations, "max_relation_ratio": self.max_relation_ratio,
+                "domain_violations": self.domain_violations, "spec_violations": self.spec_violations,
+                "max_relation_ratio": self.max_relation_ratio,
                 "min_margin": self.min_margin, "margin_lower": self.margin_lower, "margin_at": self.margin_at,
                 "reach_time_mean": float(rs[rs >= 0].mean() * self.stats["tau"]) if (rs >= 0).any() else None,
                 "reach_time_max": float(rs.max() * self.stats["tau"]), "stats": self.stats,
@@ -348,23 +369,46 @@ def _near(mask: np.ndarray, shape) -> np.ndarray:
         tuple(slice(1, -1) for _ in shape)].ravel().astype(bool)
 
 
-def _start_pools(loc: LocalSolution, clearance: np.ndarray) -> list[np.ndarray]:
+def _start_pools(loc: LocalSolution, clearance: np.ndarray, steps: np.ndarray | None = None) -> list[np.ndarray]:
     """Abstract start pools (``POOLS``): the winning domain, its boundary, the winning states next to
     unsafe cells, the longest-reach cells (top 5% of steps-to-go) and the tightest cells (lowest 2% of
     the tube ``clearance`` of their first pair, lowest first); an empty pool falls back to the whole
-    domain."""
+    domain.  ``steps``: per state steps-to-go (default the controller's; memory controllers: the max
+    over their memory)."""
     ctrl, shape = loc.controller, loc.grid.shape
+    steps = ctrl.steps if steps is None else steps
     win = ctrl.winning
     allw = np.flatnonzero(win)
-    smax = int(ctrl.steps.max())
+    smax = int(steps.max())
     cw = clearance[allw]
     tight = allw[np.argsort(cw, kind="stable")[:max(1, int(0.02 * allw.size))]]  # lowest first
     pools = [allw,
              np.flatnonzero(win & _near(~win, shape)),
              np.flatnonzero(win & _near(~loc.abstract_spec.safe, shape)),
-             np.flatnonzero(win & (ctrl.steps >= smax - int(np.ceil(0.05 * smax)))),
+             np.flatnonzero(win & (steps >= smax - int(np.ceil(0.05 * smax)))),
              tight]
     return [p if p.size else allw for p in pools]
+
+
+# closed-loop (run, subsystem) pairs simulated at most before the runs are reduced (simulated_runs)
+SIM_PAIR_BUDGET = 4_000_000
+MIN_RUNS = 24  # _mix(24): every rule, every (pool, offset) pair of _mix(120), 18 of its 27 (rule, pool, offset)
+
+
+def simulated_runs(runs: int, N: int) -> int:
+    """How many closed-loop runs :func:`simulate` runs for ``runs`` requested on ``N`` subsystems.
+
+    Every run simulates the *whole* network (a subsystem's state is its neighbours' input), so the work
+    and every per-run array grow as runs × N.  Up to ``SIM_PAIR_BUDGET`` (run, subsystem) pairs all
+    requested runs are simulated; beyond, ``max(MIN_RUNS, SIM_PAIR_BUDGET // N)`` (never more than
+    requested).  What is covered: every subsystem still gets that many runs with the adversarial mix
+    (every successor rule and every start pool), and each *distinct* subsystem gets runs × (its number
+    of copies) runs in total, far more than the requested ``runs``; ``stats['runs_requested']`` records
+    the request.  With 2·10⁵ subsystems: 24 runs, 4.8·10⁶ pairs, each state array 4.8·10⁶·n floats.
+    """
+    if runs * N <= SIM_PAIR_BUDGET:
+        return runs
+    return min(runs, max(MIN_RUNS, SIM_PAIR_BUDGET // max(N, 1)))
 
 
 def _mix(runs: int):
@@ -737,6 +781,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     tau = design.tau
     rng = np.random.default_rng(seed)
     N = len(net)
+    runs_requested = runs
+    runs = simulated_runs(runs, N)  # huge networks: fewer runs, each still covering every subsystem
     offsets, widx = _layout(net)
     ntot = int(offsets[-1])
     groups = design.groups
@@ -748,7 +794,14 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     cert = [design.certification[net.names[m[0]]].certificate or _CellNorm(sysg[g].n) for g, m in enumerate(members)]
     growth = [lc.relation == "growth" for lc in loc]
     aeps = [c.alpha_lo * lc.epsilon for c, lc in zip(cert, loc)]
-    regions = [lc.spec.safe & BoxSet(s.X.lower, s.X.upper) for lc, s in zip(loc, sysg)]
+    # what holds on dense time forever: B ∩ X' (X' for Reach, whose B binds only until the target —
+    # that part is the static check's tube)
+    regions = [BoxSet(s.X.lower, s.X.upper) if isinstance(lc.spec, Reach) else safe_region(lc.spec, s.X)
+               for lc, s in zip(loc, sysg)]
+    # every controller's memory beside the real state (abstraction.specs): reach-avoid's target bit,
+    # the game controllers' automaton state and pursued target
+    cms = [margin(regions[g], loc[g].grid.points()) for g in range(G)]
+    pol = [policy_for(loc[g], cms[g]) for g in range(G)]
     xcols = [offsets[m][:, None] + np.arange(sysg[g].n)[None] for g, m in enumerate(members)]
     wcols = [np.stack([widx[i] for i in m]) if sysg[g].p else np.zeros((len(m), 0), np.int64)
              for g, m in enumerate(members)]
@@ -776,13 +829,12 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     for g, m in enumerate(members):
         s, lc, c = sysg[g], loc[g], cert[g]
         clear = clear_of.get(lc.name)
-        pools = _start_pools(lc, start_clearance(ctrls, lc) if clear is None else clear)
+        pools = _start_pools(lc, start_clearance(ctrls, lc) if clear is None else clear, pol[g].state_steps())
         # the tightest cells, ranked by how close their first period can be pushed to the unsafe set
         tp = pools[POOLS.index("tight")][:128]
         if tp.size > 16 and np.any(pool_of == POOLS.index("tight")):
-            ctrl = lc.controller
-            ph0 = lc.abstract_spec.target[tp] & ctrl.invariant[tp]
-            u_t = lc.inputs.points(np.where(ph0, ctrl.safe_choice[tp], ctrl.choice[tp]))
+            tpts = lc.grid.points(tp)
+            u_t = lc.inputs.points(np.maximum(pol[g].inputs(tp, pol[g].start(tp, tpts)), 0))
             worst_t = _press(s, regions[g], c, lc.grid.points(tp), u_t, wbox[g], tau, aeps[g] * (1 - 1e-9), rng)[0]
             pools[POOLS.index("tight")] = tp[np.argsort(worst_t, kind="stable")[:16]]
         pick = np.zeros((runs, m.size), np.int64)
@@ -793,9 +845,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         flat = pick.ravel()
         pts = lc.grid.points(flat)
         kind = np.repeat(off_of, m.size)
-        ctrl = lc.controller
-        in_phase = lc.abstract_spec.target[flat] & ctrl.invariant[flat]
-        u0 = lc.inputs.points(np.where(in_phase, ctrl.safe_choice[flat], ctrl.choice[flat]))
+        u0 = lc.inputs.points(np.maximum(pol[g].inputs(flat, pol[g].start(flat, pts)), 0))
         y = rng.standard_normal(pts.shape)
         y /= np.linalg.norm(y, axis=1, keepdims=True)
         d = (y * rng.uniform(0, 1, (pts.shape[0], 1)) ** (1 / s.n)) @ Pih[g].T * aeps[g]   # uniform inside
@@ -821,11 +871,19 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             _, first, back = np.unique(flat[sel], return_index=True, return_inverse=True)
             d[sel] = _press(s, regions[g], c, pts[sel][first], u0[sel][first], wbox[g], tau, edge, rng)[1][back]
         x[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
-    steps0 = np.stack([loc[groups[i]].controller.steps[qh[:, i]] for i in range(N)], axis=1)  # (R, N)
+    # the memory at the first sample, from the real start (LTL: its letter); the bound of each start
+    mem = [pol[g].start(qh[:, m].ravel(), x[:, xcols[g]].reshape(-1, sysg[g].n)) for g, m in enumerate(members)]
+    steps0 = np.zeros((runs, N), np.int64)
+    for g, m in enumerate(members):
+        steps0[:, m] = pol[g].steps(qh[:, m].ravel(), mem[g]).reshape(runs, m.size)
     longest = int(steps0.max())
     # the safety phase needs a horizon of its own: a pure safety spec has reach bound 0, and "stay in B
     # forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
-    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS)
+    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
+            *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+    # per-type judges of the real sampled trace (visits, stays, acceptance) for the non-ReachAvoid specs
+    monitors = {g: SpecMonitor(loc[g], runs * m.size, T) for g, m in enumerate(members)
+                if not isinstance(loc[g].spec, ReachAvoid)}
 
     def deriv(xv, u):
         dx = np.empty_like(xv)
@@ -843,7 +901,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         return out
 
     integ = _Integrator(net, design, members, sysg, xcols, wcols, regions, ntot, integrator)
-    rec = np.arange(min(N, record))
+    # recorded subsystems: all up to `record`, else `record` spread evenly over the network (a sample
+    # of every part of a long cascade, not only its head)
+    rec = np.arange(N) if N <= record else np.unique(np.linspace(0, N - 1, record).round().astype(np.int64))
     rec_cols = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in rec])
     keep = np.arange(min(runs, record_runs))
     dense = np.zeros((keep.size, T * substeps + 1, rec_cols.size))
@@ -866,11 +926,14 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     rho0s, cell_margin = [], []
     for g in range(G):
         rho0s.append(aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))))
-        cell_margin.append(margin(regions[g], loc[g].grid.points()))
+        cell_margin.append(cms[g])
 
     def check_reach(xv, k):
         for g, m in enumerate(members):
             pts = xv[:, xcols[g]].reshape(-1, sysg[g].n)
+            if g in monitors:
+                monitors[g].observe(k, pts)
+                continue
             inr = loc[g].spec.target.contains(pts).reshape(runs, m.size)
             sub = reach[:, m]
             sub[(sub < 0) & inr] = k
@@ -880,20 +943,12 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     abstract_tr[:, 0] = abstract_coords(qh[keep])[:, rec_cols]
     dense[:, 0] = x[keep][:, rec_cols]
     check_reach(x, 0)
-    # one bit of controller memory per subsystem: has the abstract state reached the target?
-    phase = np.zeros((runs, N), bool)
-
-    def update_phase():
-        for g, m in enumerate(members):
-            phase[:, m] |= loc[g].abstract_spec.target[qh[:, m]] & loc[g].controller.invariant[qh[:, m]]
-
-    update_phase()
     for k in range(T):
         if progress:
             progress("simulation", k, T)
         uidx = []
         for g, m in enumerate(members):
-            ui = np.where(phase[:, m], loc[g].controller.safe_choice[qh[:, m]], loc[g].controller.choice[qh[:, m]])
+            ui = pol[g].inputs(qh[:, m].ravel(), mem[g]).reshape(runs, m.size)
             out = ui < 0                           # outside the domain: a soundness bug, counted once
             sub = dead[:, m]
             sub |= out
@@ -948,8 +1003,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 max_ratio = max(max_ratio, float(ratio_g.max()))
                 rel_viol += int(viol.sum())
                 bad_run |= viol.reshape(runs, m.size).any(axis=1)
-                ph = phase[:, m].ravel()
-                out = np.where(ph, ~lc.controller.invariant[nq], ~lc.controller.winning[nq])
+                mem[g], out = pol[g].step(nq, mem[g], q1)
                 sub = dead[:, m]
                 sub |= out.reshape(runs, m.size)
                 dead[:, m] = sub
@@ -984,12 +1038,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             flat = np.ravel_multi_index(tuple(np.clip(cand, 0, np.array(grid.shape) - 1).transpose(2, 0, 1)),
                                         grid.shape)
             rule = np.repeat(rule_of, m.size)
-            ph = phase[:, m].ravel()
-            ctrl = lc.controller
-            st = ctrl.steps[flat]
-            reach_score = np.where(st < 0, 1e9, st) + v / aeps[g] * 1e-3     # most steps, then largest V
-            safe_score = np.where(ctrl.invariant[flat], -cell_margin[g][flat], 1e9) + v * 1e-9
-            score = np.where(ph[:, None], safe_score, reach_score)
+            # worst: most steps to go (then largest V); reach-avoid's safety phase: closest to the unsafe set
+            score = pol[g].score(flat, v, aeps[g], mem[g], q1)
             pick = np.where(rule[:, None] == 1, np.where(related, v, -np.inf),
                             np.where(related, score, -np.inf)).argmax(axis=1)
             use = (rule > 0) & related.any(axis=1)
@@ -998,24 +1048,37 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             fallback = empty                     # no post point in the relation box: a violation, go nearest
             chosen = np.where(fallback[:, None], np.clip(base, lo, hi), chosen)
             nq = grid.flat_index(np.clip(chosen, 0, np.array(grid.shape) - 1))
-            out = np.where(ph, ~ctrl.invariant[nq], ~ctrl.winning[nq])
+            mem[g], out = pol[g].step(nq, mem[g], q1)
             sub = dead[:, m]
             sub |= out.reshape(runs, m.size)
             dead[:, m] = sub
             new_qh[:, m] = nq.reshape(runs, m.size)
         qh = new_qh
-        update_phase()
         samples[:, k + 1] = x[keep][:, rec_cols]
         abstract_tr[:, k + 1] = abstract_coords(qh[keep])[:, rec_cols]
         check_reach(x, k + 1)
+    # the other spec types: progress and violations from their monitors (abstraction.specs.SpecMonitor)
+    spec_viol, spec_checks = 0, {}
+    timed = np.ones((runs, N), bool)          # columns whose progress has a step bound (not recurrence)
+    for g, mon in monitors.items():
+        m = members[g]
+        r_, v_, info = mon.finish(steps0[:, m].ravel())
+        reach[:, m] = r_.reshape(runs, m.size)
+        spec_viol += v_
+        spec_checks[loc[g].name] = info
+        if isinstance(loc[g].spec, Recurrence):
+            timed[:, m] = False
+            bad_run |= mon.gap_bad.reshape(runs, m.size).any(axis=1)
+        elif isinstance(loc[g].spec, LTL):
+            bad_run |= mon.bad.reshape(runs, m.size).any(axis=1)
     unreached = int(np.sum(reach < 0))
-    late = int(np.sum((reach > steps0)))
-    bad_run |= dead.any(axis=1) | (reach < 0).any(axis=1) | (reach > steps0).any(axis=1)
+    late = int(np.sum((reach > steps0) & timed))
+    bad_run |= dead.any(axis=1) | (reach < 0).any(axis=1) | ((reach > steps0) & timed).any(axis=1)
     j = int(np.argmin(m_min_all))
     rec_off = list(np.cumsum([0] + [net.systems[i].n for i in rec])[:-1])
     random_runs = int(rand_of.sum())
     stats = {"seconds": time.perf_counter() - t0, "tau": tau, "time_unit": design.time_unit,
-             "steps": T, "substeps": substeps, "runs": runs,
+             "steps": T, "substeps": substeps, "runs": runs, "runs_requested": runs_requested,
              "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
              "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
              "interpolated_subintervals": integ.interpolated,
@@ -1025,8 +1088,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                      "pools": {p: int(np.sum(pool_of == k)) for k, p in enumerate(POOLS)},
                      "offsets": {o: int(np.sum(off_of == k)) for k, o in enumerate(OFFSETS)}},
              "static_s": None if stc is None else stc.seconds,
-             "relations": {lc.name: lc.relation for lc in loc}}
+             "relations": {lc.name: lc.relation for lc in loc}, "specs": spec_checks}
     return ClosedLoopResult([net.names[i] for i in rec], [int(o) for o in rec_off],
                             [ctrls.locals[i] for i in rec], dense, samples, abstract_tr, reach, rel_viol,
                             safe_viol, unreached, late, max_ratio, stats, int(dead.sum()),
-                            float(m_min_all.min()), float(lower_all.min()), net.names[j], stc)
+                            float(m_min_all.min()), float(lower_all.min()), net.names[j], stc, spec_viol,
+                            m_min_all)

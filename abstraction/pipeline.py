@@ -89,13 +89,21 @@ def _note(log: list[str], progress: Progress | None, msg: str) -> None:
 
 
 def check_specs(network: Network) -> None:
-    """Every subsystem needs a spec the pipeline can synthesize for; refuse before any work otherwise."""
-    missing = [n for n in network.names if not isinstance(network.specs.get(n), ReachAvoid)]
-    if missing:
-        shown = ", ".join(map(repr, missing[:4])) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
-        what = "the network has no specs at all" if not network.specs else f"no ReachAvoid spec for {shown}"
-        raise SpecError(f"{what} — give network.specs[name] = ReachAvoid(target=..., safe=...) for every subsystem "
-                        "(use safe as the target too for a pure safety spec)")
+    """Every subsystem needs a spec the pipeline can synthesize for (any of
+    :data:`abstraction.specs.SPEC_TYPES`, mixed freely); refuse before any work otherwise."""
+    from .specs import SPEC_TYPES, check_spec
+
+    missing = [n for n in network.names if not isinstance(network.specs.get(n), SPEC_TYPES)]
+    if missing and not network.specs:
+        raise SpecError("the network has no specs at all — give network.specs[name] one of "
+                        + ", ".join(t.__name__ for t in SPEC_TYPES) + " for every subsystem (e.g. Safety(safe=B) "
+                        "for □B)")
+    for n in missing:
+        check_spec(n, network.specs.get(n))
+    for n in network.names:   # regions a run must enter need an interior point inside X'
+        sp, X = network.specs[n], network[n].X
+        if hasattr(sp, "check_inside"):
+            sp.check_inside(X.lower, X.upper, n)
 
 
 def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 256, seed: int = 0) -> tuple[int, int]:
@@ -143,7 +151,7 @@ def diagnose_domain(loc) -> str:
     asp, ctrl, ab = loc.abstract_spec, loc.controller, loc.abstraction
     safe = np.asarray(asp.safe, bool)
     n_safe = max(1, int(safe.sum()))
-    inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
+    inv = ctrl.invariant if getattr(ctrl, "invariant", None) is not None else ctrl.winning  # game controllers: none
     tube = float(np.asarray(loc.allowed)[safe].mean()) if safe.any() else 0.0
     inv_frac = float(inv.sum()) / n_safe
     reach_frac = ctrl.domain_size / max(1, int(inv.sum()))

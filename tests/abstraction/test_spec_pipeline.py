@@ -17,8 +17,10 @@ def _mixed(which: str):
     if which == "patrol":
         specs = {"a": Recurrence(targets=(p, q), safe=safe), "b": Safety(safe=net.specs["b"].safe)}
     else:
+        # the stay set holds an equilibrium, (−1, −1) with u = −2 − 0.2w ∈ U: b's reach-avoid target
+        # (ball((−1.3, 0), 0.7)) has none — there ẋ₁ = −x₁ + x₂ ≥ 1.3 − 0.7√2 > 0, no one stays
         specs = {"a": LTL("F (p & F q)", regions={"p": p, "q": q}, safe=safe),
-                 "b": ReachStay(target=net.specs["b"].target, safe=net.specs["b"].safe)}
+                 "b": ReachStay(target=Ellipsoid.ball([-1.0, -1.0], 0.6), safe=net.specs["b"].safe)}
     return type(net)(net.systems, net.couplings, specs)
 
 
@@ -29,8 +31,6 @@ def _run(which, runs=12):
     return run(_mixed(which), options=RunOptions(runs=runs, tuning=TuningOptions(**SMALL_TUNING)))
 
 
-@pytest.mark.xfail(reason="open bug: the game controllers' memory in simulate gets a wrong (q, j) after the "
-                   "first refinement step (IndexError in GamePolicy.step) — see the phase-2 report", strict=False)
 @pytest.mark.parametrize("which", ["patrol", "ltl"])
 def test_mixed_specs_hold_in_closed_loop(which):
     res = _run(which)
