@@ -54,7 +54,10 @@ FORMAT = 1  # bump when the layout of an entry changes
 _CODE = ("abstraction.closedloop", "abstraction.transitions", "abstraction.synthesis", "abstraction.spec",
          "abstraction.intersample", "abstraction.grid", "abstraction._kernels", "abstraction.cache",
          "designer.model", "designer.spec", "designer.linear", "designer.bounds", "designer.npfun",
-         "designer.integrate")
+         "designer.integrate",
+         # the other spec types (issue 9): their abstract problems, solvers, automata and the LTL translation
+         "abstraction.specs", "abstraction.games", "abstraction._game_kernels", "abstraction.automata",
+         "designer.ltl", "abstraction._codegen")
 
 
 class CacheError(UserError, ValueError):
@@ -124,12 +127,20 @@ def entry_key(network, design, i: int) -> str:
 # ---------------------------------------------------------------------------------------------------
 # a LocalSolution (minus its spec and controller) as named arrays + JSON, and back
 def _allowed_classes() -> dict:
+    from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, Union
+
+    from .automata import Automaton, Labelling
     from .closedloop import LocalSolution
     from .grid import Grid
     from .spec import AbstractSpec
+    from .specs import GameProblem, GameSpec
     from .transitions import Abstraction
 
-    return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec)}
+    # game specs (non-ReachAvoid) carry their problem: masks, tube masks, the automaton, the labels and
+    # the stay/phase region (a designer.spec set, stored by its fields like everything else)
+    return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec, GameSpec, GameProblem,
+                                    Automaton, Labelling, BoxSet, Ellipsoid, Polytope, Complement, Intersection,
+                                    Union)}
 
 
 class _Unencodable(TypeError):
@@ -219,7 +230,8 @@ class ResultCache:
 
     def _read(self, d: Path, key: str, network, i: int):
         from .integrity import IntegrityError, array_digest, meta_digest
-        from .synthesis import controller_key, load_controller
+        from .specs import load_any_controller, problem_key
+        from .synthesis import controller_key
 
         with np.load(d / "local.npz", allow_pickle=False) as z:
             meta = json.loads(str(z["__meta__"]))
@@ -234,14 +246,16 @@ class ResultCache:
         for k, a in arrays.items():
             if array_digest(k, a) != rec[k]:
                 raise IntegrityError(f"local.npz: array {k!r} does not match its sha256")
-        ctrl = load_controller(d / "controller.npz")
+        ctrl = load_any_controller(d / "controller.npz")   # reach-avoid Controller or GameController
         ctrl = dataclasses.replace(ctrl, stats=_decode(meta["controller_stats"], arrays, {}))
         classes = _allowed_classes()
         fields = {k: _decode(v, arrays, classes) for k, v in meta["local"].items()}
         name = network.names[i]
         loc = classes["LocalSolution"](**fields, spec=network.specs.get(name), controller=ctrl)
-        expect = controller_key(loc.abstraction, ctrl.kind, loc.abstract_spec.target, loc.abstract_spec.safe,
-                                loc.allowed)
+        game = getattr(loc.abstract_spec, "problem", None)
+        # the content key of the masks the controller must have been solved on (games: without solving)
+        expect = (controller_key(loc.abstraction, ctrl.kind, loc.abstract_spec.target, loc.abstract_spec.safe,
+                                 loc.allowed) if game is None else problem_key(loc.abstraction, game))
         if ctrl.key != expect or loc.name != name or ctrl.name != loc.abstraction.name:
             raise IntegrityError(f"controller key {ctrl.key} does not match the cached abstraction ({expect})")
         loc.stats["cache"] = "hit"

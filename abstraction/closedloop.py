@@ -47,7 +47,7 @@ from designer.tuning import Design, require_grid_convention
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
-from .specs import SpecMonitor, build_problem, check_spec, policy_for, safe_region, solve_problem
+from .specs import SpecMonitor, build_problem, check_spec, policy_for, problem_key, safe_region, solve_problem
 from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
 from .verification import StaticCheck, _powers, margin, start_clearance, static_check
@@ -180,7 +180,7 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
     if controller is not None:
         ctrl = controller
         expect = (controller_key(ab, "reach-avoid", asp.target, asp.safe, allowed) if game is None
-                  else solve_problem(ab, game).key)
+                  else problem_key(ab, game))
         if ctrl.key != expect:
             raise HashMismatch(f"controller for {name!r} was built for key {ctrl.key}, the model and design "
                                f"now hash to {expect} — rerun `dbsynth run`")

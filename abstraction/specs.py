@@ -44,8 +44,8 @@ from .grid import Grid
 from .spec import AbstractSpec, EmptySpecError, cell_mask
 
 __all__ = ["SPEC_TYPES", "check_spec", "GameProblem", "build_problem", "solve_problem", "safe_region",
-           "spec_regions", "GamePolicy", "ReachAvoidPolicy", "policy_for", "SpecMonitor", "load_any_controller",
-           "game_pairs", "GameSpec"]
+           "spec_regions", "problem_key", "GamePolicy", "ReachAvoidPolicy", "policy_for", "SpecMonitor",
+           "load_any_controller", "game_pairs", "GameSpec"]
 
 SPEC_TYPES = (ReachAvoid, Safety, Reach, ReachStay, Recurrence, LTL)
 
@@ -195,6 +195,27 @@ def _key(ab, kind, *parts) -> str:
     from .games import _key as gkey
 
     return gkey(ab, kind, *parts)
+
+
+def problem_key(ab, problem: GameProblem) -> str:
+    """The content key :func:`solve_problem` gives the controller of ``problem`` on ``ab``, without
+    solving: the same masks and tables in the same order as each solver hashes them.  The result cache
+    and ``verify --rebuild`` check a stored controller against it (tests: equal to the solved key for
+    every kind)."""
+    m, al, kind = problem.masks, problem.allowed, problem.kind
+    if kind == "reach-stay":
+        return _key(ab, kind, m["target"], m["safe"], al, problem.phase_allowed)
+    if kind == "recurrence":
+        ks = sorted((k for k in m if k.startswith("target ")), key=lambda s: int(s.split()[1]))
+        return _key(ab, kind, m["safe"], al, *np.stack([m[k] for k in ks]))
+    if kind == "ltl":
+        a, lb = problem.automaton, problem.labels
+        return _key(ab, kind, m["safe"], al, a.table, a.accepting, lb.must, lb.may)
+    if kind == "safety":
+        return _key(ab, kind, m["safe"], al)
+    if kind == "reach":
+        return _key(ab, kind, m["target"], m["safe"], al, problem.phase_allowed)
+    raise UserError(f"problem_key: unknown kind {kind!r}")  # pragma: no cover
 
 
 def load_any_controller(path, *, expect_key: str | None = None):

@@ -39,6 +39,10 @@ def test_mixed_specs_hold_in_closed_loop(which):
     assert cl.static is not None and cl.static.ok, cl.static.status
     assert cl.ok, cl.status
     checks = cl.stats["specs"]
+    from abstraction.specs import problem_key
+
+    for loc in res.controllers.distinct:   # the key verify --rebuild and the cache check, without solving
+        assert problem_key(loc.abstraction, loc.abstract_spec.problem) == loc.controller.key
     if which == "patrol":
         info = checks["a"]
         # every run visits both targets, and no gap exceeds the controller's bound
