@@ -473,13 +473,16 @@ class Network:
         object.__setattr__(self, "couplings", cpl)
         from .spec import Spec, SpecError  # spec imports nothing from model; keep the import local anyway
 
+        checked: set = set()
         for name, spec in dict(self.specs).items():
             if name not in by:
                 raise ModelError(f"network: spec given for unknown system {name!r}")
             if not isinstance(spec, Spec):
                 raise SpecError(f"network.specs[{name!r}]: got {type(spec).__name__}, expected a spec such as "
                                 "ReachAvoid(target=..., safe=...) (a bare set is not a specification)")
-            spec.check_dim(by[name].n, name)
+            if (id(spec), by[name].n) not in checked:  # a spec object shared by 10⁵ copies is checked once
+                spec.check_dim(by[name].n, name)
+                checked.add((id(spec), by[name].n))
         object.__setattr__(self, "_by_name", by)
 
     # -- structure ----------------------------------------------------------------------------------
@@ -544,7 +547,6 @@ class Network:
         couplings read the same components of the same X' objects share one computation; anything else
         is hashed on its own, so equal keys still mean equal content, never merely equal identity."""
         import dataclasses
-
         from operator import attrgetter
 
         memo: dict = {}

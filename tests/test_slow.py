@@ -55,3 +55,35 @@ def test_nonlinear_network_end_to_end():
              "drv": ReachAvoid(BoxSet([-0.5, -0.5], [0.5, 0.5]), BoxSet([-1, -1], [1, 1]))}
     res = run(Network(net0.systems, net0.couplings, specs), options=RunOptions(runs=3))
     assert res.closed_loop.ok, res.closed_loop.status
+
+
+@pytest.mark.slow
+def test_identical_subsystems_design_grows_linearly():
+    """10⁴ and 10⁵ pairs, model → certify → small gain → tune in fresh processes: nothing grows faster
+    than N (10× the pairs may cost at most 15× per stage beyond a 5 s floor) and 10⁵ pairs design in
+    < 2 min on this 2-core machine."""
+    rows = _load("cascade_scaling").main(["--design-only", "10000", "100000"])
+    small, big = rows
+    for stage in ("model_s", "certify_s", "small_gain_s", "tune_s"):
+        assert big[stage] <= 15 * max(small[stage], 5.0), (stage, small[stage], big[stage])
+    assert big["model_s"] + big["certify_s"] + big["small_gain_s"] + big["tune_s"] < 120, big
+
+
+@pytest.mark.slow
+def test_cli_100000_pairs_end_to_end(tmp_path):
+    """``dbsynth run --pairs 100000 --runs 1``: all specs hold, the report summarizes (histograms,
+    worst cases) and times every stage."""
+    import json
+    import subprocess
+
+    out = tmp_path / "big"
+    exe = Path(sys.executable).with_name("dbsynth")
+    subprocess.run([str(exe), "run", "--pairs", "100000", "--runs", "1", "--out", str(out), "--no-cache"],
+                   check=True, capture_output=True, timeout=3600)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["closed_loop"]["ok"], rep["closed_loop"]["status"]
+    assert rep["summary"]["subsystems"] == 200000 and len(rep["summary"]["smallest_margin"]) == 10
+    assert (out / "summary.png").exists()
+    for k in ("model_s", "certify_s", "small_gain_s", "tune_s", "synthesis_s", "simulation_s", "static_check_s",
+              "report_s", "writing_s"):
+        assert k in rep["times"], k
