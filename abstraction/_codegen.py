@@ -261,7 +261,12 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
     def call(out: str, arg: list[str]) -> list[str]:
         return _emit(prog, arg + us + ws, _vec(out, n), I16)
 
-    L = ["    M = U.shape[0]", "    hh = 0.5 * h", "    h6 = h / 6", "    hF = h * F" if kind == "euler" else "",
+    # hF per axis as scalars: ``h * F`` on the array would allocate (the kernel must not: it runs
+    # without numba's runtime, and abstraction._native refuses an object that allocates)
+    L = ["    M = U.shape[0]", "    hh = 0.5 * h", "    h6 = h / 6"]
+    if kind == "euler":
+        L += [f"    hF{d} = h * F[{d}]" for d in range(n)]
+    L += [
          "    for blk in range(0, count, BLOCK):",
          "        nb = min(BLOCK, count - blk)",
          "        for i in range(nb):",
@@ -295,8 +300,8 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
             L.append(f"{I16}ok = ok and c{d} >= Kin_lo[{d}] and c{d} <= Kin_hi[{d}]")
         L.append(f"{I16}if bisim:")
         for d in range(n):
-            L.append(f"{I16}    ok = ok and c{d} - radii[s, j, {d}] - hF[{d}] >= X_lo[{d}] and "
-                     f"c{d} + radii[s, j, {d}] + hF[{d}] <= X_hi[{d}]")
+            L.append(f"{I16}    ok = ok and c{d} - radii[s, j, {d}] - hF{d} >= X_lo[{d}] and "
+                     f"c{d} + radii[s, j, {d}] + hF{d} <= X_hi[{d}]")
         L.append(f"{I16}OK[i] = ok")
         rad = "radii[steps - 1, j, {d}]"
     L.append("            for i in range(nb):")

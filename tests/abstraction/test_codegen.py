@@ -198,6 +198,14 @@ _NATIVE_CHILD = textwrap.dedent("""
     for eng in ("auto", "numpy"):
         opts = AbstractionOptions(relation="growth", integrator="rk4", substeps=3, growth_bound=gb, engine=eng)
         res[eng] = abstract(sysm, states, inputs, tau=0.1, options=opts)
+        # the derived Euler enclosure (the other fused kernel), both relations
+        for rel in ("growth", "bisimulation"):
+            eo = AbstractionOptions(relation=rel, substeps=3, engine=eng)
+            res[eng, rel] = abstract(sysm, states, inputs, tau=0.1, options=eo)
+    for rel in ("growth", "bisimulation"):
+        e1, e2 = res["auto", rel], res["numpy", rel]
+        assert e1.stats["engine"] == "numba" and e2.stats["engine"] == "numpy"
+        assert np.array_equal(e1.lo, e2.lo) and np.array_equal(e1.hi, e2.hi) and np.array_equal(e1.valid, e2.valid)
     a, b = res["auto"], res["numpy"]
     assert a.stats["engine"] == "numba" and b.stats["engine"] == "numpy"
     assert np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi) and np.array_equal(a.valid, b.valid)
