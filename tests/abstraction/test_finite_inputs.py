@@ -18,6 +18,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.linalg import expm
 
 from abstraction import AbstractionOptions, FiniteInputs, Grid, abstract
@@ -119,6 +121,31 @@ def test_affine_mode_posts_equal_the_exact_flow_of_each_mode():
                 assert [sel.max() for sel, _ in per_axis] == hi[q, k].tolist()
                 checked += 1
     assert checked > S                      # most pairs stay inside X'
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=st.floats(-2.0, -0.1), b=st.floats(0.2, 2.0), tau=st.floats(0.05, 0.5),
+       modes=st.lists(st.integers(-8, 8), min_size=2, max_size=4, unique=True))
+def test_scalar_mode_posts_match_the_closed_form(a, b, tau, modes):
+    """1-D ẋ = a x + b u on random mode sets: each post is the grid points within η of the scalar closed
+    form e^{aτ}x + (e^{aτ} − 1)/a · b u (no matrix exponential), every mode in the given order."""
+    pts = [[m / 8] for m in modes]
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = ControlSystem("s1", x, u, ca.SX(0, 1), a * x + b * u, ([-1.0], [1.0]), inputs=pts)
+    states = Grid.from_box(s.X.lower, s.X.upper, 0.05)
+    ab = abstract(s, states, Grid.for_inputs(s, 0.0), tau=tau)
+    lo, hi, ok = ab.boxes(np.arange(states.size))
+    X = states.points()[:, 0]
+    for k, (v,) in enumerate(pts):
+        c = np.exp(a * tau) * X + np.expm1(a * tau) / a * b * v
+        for q in range(states.size):
+            (sel, tie), = _axis_points_within(states, np.array([c[q]]))
+            if tie:
+                continue
+            inside = bool(sel.size) and sel.min() >= 0 and sel.max() <= states.shape[0] - 1
+            assert ok[q, k] == inside
+            if inside:
+                assert (lo[q, k, 0], hi[q, k, 0]) == (sel.min(), sel.max())
 
 
 def test_growth_posts_of_if_else_modes_contain_the_real_successors(rng):
