@@ -72,7 +72,7 @@ def mixed_specs_cascade(coupling: float = 1.0) -> Network:
     * ``s1_1`` patrols two regions, □◇a ∧ □◇b, avoiding the obstacle (:class:`Recurrence`);
     * ``s2_1`` safety only, □B (:class:`Safety`);
     * ``s1_2`` the sequence ``F (a & F b)`` (:class:`LTL`), avoiding the obstacle;
-    * ``s2_2`` reach and stay in the paper's ellipse, ◇□R ∧ □B (:class:`ReachStay`).
+    * ``s2_2`` reach and stay, ◇□R ∧ □B (:class:`ReachStay`), in the paper's ellipse moved to (−1.5, −1.5).
 
     a is the paper's ellipse R₁, b a box in the upper right of X'₁; regions are visited at sampling
     instants, the obstacle is avoided in dense time.
@@ -87,5 +87,7 @@ def mixed_specs_cascade(coupling: float = 1.0) -> Network:
     specs = {"s1_1": Recurrence(targets=(a, b), safe=safe1),
              "s2_1": Safety(safe=safe2),
              "s1_2": LTL("F (a & F b)", regions={"a": a, "b": b}, safe=safe1),
-             "s2_2": ReachStay(target=Ellipsoid([-1.5, 0.0], np.eye(2) / 0.7), safe=safe2)}
+             # the stay set must hold an equilibrium: (−1.5, −1.5) with u2 = −3 − 0.3w ∈ U2 for every w in
+             # X'; in the paper's ellipse around (−1.5, 0) ẋ₃ = −x₃ + x₄ ≥ 1.5 − √(2·0.7) > 0, no one stays
+             "s2_2": ReachStay(target=Ellipsoid([-1.5, -1.5], np.eye(2) / 0.7), safe=safe2)}
     return Network(net.systems, net.couplings, specs)

@@ -74,6 +74,32 @@ def paper_small():
     return cascade(1)
 '''
 
+# issue 9: the other spec types' user errors (LTL formulas, regions outside X')
+MODELS += '''
+
+from designer.spec import LTL, Recurrence
+
+
+def _ltl(formula):
+    return Network((_one(),), {}, {"a": LTL(formula, regions={"p": BoxSet([0, 0], [.5, .5])})})
+
+
+def ltl_unknown_region():
+    return _ltl("F (p & F q)")
+
+
+def ltl_unsat():
+    return _ltl("F (p & !p)")
+
+
+def ltl_outside_fragment():
+    return _ltl("G F p")
+
+
+def region_outside_x():
+    return Network((_one(),), {}, {"a": Recurrence(targets=(BoxSet([5, 5], [6, 6]),), safe=BoxSet([-1, -1], [1, 1]))})
+'''
+
 
 def _snapshot(root: Path, skip: set[str]) -> dict:
     """name → (kind, size, mtime_ns, sha256) for everything under ``root`` except the ``skip`` tops."""
@@ -273,6 +299,15 @@ CASES = [
     ("config-executor-bad", ["run", "--config", "badexec.toml", "--out", "new"], 2, "executor = 0: give", "new"),
     ("cache-info-file", ["cache", "info", "--cache", "afile"], 2, "is a file, not a cache directory", "afile"),
     ("cache-unknown-action", ["cache", "purge"], 2, "No such command 'purge'", None),
+]
+CASES += [   # issue 9: specs beyond reach-avoid
+    ("ltl-unknown-region", ["run", f"{M}:ltl_unknown_region", "--out", "new"], 2,
+     "names region(s) ['q'] that are not in regions ['p']", "new"),
+    ("ltl-unsatisfiable", ["run", f"{M}:ltl_unsat", "--out", "new"], 2, "'F (p & !p)' is unsatisfiable", "new"),
+    ("ltl-outside-fragment", ["run", f"{M}:ltl_outside_fragment", "--out", "new"], 2,
+     "uses G, which is outside the syntactically co-safe LTL fragment", "new"),
+    ("region-outside-x", ["run", f"{M}:region_outside_x", "--out", "new"], 2,
+     "target 1 Box([5,6] × [5,6]) has no interior point inside X'", "new"),
 ]
 
 
