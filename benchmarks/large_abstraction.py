@@ -10,15 +10,6 @@ import resource
 import sys
 import time
 
-
-def vm(key: str = "VmHWM") -> float:
-    """This process's peak (VmHWM) or current (VmRSS) resident memory in GiB."""
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 2**20
-    return float("nan")
-
 from abstraction import (
     AbstractionOptions,
     Grid,
@@ -29,6 +20,15 @@ from abstraction import (
     solve_reach_avoid,
 )
 from designer import cascade
+
+
+def vm(key: str = "VmHWM") -> float:
+    """This process's peak (VmHWM) or current (VmRSS) resident memory in GiB."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 2**20
+    return float("nan")
 
 
 def main(k: int = 1000, m: int = 50) -> dict:
@@ -63,7 +63,8 @@ def main(k: int = 1000, m: int = 50) -> dict:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"transitions   {trans:.4g}")
     print(f"abstraction s {t1 - t0:.1f} wall, {c1 - c0:.1f} CPU; peak so far {m1:.2f} GiB")
-    print(f"tube check s  {t2 - t1:.1f} wall, {c2 - c1:.1f} CPU; peak so far {m2:.2f} GiB  (allowed {allowed.mean():.2%})")
+    print(f"tube check s  {t2 - t1:.1f} wall, {c2 - c1:.1f} CPU; peak so far {m2:.2f} GiB  "
+          f"(allowed {allowed.mean():.2%})")
     st = ctrl.stats
     print(f"synthesis s   {t3 - t2:.1f} wall, {c3 - c2:.1f} CPU; peak so far {m3:.2f} GiB  ({st['layers']} layers, "
           f"{st['safety_iterations']} states removed by the safety worklist)")
