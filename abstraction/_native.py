@@ -328,7 +328,10 @@ class NativeKernel:
                 return
             self._stored.add(sigs)
             try:
-                if _llvm() is not None and not self._path(sigs).with_suffix(".json").exists():
+                d = cache_dir()
+                d.mkdir(parents=True, exist_ok=True)
+                if (os.access(d, os.W_OK) and _llvm() is not None
+                        and not self._path(sigs).with_suffix(".json").exists()):
                     _build(self._dispatcher, sigs, self._ret, self._path(sigs))
             except Exception:
                 pass
