@@ -15,9 +15,9 @@ temporaries of one chunk's size are alive at once) were measured with ``/proc/se
 (``benchmarks/memory.py`` prints predicted against measured per stage).  The prediction is held to
 within 1.5× of the measured peak by ``tests/abstraction/test_memory.py``.
 
-The transition count is predicted from the design (the tuner's estimate ``Π_k (r_k/η_k + 2)`` per
-pair, an upper bound per pair) until the abstraction exists; :func:`synthesis_bytes` recounts it
-exactly (``Abstraction.transition_count``) before the synthesis allocates its reverse edges.
+The compiled synthesis keeps a constant number of bytes per (state, input) pair — the safety pass
+lists each pair once under its post's corner instead of one reverse edge per transition — so the
+transition count (``transitions``, kept in the plan for the report) no longer enters the prediction.
 """
 
 from __future__ import annotations
@@ -30,20 +30,19 @@ import numpy as np
 
 from .grid import Grid, SizeError
 
-__all__ = ["MemoryPlan", "plan_memory", "check_budget", "current_rss", "peak_rss", "synthesis_bytes",
-           "subsystem_bytes"]
+__all__ = ["MemoryPlan", "plan_memory", "check_budget", "current_rss", "peak_rss", "subsystem_bytes"]
 
 _MiB = 2**20
 # measured once-per-process costs of later stages (numba kernels loaded from cache, LLVM on a miss;
 # matplotlib with its Agg backend and the figures)
-_RUNTIME = 90 * _MiB
+_RUNTIME = 40 * _MiB
 _REPORT = 70 * _MiB
 _COMPILE = 40 * _MiB
 _HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 # numpy temporaries alive at once per pair of a chunk, in float64 words per state axis (measured)
 _ABSTRACT_AFFINE = 6
 _ABSTRACT_NONLINEAR = 40      # + the vector field's work arrays (one per CasADi instruction, see below)
-_TUBE_AFFINE = 5
+_TUBE_AFFINE = 3
 _TUBE_NONLINEAR = 8           # + 2·K sub-step boxes
 
 
@@ -106,51 +105,22 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
         abstraction = ck * 8 * (n * _ABSTRACT_NONLINEAR + _instructions(system))
         ckt = min(P, min(chunk_pairs, 1 << 18))
         tube = ckt * 8 * (n * (_TUBE_NONLINEAR + 2 * substeps) + _instructions(system))
-    # synthesis: the box tester (2ⁿ corner offsets, volume, admissibility per slice pair, the int32
-    # copies of the posts while it is set up), the alive mask, then either the safety kernel's reverse
-    # edges (4 bytes per transition of an alive pair, 8 per state) or the reach kernel's per-pair
-    # watch arrays (next pointer, widths and offsets of the odometer) — they run one after the other
-    tester = LM * (4 * 2**n + 4 + 1) + 2 * LM * n * 4 + 4 * (S + 2**n)
-    idx = 4 if P < 2**31 - 1 else 8
-    safety = P + 8 * (S + 1) + idx * float(transitions)
-    reach = P * (4 + 2 * n) + 16 * S
-    synthesis = tester + max(safety, reach)
+    # synthesis, compiled engine (abstraction._kernels): the safety pass keeps the alive mask (1 byte per
+    # pair), each alive pair listed once under its post's lower corner (4 bytes) plus exact reverse edges
+    # for the rare very wide posts, and per-state pointers, counts and a queue; then the reach worklist,
+    # with the alive mask still held: a next pointer (4 bytes) and the odometer's widths and offsets
+    # (n bytes each) per pair, and per state its watch head, queue, steps, choice and admissible bits.
+    # numpy engine: the summed-area tester (2ⁿ corner offsets, volume, admissibility per slice pair, the
+    # int32 copies of the posts while it is set up) and the same masks
+    if _HAVE_NUMBA:
+        safety = P + 4 * P + 16 * (S + 2) + 12 * S
+        reach = P + P * (4 + 2 * n) + 25 * S + S * ((M + 7) // 8)
+        synthesis = max(safety, reach)
+    else:
+        tester = LM * (4 * 2**n + 4 + 1) + 2 * LM * n * 4 + 4 * (S + 2**n)
+        synthesis = tester + P * (4 + 2 * n) + 16 * S + P
     return {"states": S, "inputs": M, "slices": L, "transitions": float(transitions), "persistent": persistent,
             "abstraction": abstraction, "tube": tube, "synthesis": int(synthesis)}
-
-
-def synthesis_bytes(ab, allowed: np.ndarray | None = None) -> int:
-    """The synthesis working set of a built abstraction, with its exact transition count."""
-    S, M, n = ab.n_states, ab.n_inputs, ab.states.dim
-    L = ab.lo.shape[0]
-    LM, P = L * M, S * M
-    T = ab.transition_count()
-    tester = LM * (4 * 2**n + 4 + 1) + 2 * LM * n * 4 + 4 * (S + 2**n)
-    idx = 4 if P < 2**31 - 1 else 8
-    return int(tester + max(P + 8 * (S + 1) + idx * T, P * (4 + 2 * n) + 16 * S))
-
-
-def _transitions(network, design, i: int, states: Grid, inputs: Grid) -> float:
-    """Expected transition count: per pair Π_k (r_k/η_k + 1), the mean number of grid points (spacing 2η)
-    within η of an interval of half-width r — exact spread r for affine f (the coupling's, plus |Φ|η for
-    the growth relation); the tuner's upper estimate (r/η + 2 per axis) otherwise."""
-    from designer.linear import flow_operators, robust_input_gain
-
-    sysm = network.systems[i]
-    name = network.names[i]
-    if not sysm.is_affine:
-        return float(design.sizes[name]["transitions"])
-    A, _, E, _ = sysm.affine_matrices
-    tau = float(design.tau)
-    Phi, Gw = flow_operators(A, E, tau)
-    r = np.zeros(sysm.n)
-    if sysm.p:
-        wr = network.W(name).radius
-        r = robust_input_gain(A, E, tau) @ wr if design.coupling == "robust" else np.abs(Gw) @ wr
-    relation = getattr(design, "relation", None)
-    if callable(relation) and relation(name) == "growth":
-        r = r + np.abs(Phi) @ states.eta
-    return float(states.size * inputs.size * np.prod(r / states.eta + 1.0))
 
 
 @dataclass(frozen=True)
@@ -206,7 +176,7 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
         sysm = network.systems[i]
         states = Grid.from_box(sysm.X.lower, sysm.X.upper, design.eta[i])
         inputs = Grid.for_inputs(sysm, design.omega[i])
-        z = subsystem_bytes(sysm, states, inputs, transitions=_transitions(network, design, i, states, inputs),
+        z = subsystem_bytes(sysm, states, inputs, transitions=design.sizes[name]["transitions"],
                             chunk_pairs=chunk_pairs)
         subs[name] = z
         for st in ("abstraction", "tube", "synthesis"):
@@ -218,7 +188,10 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
     n_all = sum(s.n for s in network.systems)
     stages["simulation"] = base + runtime + kept + runs * n_all * 8 * 64 + N * 4096
     biggest = max((z["states"] for z in subs.values()), default=0)
-    stages["static check"] = base + runtime + kept + (1 << 16) * 8 * 64 + biggest * 8 * 4
+    # the static check holds, per controlled pair (≤ 2 per state: reach and safety phase), the pair's
+    # states, inputs, decoded post box and verdicts (≈ 48n + 64 bytes), plus one chunk's flow work
+    n_big = max((network[nm].n for nm in subs), default=1)
+    stages["static check"] = base + runtime + kept + 2 * biggest * (48 * n_big + 64) + (1 << 16) * 8 * 64
     if report:
         stages["report"] = base + runtime + _REPORT + kept + biggest * 16
     peak_stage = max(stages, key=stages.get) if stages else "baseline"
