@@ -40,7 +40,6 @@ import numpy as np
 from designer.bounds import BoundOptions, enclose, interval_eval
 from designer.errors import UserError
 from designer.integrate import rk4
-from designer.linear import flow_operators, robust_input_gain
 from designer.model import ControlSystem
 
 from .grid import Grid, SizeError
@@ -343,6 +342,9 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
     spread_cells = None
     engine = "numpy"
     if system.is_affine:
+        # imported here: scipy.linalg costs ≈ 0.2 s and 26 MiB that the nonlinear path never needs
+        from designer.linear import flow_operators, robust_input_gain
+
         A, B, E, c0 = system.affine_matrices
         Phi, G = flow_operators(A, np.hstack([B, E, c0[:, None]]), tau)
         Gu, Gw, gc = G[:, :system.m], G[:, system.m:system.m + system.p], G[:, -1]
@@ -566,6 +568,8 @@ def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.nda
     D = np.maximum(np.abs(Dl), np.abs(Dh))
     h = tau / options.substeps
     # per-input step maps: e^{Mh} and (∫₀^h e^{Ms}ds) via one expm each (M inputs, small n)
+    from designer.linear import flow_operators
+
     EM = np.empty_like(Mz)
     IM = np.empty_like(Mz)
     for j in range(Mz.shape[0]):
