@@ -285,24 +285,32 @@ def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> 
     rates = {s.name: cache[k][2] for s, k in zip(network.systems, keys)}
     # ψ, ψ_cw depend only on (the subsystem's class, its neighbours' rates): one computation per such
     # class (an ∞→2 norm over the vertices of the Jacobian enclosure each), shared by the copies
-    psi_memo: dict = {}
+    psi_memo: dict = {}   # (class, neighbour rates) → a prototype SubsystemCertificate of that class
     subs = []
     for s, key in zip(network.systems, keys):
-        enc, cert, rt, best, reason, chi = cache[key]
         cpl = network.couplings[s.name]
         r_up_t = tuple(rates[j][c].upper for j, c in cpl)
         r_sm_t = tuple(rates[j][c].sampled for j, c in cpl)
         memo_key = (key, r_up_t, r_sm_t)
-        if memo_key not in psi_memo:
-            psi_memo[memo_key] = _psi(cert, enc, np.array(r_up_t), np.array(r_sm_t))
-        psi, psi_cw = psi_memo[memo_key]
-        if cert is None:
-            subs.append(SubsystemCertificate(s.name, None, enc, chi, rt, psi, psi_cw, key, "growth", reason, best))
-            continue
-        lam_best = cert.stats.get("lambda_max", cert.lam)
-        subs.append(SubsystemCertificate(s.name, cert if cert.name == s.name else _renamed(cert, s.name),
-                                         enc, chi, rt, psi, psi_cw, key, "bisimulation",
-                                         f"bisimulation: δ-ISS certificate, λ = {cert.lam:.3g}", float(lam_best)))
+        proto = psi_memo.get(memo_key)
+        if proto is None:
+            enc, cert, rt, best, reason, chi = cache[key]
+            psi, psi_cw = _psi(cert, enc, np.array(r_up_t), np.array(r_sm_t))
+            if cert is None:
+                proto = SubsystemCertificate(s.name, None, enc, chi, rt, psi, psi_cw, key, "growth", reason, best)
+            else:
+                proto = SubsystemCertificate(s.name, cert, enc, chi, rt, psi, psi_cw, key, "bisimulation",
+                                             f"bisimulation: δ-ISS certificate, λ = {cert.lam:.3g}",
+                                             float(cert.stats.get("lambda_max", cert.lam)))
+            psi_memo[memo_key] = proto
+        # the copies: a shallow copy of the prototype under their own name (and certificate name)
+        sub = object.__new__(SubsystemCertificate)
+        sub.__dict__.update(proto.__dict__)
+        object.__setattr__(sub, "name", s.name)
+        c = proto.certificate
+        if c is not None and c.name != s.name:
+            object.__setattr__(sub, "certificate", _renamed(c, s.name))
+        subs.append(sub)
     t_sg = time.perf_counter()
     sg = _small_gain_certified(network, subs, options)
     t_sg = time.perf_counter() - t_sg
