@@ -135,6 +135,8 @@ class TuningOptions:
     paper's Cor. 1), ``'robust'`` (posts for every coupling signal in W', no coupling term) or
     ``'auto'`` (both, keep the smaller);
     ``memory_budget``: bytes the largest abstraction may take (predicted; refuse beyond);
+    ``safety_fraction``: for a pure ``Safety(B)`` spec, ε + η may use this fraction of B's
+    ∞-inradius (the certified set is B deflated by ε: keep it small);
     ``growth_pairs`` / ``growth_inputs``: the size target in (state, input) pairs and the input points
     per axis of a growth-bound subsystem (no Cor. 1 condition sets its η and ω; :func:`_growth_grid`).
     """
@@ -152,6 +154,7 @@ class TuningOptions:
     coupling: str = "auto"
     memory_budget: int = 12 << 30
     solver: str = "CLARABEL"
+    safety_fraction: float = 0.1
     growth_pairs: int = 1 << 21
     growth_inputs: int = 11
 
@@ -177,6 +180,8 @@ class TuningOptions:
             raise ValueError(f"TuningOptions.coupling must be 'auto', 'grid' or 'robust', got {self.coupling!r}")
         if self.intersample not in ("integrated", "paper") or self.psi not in ("psi", "psi_cw"):
             raise ValueError("TuningOptions.intersample must be 'integrated'|'paper' and psi 'psi'|'psi_cw'")
+        if not 0 < self.safety_fraction <= 1:
+            raise ValueError(f"TuningOptions.safety_fraction must be in (0, 1], got {self.safety_fraction}")
         if self.growth_pairs < 1:
             raise ValueError(f"TuningOptions.growth_pairs must be >= 1 (pairs of a growth-bound abstraction), got "
                              f"{self.growth_pairs}")
@@ -398,13 +403,22 @@ def _spread(cert: Certification, i: int, tau: float, coupling: str) -> np.ndarra
     return np.abs(Gw) @ net.W(s.name).radius
 
 
-def _target_room(net, name) -> float:
-    """∞-inradius of target ∩ safe ∩ X' (the reach-avoid target must survive the ε-deflation)."""
+def _target_room(net, name, options: "TuningOptions | None" = None) -> float:
+    """The room the constraint ``ε + η ≤ target_fraction · room`` sees: the ∞-inradius of what the
+    spec must keep after the ε-deflation (target ∩ safe ∩ X' for reach-type specs, every region an
+    LTL/recurrence spec visits).  A pure safety spec has no target: its certified set is B deflated by
+    ε, so a large ε is a loss, not a saving — its room is scaled so that ε + η ≤ ``safety_fraction`` ·
+    (B's inradius) instead (``ReachAvoid(B, B)`` lets them take ``target_fraction`` of it)."""
+    from .spec import Safety
+
     spec = net.specs.get(name)
     if spec is None:
         return math.inf
     X = net[name].X
-    return float(spec.room(X.lower, X.upper))
+    room = float(spec.room(X.lower, X.upper))
+    if isinstance(spec, Safety) and options is not None:
+        room *= options.safety_fraction / options.target_fraction
+    return room
 
 
 class _FixedTauProgram:
@@ -657,7 +671,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     G = int(groups.max()) + 1
     rows = [int(np.flatnonzero(groups == g)[0]) for g in range(G)]
     arrays = cert.arrays()
-    room = [_target_room(net, net.names[i]) for i in rows]
+    room = [_target_room(net, net.names[i], options) for i in rows]
     for gi, i in enumerate(rows):
         if room[gi] <= 0:
             raise DesignInfeasible(f"subsystem {net.names[i]!r}: the target has no interior inside the safe set "
