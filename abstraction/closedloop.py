@@ -121,7 +121,7 @@ def _coupling_hull(net: Network, design: Design, members) -> tuple[np.ndarray, n
     return lo, hi
 
 
-def _build_local(network: Network, design: Design, i: int, memory_budget: int):
+def _build_local(network: Network, design: Design, i: int, memory_budget: int, progress: Progress | None = None):
     """Grids, abstraction, inter-sample mask and abstract spec of the distinct subsystem of row i."""
     name = network.names[i]
     sysm = network.systems[i]
@@ -152,7 +152,9 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int):
     # replaces the paper's χτ/2 deflation: the sample-time safe set is deflated by ε only
     safe = spec.safe if getattr(spec, "safe", None) is not None else BoxSet(sysm.X.lower, sysm.X.upper)
     allowed = intersample_allowed(sysm, states, inputs, tau=design.tau, epsilon=eps, safe=safe,
-                                  w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper)
+                                  w_lower=None if W is None else W.lower, w_upper=None if W is None else W.upper,
+                                  progress=None if progress is None else
+                                  (lambda d, t: progress(f"inter-sample tubes {name}", d, t)))
     if isinstance(spec, ReachAvoid):
         asp = abstract_spec(states, spec, epsilon=eps, name=name)
     else:  # the other spec types: masks, a second tube mask where the spec needs one, the automaton
@@ -172,7 +174,7 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
     name = network.names[i]
     if progress:
         progress(f"abstraction {name} ({design.sizes[name]['pairs']:.3g} pairs)", k, n)
-    states, inputs, ab, allowed, spec, asp, eps, st = _build_local(network, design, i, memory_budget)
+    states, inputs, ab, allowed, spec, asp, eps, st = _build_local(network, design, i, memory_budget, progress)
     tb = time.perf_counter()
     if progress:
         progress(f"synthesis {name}", k, n)
@@ -821,7 +823,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     wcen = [0.5 * (lo + hi) for lo, hi in wbox]
 
     # -- starts ------------------------------------------------------------------------------------
-    stc = static_check(ctrls) if static else None
+    stc = static_check(ctrls, progress=progress) if static else None
     rule_of, pool_of, off_of, rand_of = _mix(runs)
     clear_of = {} if stc is None else {sc.name: sc.clearance for sc in stc.subsystems}
     qh = np.zeros((runs, N), np.int64)

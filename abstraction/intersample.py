@@ -47,12 +47,13 @@ __all__ = ["intersample_allowed"]
 
 def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, epsilon,
                         safe: Set, w_lower=None, w_upper=None, substeps: int = 10,
-                        chunk_pairs: int = 1 << 21) -> np.ndarray:
+                        chunk_pairs: int = 1 << 21, progress=None) -> np.ndarray:
     """``(states, inputs)`` bool: the whole inter-sample tube of the pair stays in ``safe ∩ X'``.
 
     ``w_lower, w_upper``: the box of the *real* coupling signal (the neighbours' X' on the coupled
     components).  Affine f: exact flow operators; nonlinear f: the derived Euler enclosure (module
-    docstring; ``substeps`` Euler steps, the abstraction's default).
+    docstring; ``substeps`` Euler steps, the abstraction's default).  ``progress(done, total)`` is called
+    after each chunk of source states (the CLI shows it with an ETA).
     """
     n, p = system.n, system.p
     wl = np.zeros(p) if w_lower is None else np.asarray(w_lower, float).reshape(p)
@@ -61,7 +62,7 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
     region = safe & BoxSet(system.X.lower, system.X.upper)
     U = inputs.points()
     if not system.is_affine:
-        return _nonlinear_allowed(system, states, U, tau, eps, region, wl, wu, substeps, chunk_pairs)
+        return _nonlinear_allowed(system, states, U, tau, eps, region, wl, wu, substeps, chunk_pairs, progress)
     A, B, E, c0 = system.affine_matrices
     m = system.m
     wc, wr = 0.5 * (wl + wu), 0.5 * (wu - wl)
@@ -105,11 +106,14 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
             good[live] = True
             ok[redo] = good
         out[a:a + X.shape[0]] = ok.reshape(X.shape[0], Mi)
+        if progress is not None:
+            progress(a // step, -(-S // step))
     return out
 
 
 def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: float, eps: np.ndarray,
-                       region: Set, wl: np.ndarray, wu: np.ndarray, substeps: int, chunk_pairs: int) -> np.ndarray:
+                       region: Set, wl: np.ndarray, wu: np.ndarray, substeps: int, chunk_pairs: int,
+                       progress=None) -> np.ndarray:
     """The nonlinear tube test of the module docstring, chunked over source states."""
     from .transitions import AbstractionOptions, euler_centres, euler_setup
 
@@ -154,5 +158,7 @@ def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: 
             good[live] = True
             inside.reshape(-1)[redo] = good
         out[a:a + k] = ok & inside
+        if progress is not None:
+            progress(a // step, -(-S // step))
     return out
 

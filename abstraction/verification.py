@@ -733,15 +733,19 @@ _WHY = {"input": "the controller has no valid input there",
         "tube": "the inter-sample tube leaves the safe set"}
 
 
-def static_check(ctrls, *, chunk: int = 1 << 16, max_tube_substeps: int = 4096) -> StaticCheck:
+def static_check(ctrls, *, chunk: int = 1 << 16, max_tube_substeps: int = 4096, progress=None) -> StaticCheck:
     """Check every controlled (state, input) pair of every distinct subsystem (see the module docstring).
 
-    ``ctrls``: a :class:`abstraction.closedloop.NetworkControllers`.
+    ``ctrls``: a :class:`abstraction.closedloop.NetworkControllers`; ``progress(stage, k, n)`` is told
+    before each distinct subsystem.
     """
     t0 = time.perf_counter()
     groups = ctrls.design.groups
     subs = []
-    for loc in ctrls.distinct:
+    distinct = ctrls.distinct
+    for k_, loc in enumerate(distinct):
+        if progress is not None:
+            progress(f"static check {loc.name} ({loc.controller.domain_size} states)", k_, len(distinct))
         rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)
         members = np.flatnonzero(groups == groups[rep])
         subs.append(_check_local(ctrls, loc, members, chunk=chunk, max_tube_substeps=max_tube_substeps))
