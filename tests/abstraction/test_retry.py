@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from abstraction.grid import SizeError
-from abstraction.memory import current_rss
 from abstraction.pipeline import RunOptions, diagnose_domain, run
 from designer import CertifyOptions, cascade
 from designer.tuning import TuningOptions
@@ -13,9 +12,18 @@ from designer.tuning import TuningOptions
 TAU = TuningOptions(tau_range=(0.15, 0.15))
 
 
+def _bisimulation_peak(net) -> int:
+    """The memory plan's peak for the bisimulation design of ``net`` (made the same way the pipeline does)."""
+    from abstraction.memory import plan_memory
+
+    d = run(net, options=RunOptions(tuning=TAU), stop_after="tune").design
+    return plan_memory(net, d, runs=12).peak
+
+
 def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth():
-    budget = current_rss() + (450 << 20)
-    res = run(cascade(1), options=RunOptions(memory_budget=budget, runs=12, tuning=TAU))
+    net = cascade(1)
+    budget = _bisimulation_peak(net) - (8 << 20)     # just too small for the bisimulation design
+    res = run(net, options=RunOptions(memory_budget=budget, runs=12, tuning=TAU))
     cert = res.certification
     assert [n for n in cert.network.names if cert[n].growth] == ["s2_1"]          # the largest one only
     assert "memory budget" in cert["s2_1"].reason
@@ -25,10 +33,11 @@ def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth():
 
 
 def test_no_fallback_when_the_relation_is_forced():
-    budget = current_rss() + (450 << 20)
+    net = cascade(1)
+    budget = _bisimulation_peak(net) - (8 << 20)
     opts = RunOptions(memory_budget=budget, tuning=TAU, certify=CertifyOptions(relation="bisimulation"))
     with pytest.raises(SizeError, match="memory-budget"):
-        run(cascade(1), options=opts)
+        run(net, options=opts)
 
 
 def test_diagnosis_names_the_stage_that_loses_the_states():
