@@ -50,7 +50,7 @@ from .spec import AbstractSpec, abstract_spec
 from .specs import SpecMonitor, build_problem, check_spec, policy_for, problem_key, safe_region, solve_problem
 from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
-from .verification import StaticCheck, _powers, margin, start_clearance, static_check
+from .verification import StaticCheck, _powers, box_form, margin, start_clearance, static_check
 
 __all__ = ["EmptyDomain", "LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
 
@@ -504,7 +504,7 @@ class _Integrator:
     """
 
     def __init__(self, net, design, members, sysg, xcols, wcols, regions, ntot, mode: str = "auto",
-                 exact_max: int = 256):
+                 exact_max: int = 256, vector_field: str = "fast"):
         self.net, self.members, self.sysg, self.xcols, self.wcols = net, members, sysg, xcols, wcols
         self.regions = regions
         self.ntot = ntot
@@ -529,6 +529,12 @@ class _Integrator:
                 self.a_row[m] = float((np.abs(Ai).sum(axis=1) + np.abs(Ei).sum(axis=1)).max())
             self.a = float(self.a_row.max())
         self._cache: dict[int, tuple] = {}
+        self._setup_margins()
+        if vector_field not in ("fast", "generic"):
+            raise ValueError(f"vector_field must be 'fast' or 'generic', got {vector_field!r}")
+        self.fast = vector_field == "fast"
+        if self.fast:
+            self._setup_field()
         if self.exact:
             A = np.zeros((ntot, ntot))
             for g, m in enumerate(members):
@@ -561,26 +567,146 @@ class _Integrator:
             self._cache[key] = (F[:, :n, :n], F[:, :n, n:], expm(np.abs(self.A) * h))
         return self._cache[key]
 
+    def _setup_margins(self):
+        """Per-state bounds for :meth:`margins`: every class whose region has a :func:`box_form` is
+        evaluated on the whole ``(…, ntot)`` state at once (columns of the network, no gather per
+        class); the others (polytopes, ellipsoids, unions) through :func:`margin` per class."""
+        n_all = np.diff(self.offsets)
+        self.n_common = int(n_all[0]) if n_all.size and np.all(n_all == n_all[0]) else 0
+        self.lo_neg = np.full(self.ntot, -np.inf)   # classes not in box form: +inf room, overwritten per class
+        self.hi = np.full(self.ntot, np.inf)
+        self.holes: list[tuple[np.ndarray, np.ndarray]] = []
+        self.generic: list[int] = []
+        forms = [box_form(r) for r in self.regions]
+        layers = max([len(f[2]) for f in forms if f is not None], default=0)
+        hl = np.full((layers, self.ntot), np.inf)   # lo_k − x = +inf: no hole there
+        hh = np.full((layers, self.ntot), np.inf)
+        for g, f in enumerate(forms):
+            cols = self.xcols[g]
+            if f is None:
+                self.generic.append(g)
+                continue
+            self.lo_neg[cols] = f[0]
+            self.hi[cols] = f[1]
+            for k, (a, b) in enumerate(f[2]):
+                hl[k, cols], hh[k, cols] = a, b
+        self.holes = [(hl[k], hh[k]) for k in range(layers)]
+
+    def _segment(self, d: np.ndarray, op) -> np.ndarray:
+        """Per subsystem ``op``-reduction (np.minimum / np.maximum) of ``d (…, ntot)`` over its own
+        coordinates → ``(…, N)``: column by column on a reshaped view when all subsystems have the
+        same dimension (numpy's reduceat and short-axis reductions are slow), else reduceat."""
+        n = self.n_common
+        if n:
+            v = d.reshape(d.shape[:-1] + (self.N, n))
+            out = v[..., 0].copy()
+            for j in range(1, n):
+                op(out, v[..., j], out=out)
+            return out
+        return op.reduceat(d, self.offsets[:-1], axis=-1)
+
     def margins(self, xs: np.ndarray):
         """``(…, N)`` ∞-margins of the states ``xs (…, ntot)`` and whether each is actually unsafe."""
         lead = xs.shape[:-1]
-        out = np.empty(lead + (self.N,))
+        if self.fast:
+            # box-form classes, all at once: min(x − lo, hi − x) and, per hole, max(lo_k − x, x − hi_k)
+            d = xs - self.lo_neg
+            np.minimum(d, self.hi - xs, out=d)
+            out = self._segment(d, np.minimum)
+            for hl, hh in self.holes:
+                e = hl - xs
+                np.maximum(e, xs - hh, out=e)
+                np.minimum(out, self._segment(e, np.maximum), out=out)
+            classes = self.generic
+        else:
+            out = np.empty(lead + (self.N,))
+            classes = range(len(self.members))
+        for g in classes:
+            m = self.members[g]
+            pts = xs[..., self.xcols[g]].reshape(-1, self.sysg[g].n)
+            out[..., m] = margin(self.regions[g], pts).reshape(lead + (m.size,))
         unsafe = np.zeros(lead + (self.N,), bool)
-        for g, m in enumerate(self.members):
-            n = self.sysg[g].n
-            pts = xs[..., self.xcols[g]].reshape(-1, n)
-            mg = margin(self.regions[g], pts)
-            bad = np.zeros(mg.shape, bool)
-            sus = np.flatnonzero(mg <= 0)    # margin 0 is unsafe for an open complement only: ask the set
-            if sus.size:
-                bad[sus] = ~self.regions[g].contains(pts[sus])
-            out[..., m] = mg.reshape(lead + (m.size,))
-            unsafe[..., m] = bad.reshape(lead + (m.size,))
+        sus = out <= 0                      # margin 0 is unsafe for an open complement only: ask the set
+        if sus.any():
+            for g, m in enumerate(self.members):
+                sm = sus[..., m]
+                if not sm.any():
+                    continue
+                idx = np.nonzero(sm)
+                cols = self.xcols[g][idx[-1]]                              # (k, n): the suspects' coordinates
+                pts = xs[tuple(i[:, None] for i in idx[:-1]) + (cols,)]
+                sub = np.zeros(sm.shape, bool)
+                sub[idx] = ~self.regions[g].contains(pts)
+                unsafe[..., m] = sub
         return out, unsafe
 
     def _speed(self, v: np.ndarray) -> np.ndarray:
         """Per subsystem max over its own components of |v| (``(…, ntot)`` → ``(…, N)``)."""
-        return np.maximum.reduceat(np.abs(v), self.offsets[:-1], axis=-1)
+        return self._segment(np.abs(v), np.maximum)
+
+    def _setup_field(self):
+        """The vector field for :meth:`period`, evaluated per distinct class on all its members at once.
+
+        Affine classes: one sparse matrix of the network (``A_i`` on a subsystem's own rows, ``E_i`` on
+        its neighbours' columns) times the state plus the period's constant drift ``B_i u + c_i`` — no
+        CasADi evaluation and no (x, u, w) stacking per call.  Nonlinear classes: their numpy kernel on
+        the stacked (runs × members) rows, written in place.
+        """
+        from scipy.sparse import coo_matrix
+
+        rows, cols, vals = [], [], []
+        self.nonlin = []
+        for g, m in enumerate(self.members):
+            s = self.sysg[g]
+            if not s.is_affine:
+                self.nonlin.append(g)
+                continue
+            Ai, _, Ei, _ = s.affine_matrices
+            xc = self.xcols[g]                                            # (M, n)
+            rows.append(np.broadcast_to(xc[:, :, None], (m.size, s.n, s.n)).ravel())
+            cols.append(np.broadcast_to(xc[:, None, :], (m.size, s.n, s.n)).ravel())
+            vals.append(np.broadcast_to(Ai[None], (m.size, s.n, s.n)).ravel())
+            if s.p:
+                wc = self.wcols[g]                                        # (M, p)
+                rows.append(np.broadcast_to(xc[:, :, None], (m.size, s.n, s.p)).ravel())
+                cols.append(np.broadcast_to(wc[:, None, :], (m.size, s.n, s.p)).ravel())
+                vals.append(np.broadcast_to(Ei[None], (m.size, s.n, s.p)).ravel())
+        cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
+        # duplicates (a neighbour listed twice) are summed, as f sums the E columns
+        self.A_sp = coo_matrix((cat(vals), (cat(rows).astype(np.int64), cat(cols).astype(np.int64))),
+                               shape=(self.ntot, self.ntot)).tocsr()
+        self._u_key = None
+
+    def _drift_any(self, u) -> np.ndarray:
+        """``B_i u + c_i`` on the rows of the affine classes, 0 on the others; cached for the list ``u``
+        (a period passes the same list to every evaluation)."""
+        if self._u_key is not None and self._u_key[0] is u:
+            return self._u_key[1]
+        R = u[0].shape[0]
+        b = np.zeros((R, self.ntot))
+        for g in range(len(self.members)):
+            if g in self.nonlin:
+                continue
+            _, Bi, _, ci = self.sysg[g].affine_matrices
+            b[:, self.xcols[g]] = u[g] @ Bi.T + ci
+        self._u_key = (u, b)     # holding u keeps its id from being reused
+        return b
+
+    def field(self, xv: np.ndarray, u) -> np.ndarray:
+        """ẋ of the network at the states ``xv (R, ntot)`` under the per-class inputs ``u``."""
+        R = xv.shape[0]
+        dx = np.empty((R, self.ntot))
+        np.add((self.A_sp @ xv.T).T, self._drift_any(u), out=dx)
+        for g in self.nonlin:
+            s, m = self.sysg[g], self.members[g]
+            k = R * m.size
+            Z = np.empty((R, m.size, s.n + s.m + s.p))
+            Z[..., :s.n] = xv[:, self.xcols[g]]
+            Z[..., s.n:s.n + s.m] = u[g].reshape(R, m.size, s.m)
+            if s.p:
+                Z[..., s.n + s.m:] = xv[:, self.wcols[g]]
+            dx[:, self.xcols[g]] = s._np(Z.reshape(k, -1)).reshape(R, m.size, s.n)
+        return dx
 
     def period(self, x0, u, K: int, m0, deriv, keep=None, resolution: float = 0.1, max_virtual: int = 4096):
         """Integrate one period from x0 (R, ntot) with K sub-samples; ``m0``: margins at x0.
@@ -744,7 +870,8 @@ def _pieces(m_a, m_b, Lh):
 def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, substeps: int = 20,
              record: int = 256, record_runs: int = 16, resolution: float = 0.1, max_substeps: int = 1 << 14,
              horizon_factor: float = 2.0, window_cap: int = 4096, static: bool = True,
-             integrator: str = "auto", progress: Progress | None = None) -> ClosedLoopResult:
+             integrator: str = "auto", progress: Progress | None = None,
+             vector_field: str = "fast") -> ClosedLoopResult:
     """Run every local controller on the real network from ``runs`` initial states, adversarial ones mixed in.
 
     Every 4th run starts at random (a random winning state, a real state uniform in its relation
@@ -777,6 +904,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     Traces are kept for the first ``record_runs`` runs and ``record`` subsystems (verdicts cover all).
     ``integrator``: ``'exact'`` (the affine network's flow), ``'rk4'`` or ``'auto'`` (exact when every
     subsystem is affine and the network has at most 256 states).
+    ``vector_field``: ``'fast'`` (per distinct class: affine classes as one sparse network matrix
+    plus the period's drift, nonlinear ones on their stacked rows; box-form regions' margins on the
+    whole state at once) or ``'generic'`` (every class through ``fn_batch`` and :func:`margin`, the
+    reference the fast path is tested against).
     """
     t0 = time.perf_counter()
     net, design = ctrls.network, ctrls.design
@@ -902,7 +1033,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             out[:, xcols[g]] = loc[g].grid.points(qh_[:, m].ravel()).reshape(qh_.shape[0], m.size, -1)
         return out
 
-    integ = _Integrator(net, design, members, sysg, xcols, wcols, regions, ntot, integrator)
+    integ = _Integrator(net, design, members, sysg, xcols, wcols, regions, ntot, integrator,
+                        vector_field=vector_field)
+    if integ.fast:
+        deriv = integ.field  # noqa: F811 - the per-class field replaces the generic one above
     # recorded subsystems: all up to `record`, else `record` spread evenly over the network (a sample
     # of every part of a long cascade, not only its head)
     rec = np.arange(N) if N <= record else np.unique(np.linspace(0, N - 1, record).round().astype(np.int64))

@@ -98,6 +98,32 @@ def margin(s: Set, x, r=0.0) -> np.ndarray:
     return _bisect(lambda d: s.contains_ball(x, r + d[:, None]), x.shape[0], inside=s.contains_ball(x, r))
 
 
+def box_form(s: Set):
+    """``s`` as ``(lo, hi, holes)`` — the box [lo, hi] minus the boxes ``holes`` (a list of
+    ``(lo_k, hi_k)``) — when it is a BoxSet, a Complement(BoxSet) inside some box, or an
+    Intersection of those (nested intersections flattened); else None.
+
+    Then ``margin(s, x)`` is exactly (bit for bit: only min/max of the same differences)
+    ``min(rowmin(min(x − lo, hi − x)), min_k rowmax(max(lo_k − x, x − hi_k)))``, which
+    :class:`abstraction.closedloop._Integrator` evaluates on the whole network's state at once,
+    without a per-class gather or the recursion of :func:`margin`.
+    """
+    parts = list(s.parts) if isinstance(s, Intersection) else [s]
+    n = s.dim
+    lo, hi, holes = np.full(n, -np.inf), np.full(n, np.inf), []
+    while parts:
+        p = parts.pop()
+        if isinstance(p, Intersection):
+            parts.extend(p.parts)
+        elif isinstance(p, BoxSet):              # box ∩ box: the componentwise max of lowers, min of uppers
+            lo, hi = np.maximum(lo, p.lower), np.minimum(hi, p.upper)
+        elif isinstance(p, Complement) and isinstance(p.inner, BoxSet):
+            holes.append((p.inner.lower, p.inner.upper))
+        else:
+            return None
+    return lo, hi, holes
+
+
 def _rowmin(d: np.ndarray) -> np.ndarray:
     """Row-wise min of a (k, n) array with small n (column by column: numpy's axis=1 reduction is slow
     for short rows, and these run on every dense-time state of a simulation)."""

@@ -1,0 +1,119 @@
+"""The closed loop's fast vector field and margins (issue 11) against the generic path: per-class
+sparse affine field + stacked nonlinear rows, and box-form margins on the whole state, must give the
+same trajectories, margins and verdicts as ``fn_batch`` per class and the recursive ``margin``."""
+
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from models import small_pair_controllers
+
+from abstraction.closedloop import _Integrator, _layout, simulate
+from abstraction.verification import box_form, margin
+from designer import Box, ControlSystem, Network
+from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope
+
+
+def _mixed_network():
+    """Three identical affine subsystems (one class) and two identical pendula (one nonlinear class),
+    coupled in a ring so every class sees the others' states."""
+    A = ca.DM([[-1.0, 1.0], [-1.0, -1.0]])
+    X, U = Box([-2.0, -2.0], [2.0, 2.0]), Box([-3.0], [3.0])
+    systems = []
+    for k in range(3):
+        x, u, w = ca.SX.sym(f"xa{k}", 2), ca.SX.sym(f"ua{k}"), ca.SX.sym(f"wa{k}", 2)
+        systems.append(ControlSystem(f"a{k}", x, u, w, A @ x + ca.vertcat(0.3 * w[1], u + 0.2 * w[0]), X, U))
+    for k in range(2):
+        x, u, w = ca.SX.sym(f"xp{k}", 2), ca.SX.sym(f"up{k}"), ca.SX.sym(f"wp{k}")
+        f = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 1.5 * x[1] + u + 0.2 * w)
+        systems.append(ControlSystem(f"p{k}", x, u, w, f, X, U))
+    names = [s.name for s in systems]
+    coup = {f"a{k}": ((names[(k + 1) % 5], 1), (names[(k + 4) % 5], 0)) for k in range(3)}
+    coup.update({f"p{k}": ((names[(k + 4) % 5], 1),) for k in range(2)})
+    return Network(tuple(systems), coup)
+
+
+def _integrators(**kw):
+    net = _mixed_network()
+    groups = np.array([0, 0, 0, 1, 1])
+    members = [np.flatnonzero(groups == g) for g in range(2)]
+    sysg = [net.systems[m[0]] for m in members]
+    offsets, widx = _layout(net)
+    xcols = [offsets[m][:, None] + np.arange(2)[None] for m in members]
+    wcols = [np.stack([widx[i] for i in m]) for m in members]
+    # the design's fields the integrator reads (τ, classes, χ of the RK4 path's speed bound)
+    chi = SimpleNamespace(upper=20.0)
+    design = SimpleNamespace(tau=0.2, groups=groups, certification={n: SimpleNamespace(chi=chi) for n in net.names})
+    regions = [Intersection((BoxSet([-1.5, -1.5], [1.5, 1.5]), Complement(BoxSet([-0.6, -1.0], [0.2, 1.0])))),
+               Ellipsoid.ball([0.0, 0.0], 1.4)]                    # box form, and the generic margin
+    args = (net, design, members, sysg, xcols, wcols, regions, int(offsets[-1]))
+    return (_Integrator(*args, "rk4", vector_field="fast", **kw),
+            _Integrator(*args, "rk4", vector_field="generic", **kw), members)
+
+
+def test_fast_field_gives_the_generic_trajectories_on_a_mixed_network():
+    fast, gen, members = _integrators()
+    assert fast.fast and not gen.fast and fast.nonlin == [1] and fast.generic == [1]
+    rng = np.random.default_rng(3)
+    R = 7
+    x0 = rng.uniform(-1.6, 1.6, (R, fast.ntot))
+    u = [rng.uniform(-3, 3, (R, m.size, 1)) for m in members]
+    # the field itself, against the generic per-class evaluation
+    def generic_field(xv, uu):
+        dx = np.empty_like(xv)
+        for g, m in enumerate(members):
+            s = gen.sysg[g]
+            Xg = xv[:, gen.xcols[g]].reshape(-1, 2)
+            Wg = xv[:, gen.wcols[g]].reshape(Xg.shape[0], s.p)
+            dx[:, gen.xcols[g]] = s.fn_batch(Xg, uu[g].reshape(-1, 1), Wg).reshape(R, m.size, -1)
+        return dx
+
+    assert np.allclose(fast.field(x0, u), generic_field(x0, u), rtol=0, atol=1e-12)
+    m_f, bad_f = fast.margins(x0)
+    m_g, bad_g = gen.margins(x0)
+    assert np.array_equal(m_f, m_g) and np.array_equal(bad_f, bad_g) and bad_g.any() and (~bad_g).any()
+    keep = np.arange(3)
+    out_f = fast.period(x0, u, 12, m_f, fast.field, keep)
+    out_g = gen.period(x0, u, 12, m_g, generic_field, keep)
+    for a, b in zip(out_f, out_g):
+        assert a.dtype == b.dtype and np.allclose(a, b, rtol=0, atol=1e-9)
+    assert np.array_equal(out_f[4], out_g[4])          # the unsafe masks exactly
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10**6))
+def test_box_form_margin_is_the_recursive_margin(seed):
+    """Random boxes minus random holes, as nested intersections: box_form's closed form equals
+    :func:`margin` bit for bit (and sets that are not in box form are refused)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 4))
+
+    def box():
+        c, r = rng.uniform(-1, 1, n), rng.uniform(0.05, 1, n)
+        return BoxSet(c - r, c + r)
+
+    parts = [box() for _ in range(int(rng.integers(1, 3)))]
+    parts += [Complement(box()) for _ in range(int(rng.integers(0, 3)))]
+    s = Intersection((Intersection(tuple(parts[:1])), *parts[1:])) if len(parts) > 1 else parts[0]
+    lo, hi, holes = box_form(s)
+    x = rng.uniform(-2, 2, (64, n))
+    ref = np.minimum(x - lo, hi - x).min(axis=1)
+    for a, b in holes:
+        ref = np.minimum(ref, np.maximum(a - x, x - b).max(axis=1))
+    assert np.array_equal(ref, margin(s, x))
+    assert box_form(Polytope(np.eye(n), np.ones(n))) is None
+    assert box_form(Intersection((box(), Complement(Ellipsoid.ball(np.zeros(n), 0.5))))) is None
+
+
+def test_simulate_fast_and_generic_agree():
+    """End to end on the small pair: same trajectories (to 1e-9), abstract traces and verdict counts."""
+    ctrls = small_pair_controllers()
+    a = simulate(ctrls, runs=8, static=False, integrator="rk4", vector_field="fast")
+    b = simulate(ctrls, runs=8, static=False, integrator="rk4", vector_field="generic")
+    assert np.allclose(a.samples, b.samples, rtol=0, atol=1e-9) and np.allclose(a.dense, b.dense, rtol=0, atol=1e-9)
+    assert np.array_equal(a.abstract, b.abstract) and np.array_equal(a.reach_step, b.reach_step)
+    for k in ("relation_violations", "safety_violations", "unreached", "late", "domain_violations"):
+        assert getattr(a, k) == getattr(b, k), k
+    assert abs(a.min_margin - b.min_margin) < 1e-9 and a.ok and b.ok
