@@ -1,7 +1,9 @@
 """All figures (the only module that imports matplotlib; algorithm modules never do).
 
-``domain`` draws one controller domain (grey) with the spec's obstacles and target; ``closed_loop``
-the paper's Fig. 4 (one panel per subsystem, continuous and abstract trajectories); ``all_trajectories``
+``domain`` draws one controller domain (grey) with the spec's obstacles and target, and the named
+regions of Recurrence / LTL / DBA specs labelled by name; ``closed_loop`` the paper's Fig. 4 (one panel
+per subsystem, continuous and abstract trajectories; for those specs numbered markers 1, 2, … at the
+entries into the regions along the first run, i.e. the visit order); ``all_trajectories``
 its Fig. 5; ``design_sizes`` the parameter/abstraction-size figure; ``draw_set`` one set.
 
 Every public function takes ``axes: tuple[int, int] | None = None``.  A subsystem with n states is
@@ -277,6 +279,64 @@ def _sets_of(spec):
     return getattr(spec, "safe", None), getattr(spec, "target", None)
 
 
+def _named_regions(spec) -> dict:
+    """The regions a Recurrence / LTL / DBA spec names (``R1, R2, …`` for Recurrence's targets)."""
+    if spec is None or getattr(spec, "kind", None) not in ("recurrence", "ltl", "buchi"):
+        return {}
+    from .specs import spec_regions
+
+    return spec_regions(spec)
+
+
+def _shape_centre(kind, data) -> np.ndarray:
+    if kind == "box":
+        return 0.5 * (data[0] + data[1])
+    if kind == "ellipse":
+        return np.asarray(data[0], float)
+    return np.asarray(data, float).mean(axis=0)
+
+
+def _draw_regions(ax, spec, comps, view) -> None:
+    """Each named region as a target shape, labelled by its name at its (projected) centre."""
+    for nm, region in _named_regions(spec).items():
+        shapes = list(_shapes(region, "target", comps, view))
+        for r, kind, data in shapes:
+            _draw_shape(ax, r, kind, data, comps, view)
+        own = [(k, d) for r, k, d in shapes if r == "target"]
+        if not own:
+            continue
+        at = _shape_centre(*own[0])
+        style = dict(fontsize=8, fontweight="bold", ha="center", va="center", zorder=4,
+                     bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
+        if len(comps) == 1:   # timeline: the name at the band's height, at the right edge
+            ax.text(0.97, float(at[0]), nm, transform=ax.get_yaxis_transform(), **style)
+        else:
+            ax.text(float(at[0]), float(at[1]), nm, **style)
+
+
+def _visit_order(spec, samples: np.ndarray, max_marks: int = 6) -> list[tuple[int, str]]:
+    """``(sample, region)`` of the entries into the spec's named regions along one sampled trace
+    ``samples (T+1, n)`` in time order (a sample inside a region whose previous sample was not), at most
+    ``max_marks`` of them: the patrol / sequencing order the closed-loop figure numbers."""
+    regions = _named_regions(spec)
+    if not regions:
+        return []
+    inside = np.stack([np.asarray(R.contains(samples), bool) for R in regions.values()], axis=1)   # (T+1, k)
+    enter = inside & ~np.vstack([np.zeros((1, inside.shape[1]), bool), inside[:-1]])
+    ks, js = np.nonzero(enter)          # row-major: time order, then region order
+    names = list(regions)
+    return [(int(k), names[j]) for k, j in zip(ks[:max_marks], js[:max_marks])]
+
+
+def _draw_visit_order(ax, spec, samples: np.ndarray, times: np.ndarray, comps) -> None:
+    """Numbered markers (1, 2, …) at the entries into the named regions along one trace."""
+    for num, (k, _region) in enumerate(_visit_order(spec, samples), 1):
+        x = samples[k, list(comps)]
+        xy = (float(times[k]), float(x[0])) if len(comps) == 1 else (float(x[0]), float(x[1]))
+        ax.plot(*xy, "o", ms=9, mfc="white", mec="k", mew=0.8, zorder=5)
+        ax.annotate(str(num), xy, ha="center", va="center", fontsize=6, zorder=6)
+
+
 def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: Axes | None = None,
            labels=None) -> tuple[int, ...]:
     """Grey winning domain of a grid controller (any dimension), with the spec's obstacles and target.
@@ -315,6 +375,7 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: A
         for s, role in ((safe, "safe"), (target, "target")):
             for r, kind, data in _shapes(s, role, comps, view):
                 _draw_shape(ax, r, kind, data, comps, view)
+        _draw_regions(ax, spec, comps, view)
     if len(comps) == 2:
         i, j = comps
         ax.set_xlim(grid.lower[i], grid.upper[i])
@@ -407,6 +468,9 @@ def closed_loop(result, *, names=None, path=None, axes: Axes | None = None, max_
                 ax.plot(xs[:, 0], xs[:, 1], "r-", lw=0.8)
                 ax.plot(xa[:, 0], xa[:, 1], "b.", ms=1.5)
                 ax.plot(*xs[0], "o", color="#2ca02c", ms=4)
+        if result.samples.shape[0]:   # the order of the visits to the named regions along the first run
+            n_i = local.grid.dim
+            _draw_visit_order(ax, local.spec, result.samples[0][:, off:off + n_i], ts, comps)
         if len(cols) == 1:
             ax.set_xlabel(tlabel)
             if td[-1] > 0:

@@ -41,6 +41,10 @@ def _specs_markdown(net, cl) -> list[str]:
         elif info and info.get("kind") == "ltl":
             seen = (f"accepted {info['accepted']}/{info['runs']} runs; flloat's LTLf monitor disagrees on "
                     f"{info['monitor_disagreements']}")
+        elif info and info.get("kind") == "buchi":   # a user's automaton (designer.spec.DBA)
+            seen = (f"accepting visits per acceptance set: min {info['visits_min']}, mean {info['visits_mean']} in "
+                    f"{info['horizon'] + 1} samples; longest gap {info['max_gap']} (bound {info['bound']}); region "
+                    f"visits min {dict(zip(info['regions'], info['region_visits_min']))}")
         elif info and info.get("kind") == "reach-stay":
             seen = f"in R at the last sample: {info['in_R_at_end']} runs"
         rows.append(f"| {name} | {type(sp).__name__} | {spec_notation(sp)} | {seen} |")

@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from designer.errors import UserError
-from designer.spec import LTL, BoxSet, Reach, ReachAvoid, ReachStay, Recurrence, Safety, Set, SpecError
+from designer.spec import DBA, LTL, BoxSet, Reach, ReachAvoid, ReachStay, Recurrence, Safety, Set, SpecError
 
 from .automata import Automaton, Labelling, dfa_from_formula
-from .games import GameController, load_game_controller, solve_ltl, solve_reach_stay, solve_recurrence
+from .games import GameController, load_game_controller, solve_buchi, solve_ltl, solve_reach_stay, solve_recurrence
 from .grid import Grid
 from .spec import AbstractSpec, EmptySpecError, cell_mask
 
@@ -47,7 +47,7 @@ __all__ = ["SPEC_TYPES", "check_spec", "GameProblem", "build_problem", "solve_pr
            "spec_regions", "problem_key", "GamePolicy", "ReachAvoidPolicy", "policy_for", "SpecMonitor",
            "load_any_controller", "game_pairs", "GameSpec"]
 
-SPEC_TYPES = (ReachAvoid, Safety, Reach, ReachStay, Recurrence, LTL)
+SPEC_TYPES = (ReachAvoid, Safety, Reach, ReachStay, Recurrence, LTL, DBA)
 
 
 def check_spec(name: str, spec) -> None:
@@ -68,7 +68,7 @@ def safe_region(spec, X) -> Set:
 
 def spec_regions(spec) -> dict[str, Set]:
     """The named regions of a spec (for plots, monitors and the report)."""
-    if isinstance(spec, LTL):
+    if isinstance(spec, (LTL, DBA)):
         return dict(spec.regions)
     if isinstance(spec, Recurrence):
         return {f"R{k}": s for k, s in enumerate(spec.targets, 1)}
@@ -145,6 +145,15 @@ def build_problem(sysm, states: Grid, inputs: Grid, spec, *, eps: float, tau: fl
         target = np.zeros(states.size, bool)
         for a in aut.atoms:
             target |= cell_mask(states, spec.regions[a], mode="inside", radius=e)
+    elif isinstance(spec, DBA):
+        # the user's automaton, read and validated when the spec was built (designer.hoa)
+        t = spec.table
+        aut = Automaton("dba", t.atoms, t.table, t.initial, t.accepting, name=t.name or spec.path)
+        labels = Labelling.from_sets(states, spec.regions, aut.atoms, e)
+        kw = {"automaton": aut, "labels": labels}
+        target = np.zeros(states.size, bool)
+        for a in aut.atoms:
+            target |= cell_mask(states, spec.regions[a], mode="inside", radius=e)
     else:  # pragma: no cover - check_spec refuses the rest first
         check_spec(name, spec)
     masks["target"] = target
@@ -164,6 +173,8 @@ def solve_problem(ab, problem: GameProblem) -> GameController:
         return solve_recurrence(ab, [m[k] for k in ks], m["safe"], allowed=al)
     if kind == "ltl":
         return solve_ltl(ab, problem.automaton, problem.labels, m["safe"], allowed=al)
+    if kind == "buchi":
+        return solve_buchi(ab, problem.automaton, problem.labels, m["safe"], allowed=al)
     t0 = time.perf_counter()
     S, M = ab.n_states, ab.n_inputs
     if kind == "safety":
@@ -208,7 +219,7 @@ def problem_key(ab, problem: GameProblem) -> str:
     if kind == "recurrence":
         ks = sorted((k for k in m if k.startswith("target ")), key=lambda s: int(s.split()[1]))
         return _key(ab, kind, m["safe"], al, *np.stack([m[k] for k in ks]))
-    if kind == "ltl":
+    if kind in ("ltl", "buchi"):
         a, lb = problem.automaton, problem.labels
         return _key(ab, kind, m["safe"], al, a.table, a.accepting, lb.must, lb.may)
     if kind == "safety":
@@ -276,7 +287,7 @@ class GamePolicy:
     def __init__(self, loc):
         self.c = loc.controller
         spec = loc.spec
-        self.regions = [spec.regions[a] for a in self.c.atoms] if isinstance(spec, LTL) else []
+        self.regions = [spec.regions[a] for a in self.c.atoms] if isinstance(spec, (LTL, DBA)) else []
 
     def letter(self, x, real):
         c = self.c
@@ -328,7 +339,7 @@ class GamePolicy:
     def horizon(self) -> int:
         """Periods a simulation needs to see the spec's progress (recurrence: several patrol rounds)."""
         smax = int(self.c.steps.max(initial=0))
-        return 4 * self.c.n_modes * (smax + 1) if self.c.kind == "recurrence" else 0
+        return 4 * self.c.n_modes * (smax + 1) if self.c.kind in ("recurrence", "buchi") else 0
 
 
 def policy_for(loc, cell_margin):
@@ -376,7 +387,11 @@ class SpecMonitor:
     * Recurrence: visit counts per target; a violation per (row, target) with a gap of more than
       H = K·(max steps + 1) samples without a visit (start and end of the trace included);
     * LTL: the first sample the automaton (on the real letters) accepts; a violation when flloat's own
-      LTLf ``truth`` of the finite trace of letters disagrees with the automaton (independent monitor).
+      LTLf ``truth`` of the finite trace of letters disagrees with the automaton (independent monitor);
+    * DBA (a user's Büchi automaton): the automaton runs on the real letters; visit counts per
+      acceptance set, and a violation per (row, set) with a gap of more than H = K·(max steps + 1)
+      samples without an accepting visit (as for Recurrence).  Progress: the first visit of the set
+      the controller pursues from the start (mode j₀), which must come within the start's bound.
     """
 
     def __init__(self, loc, rows: int, T: int):
@@ -384,7 +399,7 @@ class SpecMonitor:
         self.ctrl = loc.controller
         self.T = T
         spec = self.spec
-        if isinstance(spec, LTL):
+        if isinstance(spec, (LTL, DBA)):
             self.sets = [spec.regions[a] for a in self.ctrl.atoms]
         elif isinstance(spec, Recurrence):
             self.sets = list(spec.targets)
@@ -429,6 +444,8 @@ class SpecMonitor:
                         max_gap=gap.max(axis=0).tolist(), bound=H, horizon=self.T)
             first_all = np.where(visits.min(axis=1) > 0, np.argmax(np.cumsum(h, axis=0).min(axis=2) > 0, axis=0), -1)
             return first_all, viol, info
+        if isinstance(self.spec, DBA):
+            return self._finish_buchi(h, info)
         # LTL
         from designer.ltl import formula_dfa  # noqa: F401  (the DFA is the controller's memory table)
 
@@ -454,6 +471,38 @@ class SpecMonitor:
         info.update(accepted=int((acc_at >= 0).sum()), monitor_disagreements=disagree, runs=rows)
         return acc_at, disagree, info
 
+    def _finish_buchi(self, h: np.ndarray, info: dict):
+        c = self.ctrl
+        letters = (h.astype(np.int64) << np.arange(h.shape[2])[None, None]).sum(axis=2)   # (T+1, rows)
+        rows = letters.shape[1]
+        qs = np.empty(letters.shape, np.int64)
+        q = np.full(rows, c.initial, np.int64)
+        for k in range(self.T + 1):   # the automaton on the real letters, all runs at once
+            q = c.memory[q, letters[k]].astype(np.int64)
+            qs[k] = q
+        acc = np.asarray(c.accepting, bool)[:, qs].transpose(1, 2, 0)       # (T+1, rows, K) accepting visits
+        K = acc.shape[2]
+        # the start mode j₀, as GamePolicy._advance sets it (a DBA's targets are all-true)
+        j0 = np.zeros(rows, np.int64)
+        active = np.ones(rows, bool)
+        for _ in range(K):
+            active &= c.accepting[j0, qs[0]]
+            j0 = np.where(active, (j0 + 1) % K, j0)
+        hit = acc[:, np.arange(rows), j0]                                     # (T+1, rows)
+        first = np.where(hit.any(axis=0), hit.argmax(axis=0), -1)
+        H = K * (int(c.steps.max(initial=0)) + 1)
+        idx = np.arange(self.T + 1)[:, None, None]
+        last = np.maximum.accumulate(np.where(acc, idx, -1), axis=0)       # latest accepting visit at or before k
+        gap = (idx - last).max(axis=0)                                        # (rows, K)
+        bad = gap > H
+        self.gap_bad = bad.any(axis=1)
+        self.bad = self.gap_bad
+        visits = acc.sum(axis=0)
+        info.update(visits_min=visits.min(axis=0).tolist(), visits_mean=visits.mean(axis=0).round(2).tolist(),
+                    max_gap=gap.max(axis=0).tolist(), bound=H, horizon=self.T,
+                    region_visits_min=h.sum(axis=0).min(axis=0).tolist(), regions=list(c.atoms), runs=rows)
+        return first, int(bad.sum()), info
+
     def _dfa_accepting(self) -> np.ndarray:
         from designer.ltl import formula_dfa
 
@@ -472,7 +521,11 @@ def monitor_summary(checks: dict) -> str:
     parts = []
     for name, info in checks.items():
         k = info.get("kind")
-        if k == "recurrence":
+        if k == "buchi":
+            parts.append(f"{name} accepting visits per acceptance set min {info['visits_min']} mean "
+                         f"{info['visits_mean']} over {info['horizon'] + 1} samples (longest gap {info['max_gap']} "
+                         f"≤ bound {info['bound']}?)")
+        elif k == "recurrence":
             parts.append(f"{name} visits per target min {info['visits_min']} mean {info['visits_mean']} over "
                          f"{info['horizon'] + 1} samples (longest gap {info['max_gap']} ≤ bound {info['bound']}?)")
         elif k == "ltl":

@@ -38,6 +38,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     from .model import Box, ControlSystem, ModelError, Network
     from .smallgain import SmallGain, small_gain
     from .spec import (
+        DBA,
         LTL,
         BoxSet,
         Complement,
@@ -108,6 +109,7 @@ _WHERE = {
     'ReachStay': '.spec',
     'Recurrence': '.spec',
     'LTL': '.spec',
+    'DBA': '.spec',
     'spec_notation': '.spec',
     'ConventionError': '.tuning',
     'Design': '.tuning',
@@ -126,7 +128,7 @@ __all__ = [
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
-    "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "spec_notation",
+    "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA", "spec_notation",
     "UserError",
     "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "TauEdgeWarning", "time_scale", "tune",
 ]

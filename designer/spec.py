@@ -14,15 +14,17 @@ centre, so the same two calls serve points, cells and deflated sets.
 
 from __future__ import annotations
 
+import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import UserError
 
 __all__ = ["max_inradius", "SpecError", "Spec", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement",
-           "Intersection", "Union", "ReachAvoid", "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "spec_notation"]
+           "Intersection", "Union", "ReachAvoid", "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA",
+           "spec_notation"]
 
 
 class SpecError(UserError, ValueError):
@@ -621,6 +623,82 @@ class LTL(_Typed):
     @property
     def notation(self) -> str:
         return f"({self.formula.strip()})" + ("" if self.safe is None else " ∧ □B")
+
+
+@dataclass(frozen=True, eq=False)
+class DBA(_Typed):
+    """A user's deterministic (generalized) Büchi automaton over named ``regions`` (∧ ``□ safe`` if
+    given), read from an HOA file, e.g. one written by Spot (``ltl2tgba -D -S "GF a & GF b"``)::
+
+        DBA("patrol.hoa", regions={"a": A, "b": B}, safe=obstacle_free)
+
+    A run is accepted when it visits every acceptance set infinitely often; the automaton reads the
+    letter (which regions hold) of every sampled state.  Validated at construction (:mod:`designer.hoa`,
+    the supported subset is :data:`designer.hoa.SUBSET`): a file that does not parse or lies outside the
+    subset (nondeterministic, parity/Rabin, transition-based acceptance) and atomic propositions that are
+    not exactly the region names are :class:`SpecError`.  ``sha256`` is the file's content hash: it is
+    a field, so the cache key (the spec's fingerprint) changes when the file does, not only its path.
+    """
+
+    path: str
+    regions: dict
+    safe: Set | None = None
+    name: str = "dba"
+    sha256: str = field(init=False, default="")
+    kind = "buchi"
+
+    def __post_init__(self) -> None:
+        from .hoa import HOAError, read_hoa_text
+
+        if not isinstance(self.path, (str, os.PathLike)):
+            raise SpecError(f"DBA: path must be the name of an HOA file (str or Path), got {type(self.path).__name__}")
+        object.__setattr__(self, "path", os.fspath(self.path))
+        if not isinstance(self.regions, dict) or not self.regions:
+            raise SpecError("DBA: regions must be a non-empty dict {name: designer.spec.Set}, one per atomic "
+                            f"proposition of the automaton, got {type(self.regions).__name__}")
+        for nm, s in self.regions.items():
+            if not isinstance(nm, str):
+                raise SpecError(f"DBA: region name {nm!r} must be a string (an atomic proposition of the automaton)")
+            _need_set("DBA", f"regions[{nm!r}]", s)
+        _need_set("DBA", "safe", self.safe, optional=True)
+        object.__setattr__(self, "regions", dict(self.regions))
+        _same_dim("DBA", self.sets())
+        try:
+            _, table = read_hoa_text(self.path)
+        except HOAError as exc:
+            raise SpecError(f"DBA: {exc}") from None
+        unknown = [a for a in table.atoms if a not in self.regions]
+        if unknown:
+            raise SpecError(f"DBA: {self.path}: atomic proposition(s) {unknown} name no region — the known regions "
+                            f"are {sorted(self.regions)}; add them to regions or rename the APs")
+        unused = sorted(set(self.regions) - set(table.atoms))
+        if unused:
+            raise SpecError(f"DBA: {self.path}: region(s) {unused} are not atomic propositions of the automaton "
+                            f"(its APs are {list(table.atoms)}) — remove them from regions")
+        object.__setattr__(self, "sha256", table.sha256)
+        object.__setattr__(self, "_table", table)
+
+    @property
+    def atoms(self) -> tuple[str, ...]:
+        """The automaton's atomic propositions in letter-bit order (HOA's AP order)."""
+        return self._table.atoms
+
+    @property
+    def table(self):
+        """The parsed :class:`designer.hoa.HOATable` (read once, at construction)."""
+        return self._table
+
+    def sets(self) -> dict[str, Set]:
+        return {f"region {k}": s for k, s in self.regions.items()} | ({} if self.safe is None else
+                                                                        {"safe": self.safe})
+
+    def _needs_room(self):
+        # every AP may be needed positively by some accepting cycle; deflating all of them is the safe side
+        return {f"region {k}": s for k, s in self.regions.items()}
+
+    @property
+    def notation(self) -> str:
+        return f"DBA({os.path.basename(self.path)})" + ("" if self.safe is None else " ∧ □B")
 
 
 def spec_notation(spec: Spec) -> str:

@@ -99,6 +99,33 @@ def ltl_outside_fragment():
 def region_outside_x():
     return Network((_one(),), {}, {"a": Recurrence(targets=(BoxSet([5, 5], [6, 6]),), safe=BoxSet([-1, -1], [1, 1]))})
 '''
+# issue 9: a user's Büchi automaton (HOA) that does not parse / is nondeterministic / names an unknown region
+MODELS += '''
+
+from pathlib import Path
+
+from designer.spec import DBA
+
+
+def _dba(file, regions=("p", "q")):
+    regs = {r: BoxSet([0, 0], [.5, .5]) for r in regions}
+    return Network((_one(),), {}, {"a": DBA(str(Path(__file__).parent / file), regions=regs)})
+
+
+def dba_not_hoa():
+    return _dba("broken.hoa")
+
+
+def dba_nondeterministic():
+    return _dba("nondet.hoa")
+
+
+def dba_unknown_atom():
+    return _dba("gf.hoa", regions=("p", "r"))
+'''
+_HOA = (Path(__file__).parent / "abstraction" / "data" / "gf_p_gf_q.hoa").read_text()
+HOA_FILES = {"gf.hoa": _HOA, "broken.hoa": _HOA.replace("[0&1] 2", "[0&1 2", 1),
+             "nondet.hoa": _HOA.replace("[!0] 0\nState: 1", "[!0] 0\n[!1] 1\nState: 1")}
 
 
 def _snapshot(root: Path, skip: set[str]) -> dict:
@@ -156,6 +183,8 @@ def workdir(tmp_path, monkeypatch, real_output):
     (w / "mymodels").mkdir(parents=True)
     (w / "mymodels" / "__init__.py").write_text("")
     (w / "mymodels" / "nets.py").write_text(MODELS)
+    for fname, text in HOA_FILES.items():
+        (w / "mymodels" / fname).write_text(text)
     (w / "notes.txt").write_text("my notes\n")
     shutil.copytree(real_output, w / "prev")
     shutil.copytree(real_output, w / "prev_foreign")
@@ -308,6 +337,11 @@ CASES += [   # issue 9: specs beyond reach-avoid
      "uses G, which is outside the syntactically co-safe LTL fragment", "new"),
     ("region-outside-x", ["run", f"{M}:region_outside_x", "--out", "new"], 2,
      "target 1 Box([5,6] × [5,6]) has no interior point inside X'", "new"),
+    ("dba-not-hoa", ["run", f"{M}:dba_not_hoa", "--out", "new"], 2, "broken.hoa: line 11: missing ']'", "new"),
+    ("dba-nondeterministic", ["run", f"{M}:dba_nondeterministic", "--out", "new"], 2,
+     "the automaton is not deterministic", "new"),
+    ("dba-unknown-atom", ["run", f"{M}:dba_unknown_atom", "--out", "new"], 2,
+     "atomic proposition(s) ['q'] name no region — the known regions are ['p', 'r']", "new"),
 ]
 
 
