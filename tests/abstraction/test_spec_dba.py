@@ -202,3 +202,27 @@ def test_cli_dba_patrol(tmp_path, monkeypatch, b):
     assert "| a | DBA | DBA(gf_p_gf_q.hoa) ∧ □B | accepting visits per acceptance set: min" in md
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["closed_loop"]["stats"]["specs"]["a"]["visits_min"] == info["visits_min"]
+
+
+def test_cache_entry_key_follows_the_file_content(tmp_path):
+    """abstraction.cache.entry_key of a DBA subsystem changes when the file's content does (same path),
+    so an edited automaton is never served the controller of the old one."""
+    from abstraction.cache import entry_key
+    from tests.abstraction.test_cache_specs import _design
+    from tests.abstraction.test_spec_pipeline import _mixed
+
+    f = tmp_path / "patrol.hoa"
+    shutil.copy(HOA, f)
+    n = _mixed("patrol")
+    p, q = n.specs["a"].targets
+
+    def net():
+        return type(n)(n.systems, n.couplings, {"a": DBA(str(f), regions={"p": p, "q": q}, safe=n.specs["a"].safe),
+                                                "b": n.specs["b"]})
+
+    first = net()
+    design = _design(first)
+    k0 = entry_key(first, design, 0)
+    assert entry_key(net(), design, 0) == k0                                    # same content: same key
+    f.write_text(HOA.read_text().replace("State: 1 \"wait q\"\n[1] 2", "State: 1 \"wait q\"\n[1] 0"))
+    assert entry_key(net(), design, 0) != k0 and entry_key(first, design, 1) == entry_key(net(), design, 1)
