@@ -80,6 +80,12 @@ def test_fast_field_gives_the_generic_trajectories_on_a_mixed_network():
     for a, b in zip(out_f, out_g):
         assert a.dtype == b.dtype and np.allclose(a, b, rtol=0, atol=1e-9)
     assert np.array_equal(out_f[4], out_g[4])          # the unsafe masks exactly
+    # subsystems of different dimensions take the reduceat path of the per-subsystem reductions
+    v = rng.standard_normal((4, R, fast.ntot))
+    speed = fast._speed(v)
+    fast.n_common = 0
+    assert np.array_equal(fast.margins(x0)[0], m_g) and np.array_equal(fast._speed(v), speed)
+    assert np.array_equal(speed, np.abs(v).reshape(4, R, 5, 2).max(axis=-1))
 
 
 @settings(max_examples=40, deadline=None)
