@@ -41,7 +41,7 @@ from designer.errors import UserError
 from designer.integrate import rk4, rk4_step
 from designer.linear import flow_operators
 from designer.model import Network
-from designer.spec import LTL, BoxSet, Reach, ReachAvoid, Recurrence
+from designer.spec import BoxSet, Reach, ReachAvoid, Recurrence
 from designer.tuning import Design, require_grid_convention
 
 from .grid import Grid
@@ -1205,7 +1205,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         if isinstance(loc[g].spec, Recurrence):
             timed[:, m] = False
             bad_run |= mon.gap_bad.reshape(runs, m.size).any(axis=1)
-        elif isinstance(loc[g].spec, LTL):
+        elif getattr(mon, "bad", None) is not None:   # LTL traces and DBA gaps the monitor judged bad
             bad_run |= mon.bad.reshape(runs, m.size).any(axis=1)
     unreached = int(np.sum(reach < 0))
     late = int(np.sum((reach > steps0) & timed))
