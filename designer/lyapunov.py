@@ -278,6 +278,38 @@ def lambda_lower(P: np.ndarray, enc: JacobianEnclosure, max_vertices: int = 1024
     return best
 
 
+def _bisect_lambda(prob, lam, P, certified, lam_lo: float, lam_hi: float, options: LyapunovOptions, *,
+                   quiet: bool = False):
+    """Bisection on the DPP parameter ``lam`` of the feasibility SDP ``prob`` in the variable ``P``: a
+    mid-point counts only when the solver's P, re-checked soundly (``certified(P) ≥ mid``), really
+    certifies it.  Returns (best P, final upper end, SDP solves)."""
+    import cvxpy as cp
+
+    best_P = np.eye(P.shape[0])
+    scale = max(1.0, abs(lam_lo), abs(lam_hi))
+    solves = it = 0
+    while lam_hi - lam_lo > options.bisection_tol * scale and it < options.max_bisection:
+        it += 1
+        mid = 0.5 * (lam_lo + lam_hi)
+        lam.value = mid
+        try:
+            with warnings.catch_warnings():  # an inaccurate P is re-checked soundly below
+                if quiet:
+                    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                prob.solve(solver=options.solver)
+            ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
+        except cp.error.SolverError:
+            ok = False
+        solves += 1
+        if ok:
+            cand = 0.5 * (P.value + P.value.T)
+            if np.linalg.eigvalsh(cand)[0] > 0 and certified(cand) >= mid - 1e-6 * scale:
+                lam_lo, best_P = mid, cand
+                continue
+        lam_hi = mid
+    return best_P, lam_hi, solves
+
+
 def _certify_norm_bounded(name: str, enc: JacobianEnclosure, *, options: LyapunovOptions, norm: Norm,
                           t0: float) -> Certificate:
     """The SDP for enclosures with more than ``max_vertices`` vertices: maximise λ by bisection subject to
@@ -298,27 +330,8 @@ def _certify_norm_bounded(name: str, enc: JacobianEnclosure, *, options: Lyapuno
     # a lower one (possibly negative)
     lam_hi = -float(np.max(np.linalg.eigvals(Jc).real))
     lam_lo = lambda_lower(I, enc, 0)
-    best_P = I.copy()
-    scale = max(1.0, abs(lam_lo), abs(lam_hi))
-    solves = it = 0
-    while lam_hi - lam_lo > options.bisection_tol * scale and it < options.max_bisection:
-        it += 1
-        mid = 0.5 * (lam_lo + lam_hi)
-        lam.value = mid
-        try:
-            with warnings.catch_warnings():  # an inaccurate P is re-checked soundly below
-                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-                prob.solve(solver=options.solver)
-            ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
-        except cp.error.SolverError:
-            ok = False
-        solves += 1
-        if ok:
-            cand = 0.5 * (P.value + P.value.T)
-            if np.linalg.eigvalsh(cand)[0] > 0 and lambda_lower(cand, enc, 0) >= mid - 1e-6 * scale:
-                lam_lo, best_P = mid, cand
-                continue
-        lam_hi = mid
+    best_P, lam_hi, solves = _bisect_lambda(prob, lam, P, lambda c: lambda_lower(c, enc, 0), lam_lo, lam_hi,
+                                            options, quiet=True)
     best_lam = lambda_lower(best_P, enc, 0)
     if best_lam <= 0:
         raise CertificateNotFound(name, best_lam)
@@ -398,26 +411,8 @@ def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOpt
     cons = [P >> I, P << options.max_condition * I]
     cons += [J.T @ P + P @ J + 2 * lam * P << 0 for J in verts]
     prob = cp.Problem(cp.Minimize(0), cons)
-    best_P = I.copy()
-    solves = 0
-    scale = max(1.0, abs(lam_lo), abs(lam_hi))
-    it = 0
-    while lam_hi - lam_lo > options.bisection_tol * scale and it < options.max_bisection:
-        it += 1
-        mid = 0.5 * (lam_lo + lam_hi)
-        lam.value = mid
-        try:
-            prob.solve(solver=options.solver)
-            ok = prob.status in ("optimal", "optimal_inaccurate") and P.value is not None
-        except cp.error.SolverError:
-            ok = False
-        solves += 1
-        if ok:
-            cand = 0.5 * (P.value + P.value.T)
-            if np.linalg.eigvalsh(cand)[0] > 0 and certified_lambda(cand, verts) >= mid - 1e-6 * scale:
-                lam_lo, best_P = mid, cand
-                continue
-        lam_hi = mid
+    best_P, lam_hi, solves = _bisect_lambda(prob, lam, P, lambda c: certified_lambda(c, verts), lam_lo, lam_hi,
+                                            options)
     best_lam = certified_lambda(best_P, verts)
     if best_lam <= 0:
         raise CertificateNotFound(name, best_lam)
