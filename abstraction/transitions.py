@@ -260,9 +260,9 @@ def predict_size(states: Grid, inputs: Grid, relative: np.ndarray | None = None)
     itemsize = 2 if max(states.shape) < 2**15 - 1 else 4
     pairs = states.size * inputs.size
     post_bytes = 2 * slices * inputs.size * n * itemsize + slices * inputs.size
-    # synthesis: summed-area corners (2ⁿ int32), volumes and masks per slice pair, and per pair the
-    # inter-sample mask and the worklist arrays (link, widths, odometer)
-    synthesis_bytes = slices * inputs.size * (4 * 2**n + 4 + 1) + pairs * (1 + 4 + 2 * n * 2)
+    # synthesis (compiled engine, abstraction.memory): per pair the inter-sample mask, the alive mask,
+    # the corner list / next pointer and the odometer's widths and offsets
+    synthesis_bytes = pairs * (1 + 1 + 4 + 2 * n)
     return {"states": states.size, "inputs": inputs.size, "pairs": pairs, "slices": slices,
             "post_bytes": post_bytes, "synthesis_bytes": synthesis_bytes, "itemsize": itemsize}
 

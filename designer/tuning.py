@@ -785,10 +785,12 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
 
 
 def _predicted_bytes(n: int, pairs: int) -> int:
-    """The memory model of ``abstraction.predict_size`` for per-state posts (affine f): int16 post boxes
-    and a validity mask, summed-area corners/volumes/mask, and per pair the inter-sample mask and the
-    worklist arrays."""
-    return pairs * ((2 * n * 2 + 1) + (4 * 2 ** n + 4 + 1) + (1 + 4 + 2 * n * 2))
+    """Bytes per abstraction, the per-pair part of ``abstraction.memory``'s plan for per-state posts:
+    int16 post boxes and a validity mask (4n + 1), the inter-sample mask (1), and the compiled
+    synthesis' working set — alive mask, corner list or next pointer, the odometer's widths and
+    offsets (1 + 4 + 2n).  (The run's whole peak, with its baseline and stages, is
+    :func:`abstraction.memory.plan_memory`'s.)"""
+    return pairs * ((2 * n * 2 + 1) + 1 + (1 + 4 + 2 * n))
 
 
 def _is_finite(s) -> bool:
