@@ -81,3 +81,26 @@ def small_pair_controllers(tube_mask: bool = True):
         return closedloop.synthesize_network(ctrls.network, ctrls.design)
     finally:
         closedloop.intersample_allowed = orig
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    """Run the ``dbsynth`` console entry point in-process; returns (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+    import sys
+
+    from abstraction import cli
+
+    old = sys.argv
+    sys.argv = ["dbsynth", *argv]
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                cli.main()
+                rc = 0
+            except SystemExit as exc:
+                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = old
+    return rc, out.getvalue(), err.getvalue()

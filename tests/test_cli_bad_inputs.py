@@ -27,8 +27,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from abstraction import cli
-
 MODELS = '''
 import casadi as ca
 import numpy as np
@@ -158,22 +156,9 @@ def real_output(tmp_path_factory):
 
 def _main(argv: list[str]) -> tuple[int, str, str]:
     """Run the console entry point in-process; returns (exit code, stdout, stderr)."""
-    import contextlib
-    import io
+    from models import run_cli
 
-    old = sys.argv
-    sys.argv = ["dbsynth", *argv]
-    out, err = io.StringIO(), io.StringIO()
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                cli.main()
-                rc = 0
-            except SystemExit as exc:
-                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        sys.argv = old
-    return rc, out.getvalue(), err.getvalue()
+    return run_cli(argv)
 
 
 @pytest.fixture

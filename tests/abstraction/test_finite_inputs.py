@@ -9,8 +9,6 @@ nonlinear-written switched system under the growth relation), Cor. 1 at ω = 0 f
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import sys
 from pathlib import Path
@@ -305,23 +303,12 @@ def test_cli_run_switched_converter_end_to_end(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("DBSYNTH_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("DBSYNTH_LOG_DIR", str(tmp_path / "logs"))
-    from abstraction import cli
+    from models import run_cli
 
-    old = sys.argv
-    sys.argv = ["dbsynth", "run", "converter.py:net", "--out", str(tmp_path / "out"), "--config", "fast.toml",
-                "--relation", "auto"]
-    out, err = io.StringIO(), io.StringIO()
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                cli.main()
-                rc = 0
-            except SystemExit as exc:
-                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        sys.argv = old
-    assert rc == 0, err.getvalue()
-    assert "all specs hold" in out.getvalue() and "growth: no quadratic δ-ISS certificate" in out.getvalue()
+    rc, out, err = run_cli(["run", "converter.py:net", "--out", str(tmp_path / "out"), "--config", "fast.toml",
+                            "--relation", "auto"])
+    assert rc == 0, err
+    assert "all specs hold" in out and "growth: no quadratic δ-ISS certificate" in out
     c = load_controller(tmp_path / "out" / "controllers" / "dcdc.npz")
     assert c.params["inputs_grid"]["points"] == [[1.0], [2.0]] and c.n_inputs == 2
     rep = json.loads((tmp_path / "out" / "report.json").read_text())

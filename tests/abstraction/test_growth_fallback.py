@@ -10,17 +10,14 @@ refinement: the successor's cell is in the stored post, dense time stays safe.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import sys
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
-from models import rk4
+from models import rk4, run_cli
 
-from abstraction import cli
 from abstraction.closedloop import simulate, synthesize_network
 from abstraction.pipeline import RunOptions, run
 from abstraction.verification import falsify, static_check
@@ -254,20 +251,8 @@ def test_cli_run_on_an_uncertified_model(tmp_path, monkeypatch):
     (tmp_path / "fast.toml").write_text("runs = 24\n\n[tuning]\ngrowth_pairs = 20000\n\n[certify]\n"
                                         'relation = "auto"\n')
     monkeypatch.chdir(tmp_path)
-    old = sys.argv
-    sys.argv = ["dbsynth", "run", "plant.py:net", "--out", str(tmp_path / "out"), "--config", "fast.toml"]
-    out, err = io.StringIO(), io.StringIO()
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                cli.main()
-                rc = 0
-            except SystemExit as exc:
-                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        sys.argv = old
-    assert rc == 0, err.getvalue()
-    text = out.getvalue()
+    rc, text, err = run_cli(["run", "plant.py:net", "--out", str(tmp_path / "out"), "--config", "fast.toml"])
+    assert rc == 0, err
     assert "growth: no quadratic δ-ISS certificate, best λ = −0.5" in text
     assert "all specs hold" in text
     report = (tmp_path / "out" / "report.md").read_text()
