@@ -18,7 +18,7 @@ import numpy as np
 
 from designer.errors import UserError
 
-__all__ = ["IntegrityError", "array_digest", "meta_digest", "file_sha256"]
+__all__ = ["IntegrityError", "array_digest", "meta_digest", "file_sha256", "save_archive"]
 
 
 class IntegrityError(UserError, ValueError):
@@ -37,6 +37,16 @@ def meta_digest(meta: dict) -> str:
     """sha256 of the canonical JSON of ``meta`` without its own ``"sha256"`` entry."""
     body = {k: v for k, v in meta.items() if k != "sha256"}
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def save_archive(path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
+    """Write ``arrays`` and ``meta`` (plus a sha256 per array and one over everything) to a compressed
+    ``.npz``; returns the path numpy wrote (``.npz`` appended when missing)."""
+    path = Path(path)
+    meta = {**meta, "arrays_sha256": {k: array_digest(k, v) for k, v in arrays.items()}}
+    meta["sha256"] = meta_digest(meta)
+    np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+    return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 
 
 def file_sha256(path: Path, chunk: int = 1 << 22) -> str:

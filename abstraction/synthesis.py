@@ -99,16 +99,10 @@ class Controller:
     def save(self, path: str | Path, **extra) -> Path:
         """Write a ``.npz`` whose ``meta`` records a sha256 per array and one over everything
         (:mod:`abstraction.integrity`); :func:`load_controller` refuses any mismatch."""
-        from .integrity import array_digest, meta_digest
+        from .integrity import save_archive
 
-        path = Path(path)
-        arrays = self.arrays()
-        meta = {"format": 2, "kind": self.kind, "name": self.name, "n_inputs": self.n_inputs, "key": self.key,
-                "params": self.params, **extra,
-                "arrays_sha256": {k: array_digest(k, v) for k, v in arrays.items()}}
-        meta["sha256"] = meta_digest(meta)
-        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
-        return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
+        return save_archive(path, {"format": 2, "kind": self.kind, "name": self.name, "n_inputs": self.n_inputs,
+                                   "key": self.key, "params": self.params, **extra}, self.arrays())
 
     def __repr__(self) -> str:
         return (f"Controller({self.kind}, {self.name!r}: domain {self.domain_size}/{self.winning.size}, "
