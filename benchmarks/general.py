@@ -60,11 +60,19 @@ def _metzler(A):
     return L
 
 
+def _expm(M):
+    """e^M for a diagonalizable M (both Metzler majorants here have distinct real eigenvalues).
+
+    Importing ``scipy.linalg`` for two 2×2 exponentials costs 0.35 s here, which is most of the
+    converter's whole-process budget; SCOTS computes the same matrices in C++ at no cost."""
+    lam, V = np.linalg.eig(M)
+    assert np.linalg.cond(V) < 1e6 and np.all(np.isreal(lam))
+    return (V * np.exp(lam.real)) @ np.linalg.inv(V)
+
+
 def growth(r, u, tau):
     """SCOTS' growth bound r' = e^{Lτ} r with L the Metzler majorant of the mode's A."""
-    from scipy.linalg import expm
-
-    G1, G2 = expm(_metzler(A1) * tau), expm(_metzler(A2) * tau)
+    G1, G2 = _expm(_metzler(A1) * tau), _expm(_metzler(A2) * tau)
     mode1 = (u[:, 0] == 1)[:, None]
     return np.where(mode1, r @ G1.T, r @ G2.T)
 
