@@ -31,6 +31,10 @@ class EmptySpecError(UserError, ValueError):
 
 def cell_mask(grid: Grid, s: Set, *, mode: str, radius=0.0, chunk: int = 1 << 20) -> np.ndarray:
     """Flat bool mask over ``grid``: ``mode='inside'`` (ball of ``radius`` ⊆ s) or ``'touch'`` (∩ s ≠ ∅)."""
+    if hasattr(grid, "axis_points"):  # a tensor grid: separable sets need no point array
+        m = s.ball_mask_on_axes([grid.axis_points(k) for k in range(grid.dim)], radius, mode == "inside")
+        if m is not None:
+            return m.reshape(-1)  # C order = the grid's flat order (np.unravel_index)
     out = np.empty(grid.size, bool)
     for a in range(0, grid.size, chunk):
         pts = grid.points(np.arange(a, min(a + chunk, grid.size)))

@@ -69,6 +69,17 @@ class Set:
         r = (0.5 * (hi - lo)).reshape(-1, lo.shape[-1])
         return self.intersects_ball(c, r).reshape(shp)
 
+    def ball_mask_on_axes(self, axes, r, inside: bool):
+        """``contains_ball`` (``inside``) or ``intersects_ball`` of every point of the tensor grid
+        ``axes[0] × axes[1] × …`` (1-D coordinate arrays), shape ``(len(axes[0]), len(axes[1]), …)``;
+        ``None`` where the set has no separable form (the caller then tests the points).
+
+        Boxes and their Boolean combinations are separable: a box's test is the AND of one 1-D test per
+        axis, so the mask costs one byte per cell instead of a ``(cells, dim)`` float array of points.
+        The comparisons are the ones ``contains_ball`` makes, on the same coordinates, so the masks are
+        identical."""
+        return None
+
     def centres(self) -> np.ndarray:
         """Candidate centres of inscribed balls, shape ``(k, dim)`` (the set's own centres; may be empty).
 
@@ -125,6 +136,16 @@ class BoxSet(Set):
     def intersects_ball(self, x, r=0.0):
         x = _pts(x)
         return np.all((x + r >= self.lower) & (x - r <= self.upper), axis=1)
+
+    def ball_mask_on_axes(self, axes, r, inside: bool):
+        r = np.broadcast_to(np.asarray(r, float), (self.dim,))
+        out = np.ones((), bool)
+        for k, a in enumerate(axes):
+            a = np.asarray(a, float)
+            m = ((a - r[k] >= self.lower[k]) & (a + r[k] <= self.upper[k]) if inside
+                 else (a + r[k] >= self.lower[k]) & (a - r[k] <= self.upper[k]))
+            out = out[..., None] & m            # outer AND: shape grows one axis at a time
+        return out
 
     def contains_box(self, lo, hi):
         # axis by axis on the corners: boolean temporaries only, no centre/radius arrays
@@ -263,6 +284,10 @@ class Complement(Set):
     def intersects_box(self, lo, hi):
         return ~self.inner.contains_box(lo, hi)
 
+    def ball_mask_on_axes(self, axes, r, inside: bool):
+        m = self.inner.ball_mask_on_axes(axes, r, not inside)
+        return None if m is None else ~m
+
     def __repr__(self):
         return f"¬{self.inner!r}"
 
@@ -286,6 +311,9 @@ class Intersection(Set):
         for p in self.parts[1:]:
             out = out & p.contains_box(lo, hi)
         return out
+
+    def ball_mask_on_axes(self, axes, r, inside: bool):
+        return _combine_masks(self.parts, axes, r, inside, np.logical_and)
 
     def _flat(self) -> list:
         out = []
@@ -322,8 +350,21 @@ class Union(Set):
     def intersects_ball(self, x, r=0.0):
         return np.logical_or.reduce([p.intersects_ball(x, r) for p in self.parts])
 
+    def ball_mask_on_axes(self, axes, r, inside: bool):
+        return _combine_masks(self.parts, axes, r, inside, np.logical_or)
+
     def centres(self) -> np.ndarray:
         return np.vstack([p.centres() for p in self.parts])
+
+
+def _combine_masks(parts, axes, r, inside, op):
+    out = None
+    for p in parts:
+        m = p.ball_mask_on_axes(axes, r, inside)
+        if m is None:
+            return None
+        out = m if out is None else op(out, m, out=out if out is not m else None)
+    return out
 
     def __repr__(self):
         return " ∪ ".join(repr(p) for p in self.parts)
