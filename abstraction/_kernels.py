@@ -499,13 +499,13 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     for k in range(n):
         np.cumsum(table, axis=k, out=table)
     table = np.pad(table, [(1, 0)] * n).ravel()
-    lo_ptr = np.zeros(S + 2, np.int64)
-    rev_ptr = np.zeros(S + 2, np.int64)
+    itype = np.int32 if S * M < 2**31 - 1 else np.int64     # pair ids and the lower-corner pointers
+    lo_ptr = np.zeros(S + 2, itype)        # (half the scattered traffic of int64)
+    rev_ptr = np.zeros(S + 2, np.int64)    # the wide pairs' entries count cells, not pairs
     wide = safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
                         alive, Z, table, _strides(shape + 1), W, lo_ptr, rev_ptr, *scratch,
                         np.zeros(1 << n, np.int64), np.zeros(1 << n, np.int64))
     del table
-    itype = np.int32 if alive.size < 2**31 - 1 else np.int64
     np.cumsum(lo_ptr, out=lo_ptr)
     if wide:
         np.cumsum(rev_ptr, out=rev_ptr)

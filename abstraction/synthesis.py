@@ -320,17 +320,22 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
     t0 = time.perf_counter()
     safe = np.asarray(safe, bool).ravel()
     Z, iters, alive, tester = _safety_core(abs_, safe, allowed, engine)
-    dom = np.flatnonzero(Z)
-    if alive is not None:
-        adm = alive[dom]
-    else:
-        adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
     S, M = abs_.n_states, abs_.n_inputs
-    choice = np.full(S, -1, np.int32)
-    choice[dom] = np.argmax(adm, axis=1)
+    if alive is not None:
+        # the worklist leaves a removed (or never safe) state without alive pairs, so the whole
+        # table packs as it is: no (domain, inputs) copy
+        choice = np.argmax(alive, axis=1).astype(np.int32)
+        choice[~Z] = -1
+        packed = np.packbits(alive, axis=1)
+    else:
+        dom = np.flatnonzero(Z)
+        adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
+        choice = np.full(S, -1, np.int32)
+        choice[dom] = np.argmax(adm, axis=1)
+        packed = _pack(adm, dom, S, M)
     steps = np.where(Z, 0, -1).astype(np.int32)
     key = controller_key(abs_, "safety", safe, allowed)
-    return Controller("safety", abs_.name, Z, steps, choice, _pack(adm, dom, S, M), M, key,
+    return Controller("safety", abs_.name, Z, steps, choice, packed, M, key,
                       dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
 
 

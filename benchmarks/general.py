@@ -18,7 +18,9 @@ thread count (``NUMBA_NUM_THREADS``, read by :mod:`abstraction._native` — impo
 ``numba.set_num_threads`` would load numba, which the cached kernels avoid); ``--engine numpy`` uses
 the numpy posts instead of the compiled ones.  With
 ``--repeat K`` it re-runs itself K times per case and thread count (1 and 2) in fresh processes and
-prints the median whole-process wall time.
+prints the median whole-process wall time of ``--job-only`` runs (start-up, imports, abstraction, mask,
+synthesis, exit; nothing else), beside the phase figures of untimed runs.  The timed processes run
+without ``PYTHONDONTWRITEBYTECODE``, as an installed package would.
 """
 
 from __future__ import annotations
@@ -135,6 +137,9 @@ def run(case: str = "dcdc") -> dict:
     ctrl = solve_safety(ab, safe)
     t3 = time.perf_counter()
     c3 = time.process_time()
+    if "--job-only" in sys.argv:   # the timed process: the user's job and nothing else
+        return {"case": case, "states": states.size, "inputs": inputs.size, "winning": ctrl.domain_size,
+                "compute_cpu_s": c3 - c0, "import_s": t0 - T_START, "peak_rss_mib": vmhwm_mib()}
     transitions = ab.transition_count()
     pass_s, pass_cpu = numpy_pass_s(transitions)
     return {"case": case, "states": states.size, "inputs": inputs.size, "engine": ab.stats.get("engine", "?"),
@@ -162,10 +167,10 @@ def _arg(name: str, default):
 
 
 if __name__ == "__main__":
+    import os
+
     threads = _arg("--threads", 0)
     if threads:
-        import os
-
         os.environ["NUMBA_NUM_THREADS"] = str(threads)
     if "--repeat" in sys.argv:
         k = _arg("--repeat", 3)
@@ -173,11 +178,18 @@ if __name__ == "__main__":
         for case in cases:
             for th in (1, 2):
                 walls, rows = [], []
+                # an installed package has its .pyc compiled at install time; a sandbox that sets
+                # PYTHONDONTWRITEBYTECODE=1 makes every process recompile dbsynth's sources (+0.1 s)
+                env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+                argv = [sys.executable, __file__, "--case", case, "--threads", str(th)]
+                subprocess.run(argv + ["--job-only"], env=env, capture_output=True, check=True)  # .pyc
                 for _ in range(k):
+                    # timed: the whole process of the job alone (start-up, imports, work, exit); the
+                    # yardsticks (transition count, numpy pass) come from an untimed run
                     t = time.perf_counter()
-                    out = subprocess.run([sys.executable, __file__, "--case", case, "--threads", str(th)],
-                                         capture_output=True, text=True, check=True).stdout
+                    subprocess.run(argv + ["--job-only"], env=env, capture_output=True, check=True)
                     walls.append(time.perf_counter() - t)
+                    out = subprocess.run(argv, env=env, capture_output=True, text=True, check=True).stdout
                     rows.append(dict(line.split(None, 1) for line in out.strip().splitlines()))
 
                 def med(key, rows=rows):
