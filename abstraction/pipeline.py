@@ -15,6 +15,7 @@ mistaken for a range that should be widened.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -295,10 +296,36 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
                            "(--min-domain)")
 
 
+def single_threaded_blas():
+    """A context in which BLAS/LAPACK run on one thread.
+
+    Every dense matrix of the pipeline is tiny (n ≤ a few states per subsystem: expm of (n+m)², SDPs of
+    n×n), and OpenBLAS's threads only cost: on this project's 2-core machine with another job running,
+    ``scipy.linalg.expm`` of a 2×2 matrix took 8–14 ms with OpenBLAS's 2 threads against 0.02–0.09 ms on
+    one (threads spin-waiting for a core that is busy) — on 10 distinct rooms that was 11 s of the 14 s
+    spent in expm (tuning's ``_spread``, the Euler set-up's per-input step maps).  Dask workers are started
+    single-threaded already.  ``DBSYNTH_BLAS_THREADS`` overrides the limit (0: leave BLAS alone)."""
+    import os
+
+    n = int(os.environ.get("DBSYNTH_BLAS_THREADS", "1"))
+    if n <= 0:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=n, user_api="blas")
+
+
 def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,
         verify: bool = True, stop_after: str = "verify") -> RunResult:
     """The whole pipeline; ``stop_after='tune'`` returns the design only (no abstraction is built),
-    ``'synthesize'`` (or ``verify=False``) skips the closed-loop simulation."""
+    ``'synthesize'`` (or ``verify=False``) skips the closed-loop simulation.  BLAS runs single-threaded
+    inside (:func:`single_threaded_blas`)."""
+    with single_threaded_blas():
+        return _run(network, options=options, progress=progress, verify=verify, stop_after=stop_after)
+
+
+def _run(network: Network, *, options: RunOptions, progress: Progress | None, verify: bool,
+         stop_after: str) -> RunResult:
     if stop_after not in ("tune", "synthesize", "verify"):
         raise ValueError(f"stop_after must be 'tune', 'synthesize' or 'verify', got {stop_after!r}")
     t0 = time.perf_counter()
