@@ -237,6 +237,33 @@ class _Product:
                             self.allowed is not None, self.M, self.Q, self.cls, self.nptr, self.nidx,
                             np.ascontiguousarray(Y, bool), np.ascontiguousarray(cand, bool))
 
+    def safety(self, region: np.ndarray, exits: np.ndarray | None = None):
+        """νZ. region ∩ CPre(Z ∪ exits) on the product, and an input per state of Z whose successors all
+        lie in Z ∪ exits (−1 elsewhere).  Rounds of the compiled CPre: the first tests every state of
+        ``region``; a later one only the states whose grid cell lies within the abstraction's reach
+        radius of a cell removed in the round before (only their posts can have changed).  Rounds: at
+        most the length of the longest removal chain; each is O(P) plus the scans of its candidates."""
+        from .synthesis import _dilate
+
+        P = self.S * self.Q
+        Z = np.ascontiguousarray(region, bool).copy()
+        ex = np.zeros(P, bool) if exits is None else np.asarray(exits, bool)
+        D = self.a.reach_radius()
+        shape = tuple(self.a.states.shape)
+        cand = Z.copy()
+        choice = np.full(P, -1, np.int32)
+        while True:
+            c = self.cpre(Z | ex, cand)
+            gone = cand & (c < 0)
+            choice[cand] = c[cand]
+            if not gone.any():
+                break
+            Z &= ~gone
+            cells = gone.reshape(self.S, self.Q).any(axis=1)
+            cand = Z & np.repeat(_dilate(cells, shape, D), self.Q)
+        choice[~Z] = -1
+        return Z, choice
+
     def initially_winning(self, good: np.ndarray) -> np.ndarray:
         """x wins iff (x, q) is good for every q the first letter may give (vectorized per class)."""
         good = good.reshape(self.S, self.Q)
@@ -295,24 +322,64 @@ def _key(abs_, kind, *parts) -> str:
 
 def solve_reach_stay(abs_: Abstraction, target: np.ndarray, safe: np.ndarray, *,
                      allowed: np.ndarray | None = None, stay_allowed: np.ndarray | None = None) -> GameController:
-    """◇□R ∧ □B: the attractor, inside ``safe``, of the maximal invariant of ``target ∩ safe``.
+    r"""◇□R ∧ □B, exactly: the co-Büchi winning region W = μX. νY. B ∩ ((R ∩ CPreₛ(Y)) ∪ CPre(X)).
 
-    ``stay_allowed``: the pairs the stay phase may use (e.g. the inter-sample tube mask with safe =
-    R ∩ B, so that "stay in R" also holds between samples); default ``allowed``."""
+    ``stay_allowed``: the pairs a *stay* move may use (e.g. the inter-sample tube mask with safe =
+    R ∩ B, so that "stay in R" also holds between samples); default ``allowed``.  CPreₛ uses it,
+    CPre (the moves that make progress towards the lower layers) uses ``allowed``.
+
+    Computed as layers of the compiled kernels (no loop over states): W₀ = ∅ and, per round i,
+
+    * Sᵢ = (νZ. ((R ∩ B) ∪ Wᵢ₋₁) ∩ CPre(Z)) ∖ Wᵢ₋₁ — the safety kernel, with the stay mask on the new
+      states and ``allowed ∪ stay_allowed`` on Wᵢ₋₁ (Wᵢ₋₁ is closed under its own strategy, so it is
+      never removed): from Sᵢ the controller keeps the sampled state in R ∩ B or moves into Wᵢ₋₁;
+    * Wᵢ = the attractor of Wᵢ₋₁ ∪ Sᵢ inside B (the reachability kernel),
+
+    until Wᵢ = Wᵢ₋₁.  Its fixed point is W (W contains every μ-iterate Xᵢ of the formula: Xᵢ ∖ W would
+    be a post-fixed point of Y ↦ R ∩ B ∩ CPreₛ(Y ∪ W), hence ⊆ S ⊆ W; the converse by the strategy
+    below).  Rounds: at most the number of distinct layers + 1 (≤ |B|); each round is linear in the
+    transitions, so the worst case is O(layers × transitions) — a handful of rounds in practice.
+
+    Controller (memoryless; co-Büchi games need no memory): the layer i and the attractor steps k
+    give the rank φ = offᵢ + k with offᵢ = Σ_{l<i} (max steps in layer l + 1).  In Sᵢ (k = 0) it
+    plays the safety choice (successors in Sᵢ ∪ Wᵢ₋₁: same or lower rank); elsewhere the attractor
+    choice (strictly lower rank).  φ never increases, and decreases on every move that is not a stay
+    move; a stay move is played from R only.  Hence every play stays in B, leaves R at most φ(x₀)
+    times (``steps`` = φ is that bound), and eventually makes stay moves only — inside R.  ``steps
+    == 0`` exactly on S₁ = νZ. R ∩ B ∩ CPreₛ(Z), the invariant inside R.
+    """
     from .synthesis import solve_reach, solve_safety
 
     t0 = time.perf_counter()
-    S = abs_.n_states
+    S, M = abs_.n_states, abs_.n_inputs
     R, B = _mask(target, S, "target"), _mask(safe, S, "safe")
-    stay = solve_safety(abs_, R & B, allowed=allowed if stay_allowed is None else stay_allowed, engine="numba")
-    reach = solve_reach(abs_, stay.winning, avoid=~B, allowed=allowed, engine="numba")
-    choice = reach.choice.copy()
-    choice[stay.winning] = stay.choice[stay.winning]
-    steps = np.where(reach.winning, reach.steps, -1).astype(np.int32)
+    al = np.ones((S, M), bool) if allowed is None else np.asarray(allowed, bool).reshape(S, M)
+    st = al if stay_allowed is None else np.asarray(stay_allowed, bool).reshape(S, M)
+    both = al | st
+    W = np.zeros(S, bool)
+    choice = np.full(S, -1, np.int32)
+    steps = np.full(S, -1, np.int32)
+    off, rounds = 0, 0
+    while True:
+        rounds += 1
+        mix = np.where(W[:, None], both, st)
+        inv = solve_safety(abs_, (R & B) | W, allowed=mix, engine="numba")
+        Snew = inv.winning & ~W
+        if not Snew.any():
+            break
+        reach = solve_reach(abs_, W | Snew, avoid=~B, allowed=al, engine="numba")
+        layer = reach.winning & ~W
+        if not layer.any():
+            break
+        k = reach.steps
+        choice[layer] = np.where(Snew[layer], inv.choice[layer], reach.choice[layer])
+        steps[layer] = off + k[layer]
+        off += int(k[layer].max()) + 1
+        W |= layer
     prod = _Product(abs_, None, None, allowed)
-    stats = {"seconds": time.perf_counter() - t0, "stay": int(stay.domain_size),
-             "layers": reach.stats.get("layers", 0)}
-    return _pack("reach-stay", abs_.name, prod, reach.winning.copy(), choice[None], steps[None], np.zeros((1, 1)),
+    stats = {"seconds": time.perf_counter() - t0, "stay": int((steps == 0).sum()), "rounds": rounds,
+             "layers": rounds - 1}
+    return _pack("reach-stay", abs_.name, prod, W.copy(), choice[None], steps[None], np.zeros((1, 1)),
                  np.ones((1, S)), np.ones((1, 1)), 0, (), _key(abs_, "reach-stay", R, B, allowed, stay_allowed), stats)
 
 
@@ -380,3 +447,106 @@ def solve_ltl(abs_: Abstraction, automaton: Automaton, labels: Labelling, safe: 
     return _pack("ltl", abs_.name, prod, win, choice[None], steps[None], automaton.table, np.ones((1, S)),
                  np.zeros((1, Q)), automaton.initial, automaton.atoms,
                  _key(abs_, "ltl", B, allowed, automaton.table, automaton.accepting, labels.must, labels.may), stats)
+
+
+def _zielonka(prod: _Product, pr: np.ndarray, G0: np.ndarray):
+    r"""Zielonka's recursive algorithm for the parity condition "the largest priority seen infinitely
+    often is even" on the product arena ``G0`` (a controlled invariant: every state has an input with
+    all successors in G0).  Returns (W, choice (P,), calls).
+
+    Subgames are Γ(G, D): states G; D = states already known (or, in the even case, assumed) good
+    for the controller, where a play that enters D counts as won; states outside G ∪ D lose.  This
+    replaces the edge deletion of the textbook subgame by sinks, which the compiled kernels express
+    with their target/within masks: the controller's attractor is ``attractor(T ∪ D, G ∪ D)``, the
+    adversary's attractor of T is G ∖ νZ. (G ∖ T) ∩ CPre(Z ∪ D) (:meth:`_Product.safety`).  With d the
+    largest priority in G and T its states:
+
+    * d even: A = Attr_C(T); solve Γ(G ∖ A, D ∪ A).  If the controller wins all of it, it wins all of
+      G (attractor choice on A ∖ T, any input into G ∪ D on T, the subgame's choice elsewhere: a play
+      that keeps returning to A sees d infinitely often).  Else its losing part L is truly lost
+      (the adversary never needs the assumed-good A); remove Attr_A(L) and repeat on the rest.
+    * d odd: A = Attr_A(T); solve Γ(G ∖ A, D) (A now loses).  Its winning part W′ is truly won; if
+      empty, the controller wins nothing of G.  Else B = Attr_C(W′ ∪ D) is won (attractor choice on
+      B ∖ W′); repeat on Γ(G ∖ B, D ∪ B).
+
+    Each level removes at least one state per round and recurses once per round on a game with one
+    priority fewer: O(P^d) attractor computations in the worst case for d priorities (Zielonka's bound,
+    each attractor linear in the product's transitions, each ν-step of the adversary's attractor a few
+    compiled CPre rounds); realistic automata (d ≤ 8) on abstraction products need a few calls.
+    """
+    P = pr.size
+    choice = np.full(P, -1, np.int32)
+    calls = [0]
+
+    def attr_c(T, G, D):
+        steps, ch = prod.attractor(T | D, G | D)
+        return (steps >= 0) & G, ch
+
+    def solve(G, D):
+        calls[0] += 1
+        won = np.zeros(P, bool)
+        G = G.copy()
+        D = D.copy()
+        while G.any():
+            d = int(pr[G].max())
+            T = G & (pr == d)
+            if d % 2 == 0:
+                A, ch = attr_c(T, G, D)
+                W1 = solve(G & ~A, D | A)
+                L = G & ~A & ~W1
+                if not L.any():
+                    sel = A & ~T
+                    choice[sel] = ch[sel]
+                    c = prod.cpre(G | D, T)
+                    choice[T] = c[T]
+                    return won | G
+                Zs, _ = prod.safety(G & ~L, D)
+                G &= Zs                                   # drop Attr_A(L), lost in Γ(G, D)
+            else:
+                Zs, _ = prod.safety(G & ~T, D)            # G ∖ Attr_A(T)
+                W1 = solve(Zs, D)
+                if not W1.any():
+                    return won
+                Bm, ch = attr_c(W1, G, D)
+                sel = Bm & ~W1
+                choice[sel] = ch[sel]
+                won |= Bm
+                D |= Bm
+                G &= ~Bm
+        return won
+
+    W = solve(G0, np.zeros(P, bool))
+    choice[~W] = -1
+    return W, choice, calls[0]
+
+
+def solve_parity(abs_: Abstraction, automaton: Automaton, labels: Labelling, safe: np.ndarray | None = None, *,
+                 allowed: np.ndarray | None = None) -> GameController:
+    """The product game with a deterministic parity automaton (kind ``'dpa'``), inside ``safe``.
+
+    The automaton's ``accepting (d, Q)`` is one-hot: state q has priority p iff ``accepting[p, q]``,
+    normalized to "max even" (the largest priority seen infinitely often is even; :mod:`designer.hoa`
+    converts min/odd conventions).  First the maximal invariant of B × Q on the product (every state
+    outside loses), then :func:`_zielonka` on it.  The controller is positional on the product: its
+    memory is the automaton state (as for a DBA), ``choice (S, Q, 1)``; ``steps`` is 0 on the winning
+    product states and −1 elsewhere (a parity objective has no step bound).
+    """
+    t0 = time.perf_counter()
+    S = abs_.n_states
+    if automaton.kind != "dpa":
+        raise UserError(f"solve_parity: needs a parity automaton (kind 'dpa'), got {automaton.kind!r} — use "
+                        "solve_buchi for a Büchi automaton, solve_ltl for a DFA")
+    B = np.ones(S, bool) if safe is None else _mask(safe, S, "safe")
+    prod = _Product(abs_, automaton, labels, allowed)
+    Q = prod.Q
+    prio = automaton.priorities
+    pr = np.tile(prio, S)
+    G0, _ = prod.safety(np.repeat(B, Q))
+    W, choice, calls = _zielonka(prod, pr, G0)
+    win = prod.initially_winning(W)
+    steps = np.where(W, 0, -1).astype(np.int32)
+    stats = {"seconds": time.perf_counter() - t0, "zielonka_calls": calls, "priorities": int(prio.max()) + 1,
+             "invariant": int(G0.sum()), "label_classes": prod.n_classes, "ambiguous_states": labels.n_ambiguous}
+    return _pack("parity", abs_.name, prod, win, choice[None], steps[None], automaton.table, np.ones((1, S)),
+                 automaton.accepting, automaton.initial, automaton.atoms,
+                 _key(abs_, "parity", B, allowed, automaton.table, automaton.accepting, labels.must, labels.may), stats)

@@ -172,6 +172,8 @@ def _set(mask):
 @settings(max_examples=60, deadline=None)
 @given(tiny_abstractions(), st.floats(0.1, 0.6), st.floats(0.6, 1.0))
 def test_reach_stay_matches_naive_and_holds(case, pr, pb):
+    """The exact co-Büchi game (more in tests/abstraction/test_reach_stay.py); "reach the invariant of
+    R ∩ B" — the old, incomplete construction — is a subset of it."""
     ab, allowed, rng = case
     S = ab.n_states
     R, B = rng.random(S) < pr, rng.random(S) < pb
@@ -180,9 +182,9 @@ def test_reach_stay_matches_naive_and_holds(case, pr, pb):
     Rs, Bs = {(x, 0) for x in _set(R)}, {(x, 0) for x in _set(B)}
     stay = nv.safety(Rs & Bs)
     dom, steps = nv.attractor(stay, Bs)
-    assert _set(c.winning) == {x for x, _ in dom}
-    assert all(c.steps[x, 0, 0] == steps[(x, 0)] for x, _ in dom)
-    # sound against the full co-Büchi game μX. νY. B ∩ ((R ∩ CPre(Y)) ∪ CPre(X))
+    assert {x for x, _ in dom} <= _set(c.winning)
+    assert _set(c.steps[:, 0, 0] == 0) == {x for x, _ in stay}
+    # equal to the full co-Büchi game μX. νY. B ∩ ((R ∩ CPre(Y)) ∪ CPre(X))
     X = set()
     while True:
         cX, Y = nv.cpre(X), set(Bs)
@@ -194,7 +196,7 @@ def test_reach_stay_matches_naive_and_holds(case, pr, pb):
         if Y == X:
             break
         X = Y
-    assert {(x, 0) for x in _set(c.winning)} <= X
+    assert {(x, 0) for x in _set(c.winning)} == X
     # the controller on the abstract game: always in B, and no cycle through a state outside R
     idx, edges = _closed_loop(c, nv, _set(c.winning))
     verts = list(idx)
@@ -203,9 +205,11 @@ def test_reach_stay_matches_naive_and_holds(case, pr, pb):
         notR = np.array([not R[x] for x, _, _ in verts])
         on = _on_cycle(len(verts), edges, np.ones(len(verts), bool))
         assert not np.any(on & notR), "a non-R state recurs: ◇□R fails"
-        for x, _, _ in verts:  # steps strictly decrease outside Stay
-            if c.steps[x, 0, 0] > 0:
-                assert all(c.steps[y, 0, 0] < c.steps[x, 0, 0] for y in nv.posts[(x, c.input(x))])
+        for x, _, _ in verts:  # the rank never increases, and drops on every move from outside R
+            post = nv.posts[(x, c.input(x))]
+            assert all(0 <= c.steps[y, 0, 0] <= c.steps[x, 0, 0] for y in post)
+            if not R[x]:
+                assert all(c.steps[y, 0, 0] < c.steps[x, 0, 0] for y in post)
 
 
 @settings(max_examples=50, deadline=None)
