@@ -867,6 +867,64 @@ def _pieces(m_a, m_b, Lh):
     return np.where(pos, Lh, 0) / np.where(pos, mm, 1), 0.5 * (m_a + m_b - Lh)
 
 
+def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rng, window_cap,
+                        cells: int = 1 << 21):
+    """The refinement's successor choice for the rows ``q1 (Q, n)`` (real states after a period) with
+    stored posts ``[lo, hi] (Q, n)``: per row a related stored successor picked by its ``rule`` (0 the
+    nearest, 1 the farthest, 2 the worst by ``score``), the nearest post point where none is related.
+    Returns its flat index ``(Q,)`` and ``V/(αε)`` of the nearest related candidate ``(Q,)`` (> 1: the
+    relation is broken).
+
+    The candidates of a row are the grid points of its post inside the relation set's box around q'
+    (half-widths ``rho0``), all of them up to ``window_cap`` per row, else a random sample.  Rows are
+    taken in chunks of at most ``cells`` candidates: the (rows, candidates, n) temporaries of a network
+    of 10⁶ subsystems would otherwise take several GiB."""
+    Q, n = q1.shape
+    nq = np.empty(Q, np.int64)
+    rel = np.empty(Q)
+    shape = np.array(grid.shape)
+    base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
+    clo = np.maximum(lo, np.ceil((q1 - rho0 - grid.first) / grid.spacing - 1e-9).astype(np.int64))
+    chi_ = np.minimum(hi, np.floor((q1 + rho0 - grid.first) / grid.spacing + 1e-9).astype(np.int64))
+    width = np.maximum(chi_ - clo + 1, 0)
+    per_row = int(min(np.prod(width.max(axis=0)) if Q else 1, window_cap))
+    step = max(1, cells // max(per_row, 1))
+    for a in range(0, Q, step):
+        r = slice(a, min(a + step, Q))
+        c_lo, c_hi, w = clo[r], chi_[r], width[r]
+        wmax = w.max(axis=0)
+        if np.prod(wmax) <= window_cap:      # every point of the candidate box
+            offs = np.stack(np.meshgrid(*[np.arange(k) for k in wmax], indexing="ij"), -1).reshape(-1, n)
+            cand = c_lo[:, None, :] + offs[None]                                 # (q, C, n)
+        else:                                # too many: a random sample of each row's box (any related
+            frac = rng.random((c_lo.shape[0], window_cap, n))                # successor is allowed)
+            cand = c_lo[:, None, :] + np.floor(frac * w[:, None, :]).astype(np.int64)
+            cand[:, 0] = np.clip(base[r], c_lo, c_hi)
+        valid = np.all(cand <= c_hi[:, None, :], axis=2) & np.all(w > 0, axis=1)[:, None]
+        e = q1[r, None, :] - (grid.first + grid.spacing * cand)
+        v = np.sqrt(np.sum((e @ cert.P) * e, axis=2))
+        vv = np.where(valid, v, np.inf)
+        near_i = np.argmin(vv, axis=1)
+        best_v = vv[np.arange(vv.shape[0]), near_i]
+        empty = ~np.isfinite(best_v)
+        if empty.any():                      # the post misses the relation box: measure V to its nearest point
+            best_v[empty] = cert.V(q1[r][empty], grid.first + grid.spacing * np.clip(base[r], lo[r], hi[r])[empty])
+        rel[r] = best_v / aeps               # the relation needs *some* related stored successor
+        related = valid & (v <= aeps * (1 + 1e-9))
+        flat = np.ravel_multi_index(tuple(np.clip(cand, 0, shape - 1).transpose(2, 0, 1)), grid.shape)
+        rr = rule[r]
+        # worst: most steps to go (then largest V); reach-avoid's safety phase: closest to the unsafe set
+        sc = score(flat, v, aeps, mem[r], q1[r])
+        pick = np.where(rr[:, None] == 1, np.where(related, v, -np.inf),
+                        np.where(related, sc, -np.inf)).argmax(axis=1)
+        use = (rr > 0) & related.any(axis=1)
+        choice = np.where(use, pick, near_i)
+        chosen = cand[np.arange(cand.shape[0]), choice]
+        chosen = np.where(empty[:, None], np.clip(base[r], lo[r], hi[r]), chosen)   # no related point: nearest
+        nq[r] = grid.flat_index(np.clip(chosen, 0, shape - 1))
+    return nq, rel
+
+
 def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, substeps: int = 20,
              record: int = 256, record_runs: int = 16, resolution: float = 0.1, max_substeps: int = 1 << 14,
              horizon_factor: float = 2.0, window_cap: int = 4096, static: bool = True,
@@ -1145,45 +1203,12 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 dead[:, m] = sub
                 new_qh[:, m] = nq.reshape(runs, m.size)
                 continue
-            base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
-            clo = np.maximum(lo, np.ceil((q1 - rho0s[g] - grid.first) / grid.spacing - 1e-9).astype(np.int64))
-            chi_ = np.minimum(hi, np.floor((q1 + rho0s[g] - grid.first) / grid.spacing + 1e-9).astype(np.int64))
-            width = np.maximum(chi_ - clo + 1, 0)
-            wmax = width.max(axis=0)
-            if np.prod(wmax) <= window_cap:      # every point of the candidate box
-                offs = np.stack(np.meshgrid(*[np.arange(w) for w in wmax], indexing="ij"), -1).reshape(-1, s.n)
-                cand = clo[:, None, :] + offs[None]                                  # (Q, C, n)
-            else:                                # too many: a random sample of each row's box (any related
-                frac = rng.random((clo.shape[0], window_cap, s.n))               # successor is allowed)
-                cand = clo[:, None, :] + np.floor(frac * width[:, None, :]).astype(np.int64)
-                cand[:, 0] = np.clip(base, clo, chi_)
-            valid = np.all(cand <= chi_[:, None, :], axis=2) & np.all(width > 0, axis=1)[:, None]
-            e = q1[:, None, :] - (grid.first + grid.spacing * cand)
-            v = np.sqrt(np.sum((e @ cert[g].P) * e, axis=2))
-            vv = np.where(valid, v, np.inf)
-            near_i = np.argmin(vv, axis=1)
-            best_v = vv[np.arange(vv.shape[0]), near_i]
-            empty = ~np.isfinite(best_v)
-            if empty.any():                      # the post misses the relation box: measure V to its nearest point
-                best_v[empty] = cert[g].V(q1[empty], grid.first + grid.spacing * np.clip(base, lo, hi)[empty])
-            rel = best_v / aeps[g]               # the relation needs *some* related stored successor
+            rule = np.repeat(rule_of, m.size)
+            nq, rel = _related_successors(grid, cert[g], aeps[g], rho0s[g], q1, lo, hi, rule,
+                                          pol[g].score, mem[g], rng, window_cap)
             max_ratio = max(max_ratio, float(rel.max()))
             rel_viol += int(np.sum(rel > 1 + 1e-9))
             bad_run |= (rel > 1 + 1e-9).reshape(runs, m.size).any(axis=1)
-            related = valid & (v <= aeps[g] * (1 + 1e-9))
-            flat = np.ravel_multi_index(tuple(np.clip(cand, 0, np.array(grid.shape) - 1).transpose(2, 0, 1)),
-                                        grid.shape)
-            rule = np.repeat(rule_of, m.size)
-            # worst: most steps to go (then largest V); reach-avoid's safety phase: closest to the unsafe set
-            score = pol[g].score(flat, v, aeps[g], mem[g], q1)
-            pick = np.where(rule[:, None] == 1, np.where(related, v, -np.inf),
-                            np.where(related, score, -np.inf)).argmax(axis=1)
-            use = (rule > 0) & related.any(axis=1)
-            choice = np.where(use, pick, near_i)
-            chosen = cand[np.arange(cand.shape[0]), choice]
-            fallback = empty                     # no post point in the relation box: a violation, go nearest
-            chosen = np.where(fallback[:, None], np.clip(base, lo, hi), chosen)
-            nq = grid.flat_index(np.clip(chosen, 0, np.array(grid.shape) - 1))
             mem[g], out = pol[g].step(nq, mem[g], q1)
             sub = dead[:, m]
             sub |= out.reshape(runs, m.size)
