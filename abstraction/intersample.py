@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from designer.errors import UserError
 from designer.linear import flow_operators, metzler
 from designer.model import ControlSystem
 from designer.spec import BoxSet, Set
@@ -45,16 +46,27 @@ from .grid import Grid
 __all__ = ["intersample_allowed"]
 
 
+class _EngineError(UserError, ValueError):
+    """An invalid ``engine`` of :func:`intersample_allowed`."""
+
+
 def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, epsilon,
                         safe: Set, w_lower=None, w_upper=None, substeps: int = 10,
-                        chunk_pairs: int = 1 << 21, progress=None) -> np.ndarray:
+                        chunk_pairs: int = 1 << 21, progress=None, engine: str = "auto") -> np.ndarray:
     """``(states, inputs)`` bool: the whole inter-sample tube of the pair stays in ``safe ∩ X'``.
 
     ``w_lower, w_upper``: the box of the *real* coupling signal (the neighbours' X' on the coupled
     components).  Affine f: exact flow operators; nonlinear f: the derived Euler enclosure (module
     docstring; ``substeps`` Euler steps, the abstraction's default).  ``progress(done, total)`` is called
-    after each chunk of source states (the CLI shows it with an ETA).
+    after each chunk of source states (the CLI shows it with an ETA).  ``engine``: for affine f and a
+    safe set built from boxes, complements and intersections, ``'auto'`` runs the compiled test of
+    :mod:`abstraction._affine_kernels` when numba is installed (it keeps the same or fewer pairs than
+    the numpy test: its boxes are widened by a bound on the dot products' rounding); ``'numpy'`` the
+    vectorized test below.
     """
+    if engine not in ("auto", "numpy"):
+        raise _EngineError(f"intersample_allowed: engine must be 'auto' or 'numpy', got {engine!r} — 'auto' "
+                           "uses the compiled tube test where it applies")
     n, p = system.n, system.p
     wl = np.zeros(p) if w_lower is None else np.asarray(w_lower, float).reshape(p)
     wu = np.zeros(p) if w_upper is None else np.asarray(w_upper, float).reshape(p)
@@ -84,8 +96,14 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
     ulo = np.min([uterm - mg for _, uterm, _, mg in ops], axis=0)
     uhi = np.max([uterm + mg for _, uterm, _, mg in ops], axis=0)
     step = max(1, chunk_pairs // Mi)
+    kernel = _compiled_tube(region, n, ops, ulo, uhi, engine)
     for a in range(0, S, step):
         X = states.points(np.arange(a, min(a + step, S)))
+        if kernel is not None:   # compiled: same or fewer pairs than the numpy test below (_affine_kernels)
+            kernel(X, out[a:a + X.shape[0]])
+            if progress is not None:
+                progress(a // step, -(-S // step))
+            continue
         # 1) one test on a hull of all sub-sample boxes, split into a state part and an input part
         #    (min_j(a_j + b_j) ≥ min_j a_j + min_j b_j: a larger, still enclosing box): most pairs pass it
         xlo = np.min([X @ Phi.T - rad for Phi, _, rad, _ in ops], axis=0)
@@ -162,3 +180,26 @@ def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: 
             progress(a // step, -(-S // step))
     return out
 
+
+
+def _compiled_tube(region: Set, n: int, ops: list, ulo: np.ndarray, uhi: np.ndarray, engine: str):
+    """``kernel(X, out)`` running the compiled affine tube test on a chunk, or ``None`` (numpy test):
+    ``engine='numpy'``, numba not installed, or a safe set without a compiled box test."""
+    if engine == "numpy":
+        return None
+    from . import _affine_kernels as ak
+
+    if not ak.HAVE_NUMBA:
+        return None
+    program = ak.set_program(region, n)
+    if program is None:
+        return None
+    Phi = np.stack([o[0] for o in ops])
+    rad = np.stack([o[2] for o in ops])
+    ut = np.stack([o[1] for o in ops])
+    mg = np.stack([o[3] for o in ops])
+
+    def kernel(X, out):
+        ak.affine_tube(X, Phi, rad, ut, mg, ulo, uhi, program, out)
+
+    return kernel

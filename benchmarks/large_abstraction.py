@@ -1,7 +1,10 @@
-"""A 10⁶-state × 50-input abstraction (the cascade's Σ₂ on a 1000 × 1000 grid): build, tube check, reach-avoid.
+"""A 10⁶-state × 51-input abstraction (the cascade's Σ₂ on a 1001 × 1001 grid): build, tube check, reach-avoid.
 
-Prints sizes, seconds per stage and peak RSS; the issue's budget is 24 GiB and 5 minutes.
-Run: ``python benchmarks/large_abstraction.py [points_per_axis] [inputs]``.
+Prints sizes, wall and CPU seconds per stage and peak RSS (issue 10's budget: ≤ 20 s, ≤ 1.5 GiB).  At
+the default size the counts are checked against the ones recorded before the affine path was
+compiled (transitions, allowed pairs, winning states): a faster run must compute the same thing.
+Run: ``python benchmarks/large_abstraction.py [points_per_axis] [inputs]``; ``NUMBA_NUM_THREADS=1``
+runs the compiled kernels on one thread.
 """
 
 from __future__ import annotations
@@ -10,7 +13,9 @@ import resource
 import sys
 import time
 
-from abstraction import (
+T_START, C_START = time.perf_counter(), time.process_time()
+
+from abstraction import (  # noqa: E402 - the import time is part of the figures
     AbstractionOptions,
     Grid,
     abstract,
@@ -19,7 +24,10 @@ from abstraction import (
     predict_size,
     solve_reach_avoid,
 )
-from designer import cascade
+from designer import cascade  # noqa: E402
+
+# recorded with the numpy engine (commit 263f6de) at the default size: the compiled kernels must agree
+EXPECTED = {(1000, 50): {"transitions": 785229547, "allowed": 38874272, "winning": 775549}}
 
 
 def vm(key: str = "VmHWM") -> float:
@@ -47,32 +55,45 @@ def main(k: int = 1000, m: int = 50) -> dict:
           f"{pred['synthesis_bytes'] / 2**20:.0f} MiB")
     t0 = time.perf_counter()
     c0 = time.process_time()
+    imports = (t0 - T_START, c0 - C_START)
     ab = abstract(s, states, inputs, tau=tau, w_lower=W.lower, w_upper=W.upper,
                   options=AbstractionOptions(coupling="robust"))
     t1 = time.perf_counter()
     c1, m1 = time.process_time(), vm()
     allowed = intersample_allowed(s, states, inputs, tau=tau, epsilon=eps, safe=spec.safe, w_lower=W.lower,
                                   w_upper=W.upper)
-    asp = abstract_spec(states, spec, epsilon=eps)
     t2 = time.perf_counter()
     c2, m2 = time.process_time(), vm()
-    ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
+    asp = abstract_spec(states, spec, epsilon=eps)
     t3 = time.perf_counter()
-    c3, m3 = time.process_time(), vm()
+    c3 = time.process_time()
+    ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
+    t4 = time.perf_counter()
+    c4, m4 = time.process_time(), vm()
     trans = ab.transition_count()
+    t5 = time.perf_counter()
+    c5 = time.process_time()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(f"transitions   {trans:.4g}")
-    print(f"abstraction s {t1 - t0:.1f} wall, {c1 - c0:.1f} CPU; peak so far {m1:.2f} GiB")
-    print(f"tube check s  {t2 - t1:.1f} wall, {c2 - c1:.1f} CPU; peak so far {m2:.2f} GiB  "
-          f"(allowed {allowed.mean():.2%})")
+    n_allowed = int(allowed.sum())
+    print(f"imports s     {imports[0]:.2f} wall, {imports[1]:.2f} CPU (with the model)")
+    print(f"abstraction s {t1 - t0:.2f} wall, {c1 - c0:.2f} CPU; peak so far {m1:.2f} GiB  ({ab.stats['engine']})")
+    print(f"tube check s  {t2 - t1:.2f} wall, {c2 - c1:.2f} CPU; peak so far {m2:.2f} GiB  "
+          f"(allowed {n_allowed} = {n_allowed / allowed.size:.2%})")
+    print(f"spec masks s  {t3 - t2:.2f} wall, {c3 - c2:.2f} CPU")
     st = ctrl.stats
-    print(f"synthesis s   {t3 - t2:.1f} wall, {c3 - c2:.1f} CPU; peak so far {m3:.2f} GiB  ({st['layers']} layers, "
+    print(f"synthesis s   {t4 - t3:.2f} wall, {c4 - c3:.2f} CPU; peak so far {m4:.2f} GiB  ({st['layers']} layers, "
           f"{st['safety_iterations']} states removed by the safety worklist)")
+    print(f"count s       {t5 - t4:.2f} wall, {c5 - c4:.2f} CPU  (transitions {trans})")
     print(f"winning       {ctrl.domain_size} of {states.size}")
-    print(f"total s       {t3 - t0:.1f}")
+    print(f"total s       {t5 - T_START:.2f} wall, {c5 - C_START:.2f} CPU (whole process: imports to the count)")
     print(f"peak RSS GiB  {rss:.2f}")
-    return {"states": states.size, "inputs": inputs.size, "seconds": t3 - t0, "rss_gib": rss,
-            "winning": ctrl.domain_size}
+    got = {"transitions": trans, "allowed": n_allowed, "winning": int(ctrl.domain_size)}
+    want = EXPECTED.get((k, m))
+    if want is not None:
+        assert got == want, f"counts changed: {got} != recorded {want}"
+        print("counts        as recorded (transitions, allowed pairs, winning states)")
+    return {"states": states.size, "inputs": inputs.size, "seconds": t5 - T_START, "cpu": c5 - C_START,
+            "rss_gib": rss, **got}
 
 
 if __name__ == "__main__":
