@@ -6,7 +6,10 @@ under each letter, a letter being a bitmask over the ``atoms`` (bit j ⇔ atom j
 :func:`dfa_from_formula`, translated by flloat in :mod:`designer.ltl`) has K = 1 and absorbing
 accepting states: reaching one settles the formula.  A ``'dba'`` (deterministic Büchi, read from
 HOA by :func:`read_hoa`) accepts a run visiting every set ``accepting[j]`` infinitely often
-(generalized Büchi; K = 1 is plain Büchi).  Letters a state leaves undefined go to a rejecting sink.
+(generalized Büchi; K = 1 is plain Büchi).  A ``'dpa'`` (deterministic parity, from HOA) has a
+one-hot ``accepting (d, Q)``: state q has priority p iff ``accepting[p, q]``, in the "max even"
+convention (a run is accepted iff the largest priority it sees infinitely often is even; the reader
+converts min/odd files).  Letters a state leaves undefined go to a rejecting sink.
 
 *Run convention.*  The automaton reads the label of every sampled state, the first one included:
 q₀ = δ(initial, L(x₀)), q_{t+1} = δ(q_t, L(x_{t+1})).  A product state (x, q) carries the q that has
@@ -38,7 +41,7 @@ __all__ = ["Automaton", "Labelling", "HOAError", "dfa_from_formula", "read_hoa",
 class Automaton:
     """A deterministic automaton over the letters 2^atoms (see the module docstring)."""
 
-    kind: str                      # 'dfa' (reach an accepting state) or 'dba' (generalized Büchi)
+    kind: str                      # 'dfa' (reach an accepting state), 'dba' (generalized Büchi), 'dpa' (parity)
     atoms: tuple[str, ...]
     table: np.ndarray              # (Q, 2^k) int32
     initial: int
@@ -53,14 +56,23 @@ class Automaton:
             raise ValueError(f"Automaton: table must be (Q, 2^{k}) with entries in [0, Q), got shape {t.shape}")
         if acc.shape[1] != t.shape[0] or not 0 <= self.initial < t.shape[0]:
             raise ValueError("Automaton: accepting must be (K, Q) and initial a state")
-        if self.kind not in ("dfa", "dba"):
-            raise ValueError(f"Automaton: kind must be 'dfa' or 'dba', got {self.kind!r}")
+        if self.kind not in ("dfa", "dba", "dpa"):
+            raise ValueError(f"Automaton: kind must be 'dfa', 'dba' or 'dpa', got {self.kind!r}")
+        if self.kind == "dpa" and not np.all(acc.sum(axis=0) == 1):
+            raise ValueError("Automaton: a 'dpa' needs a one-hot accepting (d, Q): exactly one priority per state")
         object.__setattr__(self, "table", t)
         object.__setattr__(self, "accepting", acc)
 
     @property
     def n_states(self) -> int:
         return self.table.shape[0]
+
+    @property
+    def priorities(self) -> np.ndarray:
+        """``(Q,)`` int64: each state's priority (max-even convention) — 'dpa' only."""
+        if self.kind != "dpa":
+            raise ValueError(f"Automaton: a {self.kind!r} has no priorities")
+        return np.argmax(self.accepting, axis=0).astype(np.int64)
 
     def run(self, letters) -> np.ndarray:
         """The states q₀, q₁, … after reading each letter of ``letters`` (ints)."""
@@ -164,14 +176,16 @@ def successor_lists(aut: Automaton, must_c: np.ndarray, may_c: np.ndarray, state
 # HOA: the strict reader lives in designer.hoa (designer.spec.DBA validates files with it); these wrap
 # its table into an Automaton.
 def _from_table(t) -> Automaton:
-    return Automaton("dba", t.atoms, t.table, t.initial, t.accepting, name=t.name)
+    return Automaton("dpa" if t.acceptance == "parity" else "dba", t.atoms, t.table, t.initial, t.accepting,
+                     name=t.name)
 
 
-def parse_hoa(text: str, where: str = "HOA") -> Automaton:
-    """Parse HOA text into a ``'dba'`` :class:`Automaton` (strict subset, :data:`designer.hoa.SUBSET`)."""
-    return _from_table(parse_hoa_table(text, where))
+def parse_hoa(text: str, where: str = "HOA", *, parity: bool = False) -> Automaton:
+    """Parse HOA text into a ``'dba'`` :class:`Automaton` (strict subset, :data:`designer.hoa.SUBSET`);
+    ``parity=True``: a deterministic parity automaton instead, a ``'dpa'`` (:data:`designer.hoa.PARITY_SUBSET`)."""
+    return _from_table(parse_hoa_table(text, where, parity=parity))
 
 
-def read_hoa(path, where: str | None = None) -> Automaton:
-    """Read a deterministic (generalized) Büchi automaton from an HOA file (:func:`parse_hoa`)."""
-    return _from_table(read_hoa_text(path, where)[1])
+def read_hoa(path, where: str | None = None, *, parity: bool = False) -> Automaton:
+    """Read a deterministic (generalized) Büchi — or, ``parity=True``, parity — automaton from an HOA file."""
+    return _from_table(read_hoa_text(path, where, parity=parity)[1])

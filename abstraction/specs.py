@@ -31,15 +31,24 @@ judges the real sampled trace per type.
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from designer.errors import UserError
-from designer.spec import DBA, LTL, BoxSet, Reach, ReachAvoid, ReachStay, Recurrence, Safety, Set, SpecError
+from designer.spec import DBA, DPA, LTL, BoxSet, Reach, ReachAvoid, ReachStay, Recurrence, Safety, Set, SpecError
 
 from .automata import Automaton, Labelling, dfa_from_formula
-from .games import GameController, load_game_controller, solve_buchi, solve_ltl, solve_reach_stay, solve_recurrence
+from .games import (
+    GameController,
+    load_game_controller,
+    solve_buchi,
+    solve_ltl,
+    solve_parity,
+    solve_reach_stay,
+    solve_recurrence,
+)
 from .grid import Grid
 from .spec import AbstractSpec, EmptySpecError, cell_mask
 
@@ -47,7 +56,7 @@ __all__ = ["SPEC_TYPES", "check_spec", "GameProblem", "build_problem", "solve_pr
            "spec_regions", "problem_key", "GamePolicy", "ReachAvoidPolicy", "policy_for", "SpecMonitor",
            "load_any_controller", "game_pairs", "GameSpec"]
 
-SPEC_TYPES = (ReachAvoid, Safety, Reach, ReachStay, Recurrence, LTL, DBA)
+SPEC_TYPES = (ReachAvoid, Safety, Reach, ReachStay, Recurrence, LTL, DBA, DPA)
 
 
 def check_spec(name: str, spec) -> None:
@@ -145,10 +154,11 @@ def build_problem(sysm, states: Grid, inputs: Grid, spec, *, eps: float, tau: fl
         target = np.zeros(states.size, bool)
         for a in aut.atoms:
             target |= cell_mask(states, spec.regions[a], mode="inside", radius=e)
-    elif isinstance(spec, DBA):
+    elif isinstance(spec, DBA):   # DBA or DPA (a subclass)
         # the user's automaton, read and validated when the spec was built (designer.hoa)
         t = spec.table
-        aut = Automaton("dba", t.atoms, t.table, t.initial, t.accepting, name=t.name or spec.path)
+        aut = Automaton("dpa" if isinstance(spec, DPA) else "dba", t.atoms, t.table, t.initial, t.accepting,
+                        name=t.name or spec.path)
         labels = Labelling.from_sets(states, spec.regions, aut.atoms, e)
         kw = {"automaton": aut, "labels": labels}
         target = np.zeros(states.size, bool)
@@ -175,6 +185,8 @@ def solve_problem(ab, problem: GameProblem) -> GameController:
         return solve_ltl(ab, problem.automaton, problem.labels, m["safe"], allowed=al)
     if kind == "buchi":
         return solve_buchi(ab, problem.automaton, problem.labels, m["safe"], allowed=al)
+    if kind == "parity":
+        return solve_parity(ab, problem.automaton, problem.labels, m["safe"], allowed=al)
     t0 = time.perf_counter()
     S, M = ab.n_states, ab.n_inputs
     if kind == "safety":
@@ -219,7 +231,7 @@ def problem_key(ab, problem: GameProblem) -> str:
     if kind == "recurrence":
         ks = sorted((k for k in m if k.startswith("target ")), key=lambda s: int(s.split()[1]))
         return _key(ab, kind, m["safe"], al, *np.stack([m[k] for k in ks]))
-    if kind in ("ltl", "buchi"):
+    if kind in ("ltl", "buchi", "parity"):
         a, lb = problem.automaton, problem.labels
         return _key(ab, kind, m["safe"], al, a.table, a.accepting, lb.must, lb.may)
     if kind == "safety":
@@ -279,8 +291,15 @@ class ReachAvoidPolicy:
         return new, dead
 
 
+_POLICIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()   # loc → its latest parity policy
+
+
 class GamePolicy:
-    """Memory (q, j) of a :class:`GameController`: q the automaton state, j the pursued target set."""
+    """Memory (q, j) of a :class:`GameController`: q the automaton state, j the pursued target set.
+
+    A parity controller's policy also records the closed loop's product path (x̂ₜ, qₜ) — the abstract
+    states and the memory it really ran — in ``trace``; the :class:`SpecMonitor` of the same
+    ``loc`` reads it (registered in ``_POLICIES``) to check it against its own automaton run."""
 
     width = 2
 
@@ -288,6 +307,14 @@ class GamePolicy:
         self.c = loc.controller
         spec = loc.spec
         self.regions = [spec.regions[a] for a in self.c.atoms] if isinstance(spec, (LTL, DBA)) else []
+        self.trace: list | None = None
+        if self.c.kind == "parity":
+            self.trace = []
+            _POLICIES[loc] = self
+
+    def _record(self, x, q):
+        if self.trace is not None:
+            self.trace.append((np.asarray(x, np.int64).copy(), np.asarray(q, np.int64).copy()))
 
     def letter(self, x, real):
         c = self.c
@@ -308,6 +335,9 @@ class GamePolicy:
 
     def start(self, x, real):
         q = self.c.memory[self.c.initial, self.letter(x, real)].astype(np.int64)
+        if self.trace is not None:
+            self.trace.clear()
+        self._record(x, q)
         return np.stack([q, self._advance(np.zeros_like(q), x, q)], axis=1)
 
     def inputs(self, x, mem):
@@ -334,12 +364,19 @@ class GamePolicy:
         mem = np.asarray(mem, np.int64)
         q2 = self.c.memory[mem[:, 0], self.letter(x_new, real_new)].astype(np.int64)
         j2 = self._advance(mem[:, 1].copy(), x_new, q2)
+        self._record(x_new, q2)
         return np.stack([q2, j2], axis=1), self.c.steps[x_new, q2, j2] < 0
 
     def horizon(self) -> int:
-        """Periods a simulation needs to see the spec's progress (recurrence: several patrol rounds)."""
+        """Periods a simulation needs to see the spec's progress (recurrence: several patrol rounds;
+        parity: long enough for the product path to close cycles, which the monitor judges)."""
         smax = int(self.c.steps.max(initial=0))
+        if self.c.kind == "parity":
+            return max(PARITY_HORIZON, 10 * self.c.n_memory)
         return 4 * self.c.n_modes * (smax + 1) if self.c.kind in ("recurrence", "buchi") else 0
+
+
+PARITY_HORIZON = 80   # periods simulated at least for a parity spec (cycles of the product path to judge)
 
 
 def policy_for(loc, cell_margin):
@@ -382,8 +419,11 @@ class SpecMonitor:
 
     * Safety: progress holds at once (dense-time safety is the simulator's own check);
     * Reach / ReachAvoid: the first sample in R;
-    * ReachStay: one past the last sample outside R (a run "late" beyond its bound has left R after
-      the reported time);
+    * ReachStay: the number of samples outside R, which the controller bounds by its rank φ(x̂₀)
+      (``steps``, :func:`abstraction.games.solve_reach_stay`): a run "late" beyond that bound has left
+      R more often than the controller allows.  ``info``: ``in_R_at_end`` and ``settled_max`` (the
+      latest "one past the last sample outside R").  A finite run cannot show that R is never left
+      again; the rank argument and the exhaustive closed-loop tests are the proof;
     * Recurrence: visit counts per target; a violation per (row, target) with a gap of more than
       H = K·(max steps + 1) samples without a visit (start and end of the trace included);
     * LTL: the first sample the automaton (on the real letters) accepts; a violation when flloat's own
@@ -392,6 +432,16 @@ class SpecMonitor:
       acceptance set, and a violation per (row, set) with a gap of more than H = K·(max steps + 1)
       samples without an accepting visit (as for Recurrence).  Progress: the first visit of the set
       the controller pursues from the start (mode j₀), which must come within the start's bound.
+    * DPA (a user's parity automaton): the automaton runs on the real letters and must equal the
+      memory the controller really ran (the policy's recorded trace, ``GamePolicy.trace``), every
+      visited product state (x̂ₜ, qₜ) must be winning, and every *closed cycle* of the product path —
+      each pair of samples t₁ < t₂ with (x̂, q) equal — must have an even largest priority in
+      qₜ₁…qₜ₂₋₁ (max-even convention): the controller is positional on (x̂, q), so the adversary could
+      repeat that cycle forever, and an odd one would be a rejected run it allows.  The final such
+      window is the run's lasso-like tail.  What a finite simulation cannot check: that the run's
+      infinite continuation is accepting — a finite prefix without a closed cycle says nothing, and
+      a prefix is consistent with both outcomes; the exhaustive SCC check of the closed-loop product
+      graph in the tests is the proof.  Progress: 0 (a parity objective has no step bound).
     """
 
     def __init__(self, loc, rows: int, T: int):
@@ -408,6 +458,7 @@ class SpecMonitor:
         else:
             self.sets = [spec.target]
         self.hist = np.zeros((T + 1, rows, len(self.sets)), bool)
+        self.policy = _POLICIES.get(loc) if isinstance(spec, DPA) else None
 
     def observe(self, k: int, real: np.ndarray) -> None:
         for j, R in enumerate(self.sets):
@@ -427,7 +478,9 @@ class SpecMonitor:
             out = ~h[:, :, 0]
             last = np.where(out.any(axis=0), self.T - out[::-1].argmax(axis=0), -1)
             info["in_R_at_end"] = int(h[-1, :, 0].sum())
-            return last + 1, 0, info
+            info["settled_max"] = int(last.max(initial=-1) + 1)
+            info["outside_max"] = int(out.sum(axis=0).max(initial=0))
+            return out.sum(axis=0).astype(np.int64), 0, info
         if isinstance(self.spec, Recurrence):
             K = h.shape[2]
             H = K * (int(self.ctrl.steps.max(initial=0)) + 1)
@@ -444,6 +497,8 @@ class SpecMonitor:
                         max_gap=gap.max(axis=0).tolist(), bound=H, horizon=self.T)
             first_all = np.where(visits.min(axis=1) > 0, np.argmax(np.cumsum(h, axis=0).min(axis=2) > 0, axis=0), -1)
             return first_all, viol, info
+        if isinstance(self.spec, DPA):
+            return self._finish_parity(h, info)
         if isinstance(self.spec, DBA):
             return self._finish_buchi(h, info)
         # LTL
@@ -503,6 +558,53 @@ class SpecMonitor:
                     region_visits_min=h.sum(axis=0).min(axis=0).tolist(), regions=list(c.atoms), runs=rows)
         return first, int(bad.sum()), info
 
+    def _finish_parity(self, h: np.ndarray, info: dict):
+        c = self.ctrl
+        letters = (h.astype(np.int64) << np.arange(h.shape[2])[None, None]).sum(axis=2)   # (T+1, rows)
+        T1, rows = letters.shape
+        qs = np.empty(letters.shape, np.int64)
+        q = np.full(rows, c.initial, np.int64)
+        for k in range(T1):   # the automaton on the real letters, all runs at once
+            q = c.memory[q, letters[k]].astype(np.int64)
+            qs[k] = q
+        prio = np.argmax(np.asarray(c.accepting, bool), axis=0)                  # max-even priorities (Q,)
+        bad = np.zeros(rows, bool)
+        tr = None if self.policy is None else self.policy.trace
+        checked = tr is not None and len(tr) == T1 and tr[0][0].shape == (rows,)
+        mismatch = out = windows = odd = 0
+        last_max = np.full(rows, -1, np.int64)
+        if checked:
+            xs = np.stack([t[0] for t in tr])                                      # (T+1, rows)
+            qm = np.stack([t[1] for t in tr])
+            mis = (qm != qs).any(axis=0)
+            dom = (c.steps[xs, qm, 0] < 0).any(axis=0)
+            mismatch, out = int(mis.sum()), int(dom.sum())
+            bad |= mis | dom
+            # closed cycles of the product path: consecutive occurrences of the same (x̂, q) in a row
+            P = c.choice.shape[0] * c.choice.shape[1]
+            ids = (xs * c.choice.shape[1] + qm).T.ravel()                          # row-major (rows, T+1)
+            g = np.arange(ids.size)
+            order = np.lexsort((g, ids + (g // T1) * P))
+            same = (ids[order][1:] == ids[order][:-1]) & ((order[1:] // T1) == (order[:-1] // T1))
+            g1, g2 = order[:-1][same], order[1:][same]
+            if g1.size:
+                pri = prio[qm.T.ravel()]
+                wmax = np.maximum.reduceat(pri, np.stack([g1, g2], axis=1).ravel())[::2]
+                rw = g1 // T1
+                oddw = wmax % 2 == 1
+                windows, odd = int(g1.size), int(oddw.sum())
+                bad[np.unique(rw[oddw])] = True
+                latest = np.full(rows, -1, np.int64)                           # the final window per row
+                np.maximum.at(latest, rw, g2)
+                fin = g2 == latest[rw]
+                last_max[rw[fin]] = wmax[fin]
+        self.bad = bad
+        info.update(runs=rows, horizon=self.T, memory_checked=bool(checked), memory_mismatches=mismatch,
+                    outside_domain=out, cycles_checked=windows, odd_cycles=odd,
+                    final_window_max_priority=last_max.tolist(), runs_with_cycle=int((last_max >= 0).sum()),
+                    priorities_seen=sorted(set(prio[qs].ravel().tolist())), regions=list(c.atoms))
+        return np.zeros(rows, np.int64), int(bad.sum()), info
+
     def _dfa_accepting(self) -> np.ndarray:
         from designer.ltl import formula_dfa
 
@@ -521,7 +623,10 @@ def monitor_summary(checks: dict) -> str:
     parts = []
     for name, info in checks.items():
         k = info.get("kind")
-        if k == "buchi":
+        if k == "parity":
+            parts.append(f"{name} parity: {info['cycles_checked']} closed cycles of the product path checked, "
+                         f"{info['odd_cycles']} odd; memory mismatches {info['memory_mismatches']}")
+        elif k == "buchi":
             parts.append(f"{name} accepting visits per acceptance set min {info['visits_min']} mean "
                          f"{info['visits_mean']} over {info['horizon'] + 1} samples (longest gap {info['max_gap']} "
                          f"≤ bound {info['bound']}?)")

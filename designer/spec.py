@@ -23,7 +23,7 @@ import numpy as np
 from .errors import UserError
 
 __all__ = ["max_inradius", "SpecError", "Spec", "Set", "BoxSet", "Ellipsoid", "Polytope", "Complement",
-           "Intersection", "Union", "ReachAvoid", "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA",
+           "Intersection", "Union", "ReachAvoid", "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA", "DPA",
            "spec_notation"]
 
 
@@ -688,33 +688,36 @@ class DBA(_Typed):
     sha256: str = field(init=False, default="")
     kind = "buchi"
 
+    _parity = False                # DPA: the file must hold a parity automaton instead
+
     def __post_init__(self) -> None:
         from .hoa import HOAError, read_hoa_text
 
+        me = type(self).__name__
         if not isinstance(self.path, (str, os.PathLike)):
-            raise SpecError(f"DBA: path must be the name of an HOA file (str or Path), got {type(self.path).__name__}")
+            raise SpecError(f"{me}: path must be the name of an HOA file (str or Path), got {type(self.path).__name__}")
         object.__setattr__(self, "path", os.fspath(self.path))
         if not isinstance(self.regions, dict) or not self.regions:
-            raise SpecError("DBA: regions must be a non-empty dict {name: designer.spec.Set}, one per atomic "
+            raise SpecError(f"{me}: regions must be a non-empty dict {{name: designer.spec.Set}}, one per atomic "
                             f"proposition of the automaton, got {type(self.regions).__name__}")
         for nm, s in self.regions.items():
             if not isinstance(nm, str):
-                raise SpecError(f"DBA: region name {nm!r} must be a string (an atomic proposition of the automaton)")
-            _need_set("DBA", f"regions[{nm!r}]", s)
-        _need_set("DBA", "safe", self.safe, optional=True)
+                raise SpecError(f"{me}: region name {nm!r} must be a string (an atomic proposition of the automaton)")
+            _need_set(me, f"regions[{nm!r}]", s)
+        _need_set(me, "safe", self.safe, optional=True)
         object.__setattr__(self, "regions", dict(self.regions))
-        _same_dim("DBA", self.sets())
+        _same_dim(me, self.sets())
         try:
-            _, table = read_hoa_text(self.path)
+            _, table = read_hoa_text(self.path, parity=self._parity)
         except HOAError as exc:
-            raise SpecError(f"DBA: {exc}") from None
+            raise SpecError(f"{me}: {exc}") from None
         unknown = [a for a in table.atoms if a not in self.regions]
         if unknown:
-            raise SpecError(f"DBA: {self.path}: atomic proposition(s) {unknown} name no region — the known regions "
+            raise SpecError(f"{me}: {self.path}: atomic proposition(s) {unknown} name no region — the known regions "
                             f"are {sorted(self.regions)}; add them to regions or rename the APs")
         unused = sorted(set(self.regions) - set(table.atoms))
         if unused:
-            raise SpecError(f"DBA: {self.path}: region(s) {unused} are not atomic propositions of the automaton "
+            raise SpecError(f"{me}: {self.path}: region(s) {unused} are not atomic propositions of the automaton "
                             f"(its APs are {list(table.atoms)}) — remove them from regions")
         object.__setattr__(self, "sha256", table.sha256)
         object.__setattr__(self, "_table", table)
@@ -739,7 +742,26 @@ class DBA(_Typed):
 
     @property
     def notation(self) -> str:
-        return f"DBA({os.path.basename(self.path)})" + ("" if self.safe is None else " ∧ □B")
+        return f"{type(self).__name__}({os.path.basename(self.path)})" + ("" if self.safe is None else " ∧ □B")
+
+
+@dataclass(frozen=True, eq=False)
+class DPA(DBA):
+    """A user's deterministic *parity* automaton over named ``regions`` (∧ ``□ safe`` if given), read
+    from an HOA file, e.g. one written by Spot (``ltl2tgba -D -S --colored-parity='max even' "GF a | FG b"``)::
+
+        DPA("a_often_or_b_forever.hoa", regions={"a": A, "b": B}, safe=obstacle_free)
+
+    The file gives ``Acceptance: k`` with the canonical formula of ``parity min|max even|odd k`` and
+    exactly one priority mark per state (:data:`designer.hoa.PARITY_SUBSET`; transition-based marks,
+    Rabin/Streett and other shapes are refused with a one-line :class:`SpecError`).  Validation,
+    notation and cache fingerprint as for :class:`DBA`; ``table.accepting`` is the one-hot priority
+    table in the max-even convention (:mod:`designer.hoa`).
+    """
+
+    name: str = "dpa"
+    kind = "parity"
+    _parity = True
 
 
 def spec_notation(spec: Spec) -> str:
