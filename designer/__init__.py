@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
     from .smallgain import SmallGain, small_gain
     from .spec import (
         DBA,
+        DPA,
         LTL,
         BoxSet,
         Complement,
@@ -110,6 +111,7 @@ _WHERE = {
     'Recurrence': '.spec',
     'LTL': '.spec',
     'DBA': '.spec',
+    'DPA': '.spec',
     'spec_notation': '.spec',
     'ConventionError': '.tuning',
     'Design': '.tuning',
@@ -128,7 +130,7 @@ __all__ = [
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
-    "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA", "spec_notation",
+    "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA", "DPA", "spec_notation",
     "UserError",
     "ConventionError", "Design", "DesignInfeasible", "TuningOptions", "TauEdgeWarning", "time_scale", "tune",
 ]
