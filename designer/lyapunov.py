@@ -42,6 +42,7 @@ __all__ = [
     "LyapunovOptions",
     "JacobianEnclosure",
     "certify_quadratic",
+    "certify_scalar",
     "certificate_from_P",
     "interval_vertices",
     "inf_to_2_norm",
@@ -80,6 +81,8 @@ class LyapunovOptions:
     lambda_fractions: tuple[float, ...] = (0.999, 0.95, 0.9, 0.75, 0.5, 0.3)
     max_vertices: int = 1024
     solver: str = "CLARABEL"
+    # n = 1 (a scalar state): the certificate in closed form (certify_scalar), no SDP; False forces the SDP
+    closed_form_1d: bool = True
 
     def __post_init__(self) -> None:
         if not self.max_condition > 1:
@@ -389,12 +392,49 @@ def certificate_from_P(name: str, P: np.ndarray, enc: JacobianEnclosure, *, norm
     return Certificate(name, P, lam, alpha_lo, alpha_hi, alpha_hi, sigma_u, sigma_d, norm, dict(stats or {}))
 
 
+def certify_scalar(name: str, enc: JacobianEnclosure, *, options: LyapunovOptions = LyapunovOptions(),
+                   norm: Norm = "inf") -> Certificate:
+    r"""The optimal quadratic certificate of a subsystem with one state (n = 1), in closed form.
+
+    *Claim.*  For n = 1 the certificate :func:`certify_quadratic`'s SDP would return (after its
+    normalisation ``P / λ_min(P)``) is ``P = [[1]]``, with ``λ = −max 𝒥_x = −Jx_hi``, and no quadratic V
+    has a larger λ.
+
+    *Proof.*  Every candidate is ``P = [[p]]``, p > 0, ``V = √p |x − x'|``.  The LMI
+    ``J p + p J ≼ −2λ p`` reads ``2p(J + λ) ≤ 0``, i.e. ``λ ≤ −J``, for every J in the interval
+    ``[Jx_lo, Jx_hi]``; so the largest certified λ is ``−Jx_hi`` for *every* p: the bisection has
+    nothing to choose (its bracket ``[min_J −J, min_J −J]`` is one point) and the polish step, which
+    maximises the scale-free merit ``λ·α/γ = λ``, cannot improve it either.  The normalisation divides P by
+    its smallest eigenvalue p, so the SDP's answer is exactly ``P = [[1]]`` (up to the solver's
+    rounding, which the normalisation removes).  ∎
+
+    The constants are then evaluated by :func:`certificate_from_P` exactly as after the SDP — λ from
+    :func:`certified_lambda` (with its rounding margin), α, γ, σ_u, σ_d by the same sound formulas — so
+    nothing is read off a closed form that the SDP path re-checks: only the search is skipped.
+    Raises :class:`CertificateNotFound` when λ ≤ 0 (``Jx_hi ≥ 0``: not incrementally stable).
+    """
+    t0 = time.perf_counter()
+    P = np.ones((1, 1))
+    cert = certificate_from_P(name, P, enc, norm=norm, max_vertices=options.max_vertices)
+    if cert.lam <= 0:
+        raise CertificateNotFound(name, cert.lam)
+    stats = {"sdp_solves": 0, "seconds": time.perf_counter() - t0, "lambda_upper": -float(np.max(enc.Jx_hi)),
+             "lambda_max": cert.lam, "vertices": _vertex_count(enc.Jx_lo, enc.Jx_hi), "condition": 1.0,
+             "method": "closed form (n = 1: P = 1, λ = −max ∂f/∂x)"}
+    return Certificate(cert.name, cert.P, cert.lam, cert.alpha_lo, cert.alpha_hi, cert.gamma, cert.sigma_u,
+                       cert.sigma_d, cert.norm, stats)
+
+
 def certify_quadratic(name: str, enc: JacobianEnclosure, *, options: LyapunovOptions = LyapunovOptions(),
                       norm: Norm = "inf") -> Certificate:
     """Maximise λ over quadratic V by bisection + SDP, then re-optimise P's conditioning.
 
-    Raises :class:`CertificateNotFound` when the best λ is ≤ 0.
+    A subsystem with one state gets :func:`certify_scalar` (the same certificate in closed form, proof
+    there) unless ``options.closed_form_1d`` is False.  Raises :class:`CertificateNotFound` when the best
+    λ is ≤ 0.
     """
+    if options.closed_form_1d and np.asarray(enc.Jx_lo).shape == (1, 1):
+        return certify_scalar(name, enc, options=options, norm=norm)
     import cvxpy as cp  # imported here: the abstraction side must not pay cvxpy's start-up time
 
     t0 = time.perf_counter()
