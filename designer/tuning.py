@@ -421,6 +421,71 @@ def _target_room(net, name, options: "TuningOptions | None" = None) -> float:
     return room
 
 
+def _spreads(cert: Certification, rows, tau: float, coupling: str) -> list[np.ndarray]:
+    """:func:`_spread` for many rows at once (the same formulas, batched): rows of one kind (robust or grid
+    affine, nonlinear) and one size (n, p) share one stacked ``scipy.linalg.expm`` call and the 64-piece sum
+    of :func:`designer.linear.robust_input_gain` is one batched product per piece — per τ the tuner needs
+    every distinct subsystem's spread, and 10³ distinct rooms made the per-row expm calls most of its time."""
+    from scipy.linalg import expm
+
+    from .linear import metzler
+
+    net = cert.network
+    out: list = [None] * len(rows)
+    batches: dict = {}
+    for k, i in enumerate(rows):
+        s = net.systems[i]
+        if not s.p:
+            out[k] = np.zeros(s.n)
+            continue
+        kind = "nonlinear" if not s.is_affine else ("robust" if coupling == "robust" else "grid")
+        batches.setdefault((kind, s.n, s.p), []).append(k)
+    for (kind, n, _p), ks in batches.items():
+        idx = [rows[k] for k in ks]
+        wr = np.stack([net.W(net.names[i]).radius for i in idx])           # (b, p)
+        if kind == "nonlinear":
+            encs = [cert.subsystems[i].enclosure for i in idx]
+            Mz = np.stack([np.maximum(np.abs(e.Jx_lo), np.abs(e.Jx_hi)) for e in encs])
+            d = np.arange(n)
+            Mz[:, d, d] = np.stack([np.diag(e.Jx_hi) for e in encs])      # Metzler: the diagonal keeps its sign
+            G = np.stack([np.maximum(np.abs(e.Jw_lo), np.abs(e.Jw_hi)) for e in encs])
+            r = np.einsum("bij,bj->bi", _batched_flow(Mz, G, tau)[1], wr)
+        else:
+            mats = [net.systems[i].affine_matrices for i in idx]
+            A = np.stack([m[0] for m in mats])
+            E = np.stack([m[2] for m in mats])
+            if kind == "grid":
+                r = np.einsum("bij,bj->bi", np.abs(_batched_flow(A, E, tau)[1]), wr)
+            else:  # robust_input_gain, batched (same pieces, same order of operations)
+                pieces = 64
+                h = tau / pieces
+                M = np.stack([metzler(a) for a in A])
+                _, IM = _batched_flow(M, np.broadcast_to(np.eye(n), A.shape), h)
+                step = expm(A * h)
+                P = np.broadcast_to(np.eye(n), A.shape).copy()
+                acc = np.zeros_like(A)
+                for _ in range(pieces):
+                    acc += np.abs(P)
+                    P = P @ step
+                gain = acc @ IM @ np.abs(E)
+                r = np.einsum("bij,bj->bi", gain, wr)
+        for k, v in zip(ks, r):
+            out[k] = v
+    return out
+
+
+def _batched_flow(A: np.ndarray, B: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`designer.linear.flow_operators` on stacks ``A (b, n, n)``, ``B (b, n, q)``: one stacked expm."""
+    from scipy.linalg import expm
+
+    b, n, q = A.shape[0], A.shape[1], B.shape[2]
+    M = np.zeros((b, n + q, n + q))
+    M[:, :n, :n] = A
+    M[:, :n, n:] = B
+    F = expm(M * tau)
+    return F[:, :n, :n], F[:, :n, n:]
+
+
 class _FixedTauProgram:
     """The geometric program of one coupling mode with τ as *parameters* (DPP): compiled once, then
     re-solved per τ — the τ scan costs one canonicalization instead of one per point.
@@ -429,6 +494,12 @@ class _FixedTauProgram:
     factor ψ·I(λ, τ), and the coefficients of the predicted-size posynomial (the spread r(τ) of the
     posts).  Which monomials are present depends only on which r_k are positive, so the program is
     rebuilt only when that pattern changes.
+
+    The program is *vectorized* over the groups (issue 11: 10³ distinct subsystems): groups with the
+    same terms in Cor. 1 (finite inputs or not, a ψ term, a coupling term) share one vector constraint,
+    groups with the same monomial exponents one vector parameter of coefficients; per group it is the
+    same program as one scalar constraint per group (cvxpy's canonicalization and the per-τ parameter
+    update were O(G) Python objects, 0.45 s per τ at G = 100).
     """
 
     def __init__(self, cert, groups, opts, rows, room, arrays, coupling, pattern):
@@ -443,59 +514,86 @@ class _FixedTauProgram:
         self.om = om = cp.Variable(G, pos=True)
         self.eta = eta = cp.Variable(G, pos=True)
         t = cp.Variable(G, pos=True)
-        self.g = cp.Parameter(G, pos=True)
-        self.psiI = cp.Parameter(G, pos=True)
         self.cons = cons = []
-        nb_pairs = set(map(tuple, np.unique(groups[net.edges()], axis=0).tolist()))  # (group, group) once
-        if coupling == "grid":
-            for a_, b_ in nb_pairs:
-                cons.append(t[a_] >= eps[b_])
-        self.terms, self.coef = {}, []
-        obj = 0
-        lam = arrays["lam"][rows]
+        nb = np.unique(groups[net.edges()], axis=0) if len(net.edges()) else np.zeros((0, 2), np.int64)
+        nb_pairs = set(map(tuple, nb.tolist()))  # (group, group) once
+        if coupling == "grid" and nb.shape[0]:
+            cons.append(t[nb[:, 0]] >= eps[nb[:, 1]])
+        has_nb = np.zeros(G, bool)
+        has_nb[[a_ for a_, _ in nb_pairs]] = True
+        c = {k: np.array([float(arrays[k][i]) for i in rows])
+             for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
+        lam = np.asarray(arrays["lam"][rows], float)
+        finite = np.array([_is_finite(net.systems[i]) for i in rows], bool)
+        room_a = np.asarray(room, float)
+        # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint); a finite
+        # input set has ω = 0 (no σ_u·ω term, :func:`_input_count`): its ω variable is pinned to 1 and reported
+        # as 0.  One vector constraint per term pattern (zero coefficients are not allowed in a GP).
+        use_psi = (coupling == "grid") & (c[opts.psi] > 0)
+        use_sd = (coupling == "grid") & (c["sigma_d"] > 0) & has_nb
+        key = np.stack([finite, use_psi, use_sd], 1)
+        self.g_parts, self.psi_parts, self.rel = [], [], []
+        for pat in {tuple(r) for r in key.tolist()}:
+            idx = np.flatnonzero(np.all(key == np.array(pat), axis=1))
+            fin, ps, sd = pat
+            g = cp.Parameter(idx.size, pos=True)
+            self.g_parts.append((idx, g))
+            lhs = cp.multiply(c["gamma"][idx], eta[idx])
+            if not fin:
+                lhs = lhs + cp.multiply(cp.multiply(c["sigma_u"][idx], g), om[idx])
+            if ps:
+                psiI = cp.Parameter(idx.size, pos=True)
+                self.psi_parts.append((idx, psiI))
+                lhs = lhs + psiI
+            if sd:
+                lhs = lhs + cp.multiply(cp.multiply(c["sigma_d"][idx], g), t[idx])
+            rel = lhs <= cp.multiply(cp.multiply(lam[idx] * c["alpha_lo"][idx], g), eps[idx])
+            self.rel.append((idx, rel))
+            cons.append(rel)
+        self.sur = cp.multiply(c["alpha_hi"], eta) <= cp.multiply(c["alpha_lo"], eps)
+        cons.append(self.sur)
+        fin_room = np.flatnonzero(np.isfinite(room_a))
+        if fin_room.size:
+            cons.append(eps[fin_room] + eta[fin_room] <= opts.target_fraction * room_a[fin_room])
+        fi, nf = np.flatnonzero(finite), np.flatnonzero(~finite)
+        if fi.size:
+            cons += [om[fi] >= 1.0, om[fi] <= 1.0]
+        if nf.size:
+            wmax = np.array([float((2 * net.systems[rows[k]].U.radius).max()) for k in nf])
+            cons.append(wmax / (2 * (opts.max_inputs - 1)) <= om[nf])
+        if opts.epsilon_max is not None:
+            cons.append(eps <= opts.epsilon_max)
+        if opts.eta_max is not None:
+            cons.append(eta <= opts.eta_max)
+        # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
+        # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly); one vector
+        # parameter per exponent pair (n + j, m)
+        mono: dict = {}
         for gi, i in enumerate(rows):
             s = net.systems[i]
-            c = {k: float(arrays[k][i]) for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
-            # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint);
-            # a finite input set has ω = 0 (no σ_u·ω term, :func:`_input_count`): its ω variable is pinned to 1
-            # and reported as 0
-            finite = _is_finite(s)
-            lhs = c["gamma"] * eta[gi] + (0 if finite else c["sigma_u"] * self.g[gi] * om[gi])
-            if coupling == "grid" and c[opts.psi] > 0:
-                lhs = lhs + self.psiI[gi]
-            if coupling == "grid" and c["sigma_d"] > 0 and any(a_ == gi for a_, _ in nb_pairs):
-                lhs = lhs + c["sigma_d"] * self.g[gi] * t[gi]
-            self.terms[gi] = [lhs <= (float(lam[gi]) * c["alpha_lo"]) * self.g[gi] * eps[gi],
-                              c["alpha_hi"] * eta[gi] <= c["alpha_lo"] * eps[gi]]
-            cons += self.terms[gi]
-            if math.isfinite(room[gi]):
-                cons.append(eps[gi] + eta[gi] <= opts.target_fraction * room[gi])
-            wU = 2 * s.U.radius
-            if finite:
-                cons += [om[gi] >= 1.0, om[gi] <= 1.0]
-            else:
-                cons.append(float(wU.max()) / (2 * (opts.max_inputs - 1)) <= om[gi])
-            if opts.epsilon_max is not None:
-                cons.append(eps[gi] <= opts.epsilon_max)
-            if opts.eta_max is not None:
-                cons.append(eta[gi] <= opts.eta_max)
-            # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
-            # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly)
-            n, m = s.n, (0 if finite else s.m)
+            n, m = s.n, (0 if finite[gi] else s.m)
             for j in range(len(pattern[gi])):
                 if pattern[gi][j]:
-                    par = cp.Parameter(pos=True)
-                    self.coef.append((gi, j, par))
-                    obj = obj + par * eta[gi] ** (-(n + j)) * om[gi] ** (-m)
+                    mono.setdefault((n + j, m), []).append((gi, j))
+        self.coef, obj = [], 0
+        for (a_, m), members in mono.items():
+            gis = np.array([gi for gi, _ in members])
+            js = np.array([j for _, j in members])
+            par = cp.Parameter(gis.size, pos=True)
+            self.coef.append((gis, js, par))
+            term = cp.multiply(par, cp.power(eta[gis], -a_))
+            if m:
+                term = cp.multiply(term, cp.power(om[gis], -m))
+            obj = obj + cp.sum(term)
+        self.lam, self.psi = lam, c[opts.psi]
         self.prob = cp.Problem(cp.Minimize(obj), cons)
 
     @staticmethod
     def poly(cert, rows, tau, coupling):
         """Per group, the coefficients of η^{-j} in coef·Π_k (2 + r_k(τ) η^{-1})."""
         out = []
-        for i in rows:
+        for i, r in zip(rows, _spreads(cert, rows, tau, coupling)):
             s = cert.network.systems[i]
-            r = _spread(cert, i, tau, coupling)
             poly = np.array([1.0])
             for rk in r:
                 poly = np.convolve(poly, [2.0, rk])
@@ -508,13 +606,15 @@ class _FixedTauProgram:
 
         import cvxpy as cp
 
-        lam = self.arrays["lam"][self.rows]
+        lam = self.lam
         g = -np.expm1(-lam * tau) / lam
-        self.g.value = g
-        psi = np.array([float(self.arrays[self.opts.psi][i]) for i in self.rows])
-        self.psiI.value = np.maximum(psi * intersample_factor(lam, tau, self.opts.intersample), 1e-300)
-        for gi, j, par in self.coef:
-            par.value = polys[gi][j]
+        for idx, par in self.g_parts:
+            par.value = g[idx]
+        psiI = np.maximum(self.psi * intersample_factor(lam, tau, self.opts.intersample), 1e-300)
+        for idx, par in self.psi_parts:
+            par.value = psiI[idx]
+        for gis, js, par in self.coef:
+            par.value = np.array([polys[gi][j] for gi, j in zip(gis.tolist(), js.tolist())])
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below instead
@@ -528,12 +628,13 @@ class _FixedTauProgram:
             # an infeasible program can come back "optimal_inaccurate" with garbage (η ≈ 1e-11): treat
             # it as infeasible so that the diagnosis names the killing term, not a 10¹⁵ GiB abstraction
             return None
+        slack_rel = np.zeros(self.G)
+        for idx, rel in self.rel:
+            slack_rel[idx] = np.asarray(rel.dual_value if rel.dual_value is not None else 0.0, float)
+        slack_sur = np.asarray(self.sur.dual_value if self.sur.dual_value is not None else np.zeros(self.G), float)
         binding, room, opts = {}, self.room, self.opts
         for gi in range(self.G):
-            rel, sur = self.terms[gi]
-            slack_rel = float(rel.dual_value or 0)
-            slack_sur = float(sur.dual_value or 0)
-            binding[gi] = "η condition (Cor. 1)" if slack_rel >= slack_sur else "surjectivity η ≤ αε/ᾱ"
+            binding[gi] = "η condition (Cor. 1)" if slack_rel[gi] >= slack_sur[gi] else "surjectivity η ≤ αε/ᾱ"
             if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
                 binding[gi] += " + target room"
         return float(self.prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
