@@ -868,7 +868,7 @@ def _pieces(m_a, m_b, Lh):
 
 
 def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rng, window_cap,
-                        cells: int = 1 << 21):
+                        cells: int = 1 << 19):
     """The refinement's successor choice for the rows ``q1 (Q, n)`` (real states after a period) with
     stored posts ``[lo, hi] (Q, n)``: per row a related stored successor picked by its ``rule`` (0 the
     nearest, 1 the farthest, 2 the worst by ``score``), the nearest post point where none is related.
@@ -877,7 +877,7 @@ def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rn
 
     The candidates of a row are the grid points of its post inside the relation set's box around q'
     (half-widths ``rho0``), all of them up to ``window_cap`` per row, else a random sample.  Rows are
-    taken in chunks of at most ``cells`` candidates: the (rows, candidates, n) temporaries of a network
+    taken in chunks of at most ``cells`` candidates (≈ 50 MiB of temporaries): those of a network
     of 10⁶ subsystems would otherwise take several GiB."""
     Q, n = q1.shape
     nq = np.empty(Q, np.int64)

@@ -182,11 +182,20 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
         for st in ("abstraction", "tube", "synthesis"):
             stages[f"{st} {name}"] = base + runtime + kept + z["persistent"] + z[st]
         kept += z["persistent"]
-    # simulation and static check: all controllers kept; per run and subsystem a few state vectors and
-    # dense-time samples; the static check works on chunks of 2¹⁶ pairs
+    # simulation and static check: all controllers kept.  The simulation holds per simulated run ≈ 24
+    # float64 vectors of the network's state (x, the RK4 stages, the field, the recorded sub-samples)
+    # and ≈ 16 per-subsystem arrays (margins, verdicts, abstract states); the refinement's successor
+    # choice works on chunks of ≤ 2¹⁹ candidates, ≈ 24n + 40 bytes each (closedloop._related_successors).
+    # Calibrated on the cascade: 10⁴ pairs 385 MiB predicted vs 360 measured, 10⁵ pairs 1.05 vs 0.96 GiB.
+    # The static check works on chunks of 2¹⁶ pairs.
+    from .closedloop import simulated_runs
+
     N = len(network)
     n_all = sum(s.n for s in network.systems)
-    stages["simulation"] = base + runtime + kept + runs * n_all * 8 * 64 + N * 4096
+    n_max = max((s.n for s in network.systems), default=1)
+    r_sim = simulated_runs(runs, N)
+    stages["simulation"] = (base + runtime + kept + r_sim * (n_all * 8 * 24 + N * 8 * 16)
+                            + min(r_sim * N * 64, 1 << 19) * (24 * n_max + 40))
     biggest = max((z["states"] for z in subs.values()), default=0)
     # the static check holds, per controlled pair (≤ 2 per state: reach and safety phase), the pair's
     # states, inputs, decoded post box and verdicts (≈ 48n + 64 bytes), plus one chunk's flow work
