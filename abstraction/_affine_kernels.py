@@ -53,20 +53,25 @@ _U = 2.0**-53
 
 
 
-def _affine_post_py(XP, src, uterm, r, eta, first, spacing, rel, imin, imax, lo_out, hi_out):
-    """Index boxes of every pair of the rows ``XP = XΦᵀ (k, n)`` × ``uterm (M, n)``: the numpy
-    engine's ``_index_box`` + ``np.clip`` in its order, written into ``lo_out/hi_out (k, M, n)``."""
+def _affine_post_py(XP, src, uT, r, eta, first, spacing, rel, imin, imax, lo_out, hi_out):
+    """Index boxes of every pair of the rows ``XP = XΦᵀ (k, n)`` × the inputs (``uT = uterm.T (n, M)``):
+    the numpy engine's ``_index_box`` + ``np.clip`` in its order, written into ``lo_out/hi_out (k, M, n)``.
+    The input loop is innermost and branch-free (it vectorizes): a non-relative axis subtracts 0.0, which
+    leaves every float (−0.0 included) as ``np.where`` does."""
     k, n = XP.shape
-    M = uterm.shape[0]
+    M = uT.shape[1]
     for i in range(k):
-        for j in range(M):
-            for d in range(n):
-                c = XP[i, d] + uterm[j, d]
-                lo = np.ceil((c - r[d] - eta[d] - first[d]) / spacing[d] - 1e-9)
-                hi = np.floor((c + r[d] + eta[d] - first[d]) / spacing[d] + 1e-9)
-                if rel[d]:
-                    lo = lo - src[i, d]
-                    hi = hi - src[i, d]
+        for d in range(n):
+            x = XP[i, d]
+            rd = r[d]
+            ed = eta[d]
+            fd = first[d]
+            sd = spacing[d]
+            off = np.float64(src[i, d]) if rel[d] else 0.0
+            for j in range(M):
+                c = x + uT[d, j]
+                lo = np.ceil((c - rd - ed - fd) / sd - 1e-9) - off
+                hi = np.floor((c + rd + ed - fd) / sd + 1e-9) - off
                 lo_out[i, j, d] = min(max(lo, imin), imax)
                 hi_out[i, j, d] = min(max(hi, imin), imax)
 
@@ -236,7 +241,7 @@ def affine_post(XP, src, uterm, r, eta, first, spacing, rel, imin: int, imax: in
     """Index boxes of the chunk's pairs into ``lo_out, hi_out (k, M, n)`` (see :func:`_affine_post_py`)."""
     XP = np.ascontiguousarray(XP, float)
     src = np.ascontiguousarray(src, np.int64)
-    consts = [np.ascontiguousarray(a, float) for a in (uterm, r, eta, first, spacing)]
+    consts = [np.ascontiguousarray(a, float) for a in (np.transpose(uterm), r, eta, first, spacing)]
     rel = np.ascontiguousarray(rel, np.bool_)
 
     def job(a, b):
