@@ -21,7 +21,10 @@ rounding of the widening itself (a row of Φ_j with at most one non-zero entry i
 both: δ = 0).  Every later operation (+, −, min, max) is a rounded monotone function, so each box the
 kernel tests contains the box numpy tests for the same pair, and the compiled set test is monotone
 (a box inside ⇒ every smaller box inside).  Hence a pair the kernel keeps is kept by numpy: same or
-fewer pairs (tested against numpy and against the real ODE).
+fewer pairs (tested against numpy and against the real ODE).  Per state, one accept test (the hull
+over all inputs) and one reject test (an inner box of the first and last sub-sample over all inputs)
+decide a state's M pairs at once, with the answers the per-pair tests would give or more
+conservative ones (monotonicity again); only states near the set's boundary take the per-pair path.
 
 *Set programs.*  A safe region built from boxes by complement and intersection is, by the
 contains/intersects rules of :mod:`designer.spec`, "inside one box and disjoint from a list of boxes"
@@ -52,12 +55,12 @@ __all__ = ["HAVE_NUMBA", "affine_post", "affine_tube", "set_program", "count_tra
 _U = 2.0**-53
 
 
-
 def _affine_post_py(XP, src, uT, r, eta, first, spacing, rel, imin, imax, lo_out, hi_out):
     """Index boxes of every pair of the rows ``XP = XΦᵀ (k, n)`` × the inputs (``uT = uterm.T (n, M)``):
     the numpy engine's ``_index_box`` + ``np.clip`` in its order, written into ``lo_out/hi_out (k, M, n)``.
-    The input loop is innermost and branch-free (it vectorizes): a non-relative axis subtracts 0.0, which
-    leaves every float (−0.0 included) as ``np.where`` does."""
+    The input loop is innermost and branch-free (LLVM may vectorize it; 0.92 → 0.59 s CPU at 5·10⁷ pairs
+    against the per-pair axis loop): a non-relative axis subtracts 0.0, which leaves every float (−0.0
+    included) as ``np.where`` does."""
     k, n = XP.shape
     M = uT.shape[1]
     for i in range(k):
