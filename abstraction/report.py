@@ -45,6 +45,9 @@ def _specs_markdown(net, cl) -> list[str]:
             seen = (f"accepting visits per acceptance set: min {info['visits_min']}, mean {info['visits_mean']} in "
                     f"{info['horizon'] + 1} samples; longest gap {info['max_gap']} (bound {info['bound']}); region "
                     f"visits min {dict(zip(info['regions'], info['region_visits_min']))}")
+        elif info and info.get("kind") == "parity":   # a user's parity automaton (designer.spec.DPA)
+            seen = (f"closed cycles of the product path: {info['cycles_checked']} checked, {info['odd_cycles']} with "
+                    f"an odd largest priority; memory mismatches {info['memory_mismatches']}")
         elif info and info.get("kind") == "reach-stay":
             seen = f"in R at the last sample: {info['in_R_at_end']} runs"
         rows.append(f"| {name} | {type(sp).__name__} | {spec_notation(sp)} | {seen} |")
