@@ -290,6 +290,8 @@ def parse_hoa_table(text: str, where: str = "HOA", *, parity: bool = False) -> H
         tree = _acc_tree(acc_toks[1:], where) if K >= 1 else None
         kinds = _parity_kind(tree, K) if tree is not None else []
         named = acc_name.split()
+        if named and named[0] != "parity":   # Rabin 1 (Fin(0)&Inf(1)) is min odd 2's formula: the file says otherwise
+            raise HOAError(f"{where}: acc-name: {acc_name} is not a parity condition; supported: {subset} — {_CONVERT}")
         if named[:1] == ["parity"]:
             if len(named) != 4 or named[1] not in ("min", "max") or named[2] not in ("even", "odd") \
                     or not named[3].isdigit():
