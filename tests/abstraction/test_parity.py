@@ -223,3 +223,57 @@ def test_parity_controller_save_load_and_wrong_kind(tmp_path):
     with pytest.raises(UserError, match="parity automaton"):
         solve_parity(ab, parse_hoa((__import__("pathlib").Path(__file__).parent / "data" / "gf_p_gf_q.hoa")
                                    .read_text()), lab)
+
+
+def test_parity_monitor_catches_odd_cycles_and_memory_mismatch():
+    """Mutations of a closed-loop run judged by SpecMonitor: a run cycling through 'neither' (priority 1)
+    only, and a run whose recorded memory disagrees with the automaton on the real letters."""
+    from pathlib import Path
+
+    from abstraction.automata import read_hoa
+    from abstraction.specs import SpecMonitor
+    from designer.spec import DPA, BoxSet
+
+    hoa = Path(__file__).parent / "data" / "gf_a_or_fg_b.hoa"
+    aut = read_hoa(hoa, parity=True)
+    a, b = BoxSet([0.0], [1.0]), BoxSet([2.0], [3.0])
+    S, Q = 8, aut.n_states
+
+    class Loc:
+        spec = DPA(str(hoa), regions={"a": a, "b": b})
+
+        class controller:
+            steps = np.zeros((S, Q, 1), np.int32)
+            choice = np.zeros((S, Q, 1), np.int32)
+            memory, accepting, initial, atoms = aut.table, aut.accepting, aut.initial, aut.atoms
+
+    T = 20
+    real = np.zeros((T + 1, 4))
+    real[:, 0] = np.where(np.arange(T + 1) % 2 == 0, 0.5, 5.0)     # a, neither, a, …: max priority 2
+    real[:, 1] = 5.0                                                # neither forever: priority 1 only
+    real[:, 2] = real[:, 0]                                         # as row 0, memory corrupted below
+    real[:, 3] = np.where(np.arange(T + 1) < 3, 5.0, 2.5)           # neither in 3 cells, then b forever: 0
+    mon = SpecMonitor(Loc, 4, T)
+    qs = np.zeros((T + 1, 4), np.int64)
+    q = np.full(4, aut.initial)
+    for k in range(T + 1):
+        mon.observe(k, real[k][:, None])
+        letter = (a.contains(real[k][:, None]).astype(int) | (b.contains(real[k][:, None]).astype(int) << 1))
+        q = aut.table[q, letter]
+        qs[k] = q
+    xs = np.where(real == 0.5, 0, np.where(real == 5.0, 1, 2)).astype(np.int64)
+    xs[:3, 3] = [3, 4, 5]       # (a repeated (x̂, q) in 'neither' would be an odd cycle: judged bad)
+    qm = qs.copy()
+    qm[5, 2] = 1
+
+    class Policy:
+        trace = [(xs[k], qm[k]) for k in range(T + 1)]
+
+    mon.policy = Policy
+    first, viol, info = mon.finish(np.zeros(4, np.int64))
+    assert mon.bad.tolist() == [False, True, True, False] and viol == 2
+    assert info["memory_mismatches"] == 1 and info["odd_cycles"] >= T - 1 and info["memory_checked"]
+    assert info["final_window_max_priority"] == [2, 1, 2, 0] and first.tolist() == [0, 0, 0, 0]
+    # without the policy's trace nothing can be judged but the automaton run: no violation claimed
+    mon.policy = None
+    assert mon.finish(np.zeros(4, np.int64))[1] == 0

@@ -135,3 +135,26 @@ def test_a_state_that_may_alternate_forever_loses():
     ab = _line([(0, 1), (0, 0)])
     c = solve_reach_stay(ab, np.array([True, False]), np.ones(2, bool))
     assert not c.winning.any()
+
+
+def test_reach_stay_monitor_counts_samples_outside_R():
+    """The closed-loop judge: progress = samples outside R (bounded by the controller's rank), a run with
+    more exits than its bound is "late"; settled_max is one past the last sample outside R."""
+    from abstraction.specs import SpecMonitor
+    from designer.spec import BoxSet, ReachStay
+
+    class Loc:
+        spec = ReachStay(target=BoxSet([0.0], [1.0]), safe=BoxSet([-2.0], [2.0]))
+        controller = None
+
+    T = 12
+    inside = np.ones((T + 1, 2), bool)
+    inside[[0, 1, 6], 0] = False           # two samples before entering, one detour later
+    inside[[0, 1, 2], 1] = False
+    mon = SpecMonitor(Loc, 2, T)
+    for k in range(T + 1):
+        mon.observe(k, np.where(inside[k], 0.5, 1.5)[:, None])
+    out, viol, info = mon.finish(np.array([2, 3]))
+    assert out.tolist() == [3, 3] and viol == 0
+    assert (out > np.array([2, 3])).tolist() == [True, False]      # row 0 left R more often than its bound 2
+    assert info["in_R_at_end"] == 2 and info["settled_max"] == 7 and info["outside_max"] == 3
