@@ -5,16 +5,18 @@ any letter consistent with the successor's three-valued label, :mod:`abstraction
 fixed point runs on the compiled worklists (:mod:`abstraction._kernels`, :mod:`abstraction._game_kernels`);
 products are enumerated on the fly, with O(S·Q) state arrays and O(S·Q·M) pair arrays only.
 
-* :func:`solve_reach_stay` — ◇□R ∧ □B: Stay = νZ. (R ∩ B) ∩ CPre(Z) (the safety kernel), then the
-  attractor of Stay inside B (the reachability kernel); from Stay the safety controller keeps R ∩ B.
-  Sound and memoryless, linear in the transitions.  It is the "reach the invariant" construction: a
-  state that could be forced to leave R only finitely often *without* ever being forced into Stay
-  (e.g. an R-state whose adversary may stay or take a detour through ¬R) is not in the domain; the
-  full co-Büchi fixed point μX.νY. would add such states at O(layers × transitions).
+* :func:`solve_reach_stay` — ◇□R ∧ □B exactly: the co-Büchi fixed point μX. νY. B ∩ ((R ∩ CPre(Y))
+  ∪ CPre(X)), as rounds of the safety kernel (stay in R ∩ B or move into the layers already won)
+  and the reachability kernel (attract to them inside B); O(layers × transitions).  Memoryless; its
+  ``steps`` are the rank φ, a bound on the samples outside R.  (It replaces "reach the invariant of
+  R ∩ B", which lost e.g. an R-state whose adversary may stay or take a detour through ¬R.)
 * :func:`solve_recurrence` — □B ∧ ⋀ₖ □◇Rₖ (generalized Büchi) on the plain abstraction:
   νY. ⋀ₖ μX. (Rₖ ∩ CPre(Y)) ∪ CPre(X) inside B.  Each outer round computes Tₖ = Rₖ ∩ Y ∩ CPre(Y) and
   the attractor Xₖ of Tₖ inside Y; Y ← ⋂ₖ Xₖ until stable (at most |B| rounds; each is linear).
 * :func:`solve_buchi` — the same on the product with a deterministic (generalized) Büchi automaton.
+* :func:`solve_parity` — the product with a deterministic parity automaton (max-even priorities):
+  the invariant of B × Q, then Zielonka's recursive algorithm with compiled attractors (O(P^d)
+  attractors in the worst case for d priorities); a positional strategy on the product.
 * :func:`solve_ltl` — co-safe LTL ∧ □B: the attractor, on the product with the formula's DFA, of
   {(x, q) : q accepting, x in the maximal invariant of B}, inside B × Q; after acceptance the safety
   controller of B takes over (the formula is settled, □B remains).
@@ -44,7 +46,7 @@ from .automata import Automaton, Labelling, successor_lists
 if TYPE_CHECKING:
     from .transitions import Abstraction
 
-__all__ = ["GameController", "solve_reach_stay", "solve_recurrence", "solve_buchi", "solve_ltl",
+__all__ = ["GameController", "solve_reach_stay", "solve_recurrence", "solve_buchi", "solve_parity", "solve_ltl",
            "load_game_controller"]
 
 _ARRAYS = ("winning", "choice", "steps", "memory", "targets", "accepting")
@@ -60,6 +62,9 @@ class GameController:
     letter of the new state, bits over ``atoms``); ``initial``: its state before any letter;
     ``targets (K, S)`` and ``accepting (K, Q)``: (x, q) lies in set j iff ``targets[j, x] &
     accepting[j, q]``.  Q = 1 and ``memory = 0`` without an automaton; K = 1 without generalized sets.
+    Kind ``'parity'``: ``accepting (d, Q)`` is the one-hot priority table (max even), K = 1, steps 0 on
+    the winning product states.  Kind ``'reach-stay'``: ``steps`` is the rank φ (a bound on the
+    samples outside R; 0 on the invariant inside R).
     """
 
     kind: str
@@ -95,6 +100,12 @@ class GameController:
             return (f"{self.name}: the {self.kind} winning domain is empty — the abstract spec is unsatisfiable on "
                     "this grid (refine η/ω: eta_max/max_inputs, --eta-max/--max-inputs; shrink ε: epsilon_max, "
                     "--epsilon-max; or enlarge the regions)")
+        if self.kind == "parity":
+            return (f"{self.name}: {self.domain_size} winning states (parity, {self.accepting.shape[0]} priorities, "
+                    f"{self.n_memory} automaton states)")
+        if self.kind == "reach-stay":
+            return (f"{self.name}: {self.domain_size} winning states (reach-stay), at most {int(self.steps.max())} "
+                    "samples outside R")
         return (f"{self.name}: {self.domain_size} winning states ({self.kind}), max {int(self.steps.max())} steps "
                 "between visits" if self.kind in ("recurrence", "buchi") else
                 f"{self.name}: {self.domain_size} winning states ({self.kind}), max {int(self.steps.max())} steps")
