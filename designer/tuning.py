@@ -13,7 +13,7 @@ spread over τ: ``|Γ_w| w_r``, or ``∫₀^τ|e^{As}E|ds · w_r`` for the robus
     transitions ≈ Π_k |X'_k|/(2η) · Π_l |U'_l|/(2ω) · Π_k (r_k/η + 2),
 
 a posynomial in 1/η and 1/ω.  Every constraint is a posynomial ≤ a monomial, so for fixed τ the
-problem is a geometric program (convex in log variables; cvxpy with ``gp=True``).  Subsystems with
+problem is a geometric program (convex in log variables; solved in log variables as a cvxpy DCP program, see :class:`_FixedTauProgram`).  Subsystems with
 the same structural key (model, X', U', W') share one variable set, with Cor. 1 imposed for every
 member, so the program has as many blocks as there are distinct subsystems, whatever N.  τ is
 scanned on a log grid and refined by golden-section search on the optimal value.
@@ -510,83 +510,103 @@ class _FixedTauProgram:
         self.G, self.rows, self.opts, self.room, self.arrays, self.coupling = G, rows, opts, room, arrays, coupling
         self.cert = cert
         self.pattern = pattern
-        self.eps = eps = cp.Variable(G, pos=True)
-        self.om = om = cp.Variable(G, pos=True)
-        self.eta = eta = cp.Variable(G, pos=True)
-        t = cp.Variable(G, pos=True)
+        # the GP in log variables (y = log ε, log ω, log η, log t), written as cvxpy DCP: a monomial is an
+        # affine function of y, "posynomial ≤ monomial" is log_sum_exp(rows) ≤ 0 — exactly the program
+        # cvxpy's DGP mode would produce, but built from vector atoms: DGP's canonicalization of an
+        # *elementwise* posynomial sum makes one indexed log_sum_exp per element, O(G²) memory
+        # (21 GB and killed at G = 300 distinct rooms)
+        self.y_eps = ye = cp.Variable(G)
+        self.y_om = yo = cp.Variable(G)
+        self.y_eta = yh = cp.Variable(G)
+        yt = cp.Variable(G)
         self.cons = cons = []
         nb = np.unique(groups[net.edges()], axis=0) if len(net.edges()) else np.zeros((0, 2), np.int64)
-        nb_pairs = set(map(tuple, nb.tolist()))  # (group, group) once
         if coupling == "grid" and nb.shape[0]:
-            cons.append(t[nb[:, 0]] >= eps[nb[:, 1]])
+            cons.append(yt[nb[:, 0]] >= ye[nb[:, 1]])
         has_nb = np.zeros(G, bool)
-        has_nb[[a_ for a_, _ in nb_pairs]] = True
+        has_nb[nb[:, 0]] = True
         c = {k: np.array([float(arrays[k][i]) for i in rows])
              for k in ("alpha_lo", "alpha_hi", "gamma", "sigma_u", "sigma_d", opts.psi)}
         lam = np.asarray(arrays["lam"][rows], float)
         finite = np.array([_is_finite(net.systems[i]) for i in rows], bool)
         room_a = np.asarray(room, float)
-        # Cor. 1 rearranged with positive coefficients: a posynomial ≤ a monomial (a GP constraint); a finite
-        # input set has ω = 0 (no σ_u·ω term, :func:`_input_count`): its ω variable is pinned to 1 and reported
-        # as 0.  One vector constraint per term pattern (zero coefficients are not allowed in a GP).
+        # Cor. 1 rearranged with positive coefficients, divided by its right side λα_lo·g·ε:
+        #   γη/(λα g ε) + σ_u ω/(λα ε) + ψI/(λα g ε) + σ_d t/(λα ε) ≤ 1
+        # (a finite input set has ω = 0: no σ_u·ω term, :func:`_input_count`; its ω is pinned to 1 and
+        # reported as 0).  One vector constraint per term pattern (a zero coefficient has no logarithm);
+        # log g and log ψI are the τ-dependent parameters.
         use_psi = (coupling == "grid") & (c[opts.psi] > 0)
         use_sd = (coupling == "grid") & (c["sigma_d"] > 0) & has_nb
         key = np.stack([finite, use_psi, use_sd], 1)
-        self.g_parts, self.psi_parts, self.rel = [], [], []
-        for pat in {tuple(r) for r in key.tolist()}:
+        self.lg_parts, self.lpsi_parts, self.rel = [], [], []
+        with np.errstate(divide="ignore"):
+            lrhs = np.log(lam * c["alpha_lo"])
+            lgam, lsu, lsd = np.log(c["gamma"]), np.log(c["sigma_u"]), np.log(c["sigma_d"])
+        for pat in sorted({tuple(r) for r in key.tolist()}):
             idx = np.flatnonzero(np.all(key == np.array(pat), axis=1))
             fin, ps, sd = pat
-            g = cp.Parameter(idx.size, pos=True)
-            self.g_parts.append((idx, g))
-            lhs = cp.multiply(c["gamma"][idx], eta[idx])
+            lg = cp.Parameter(idx.size)
+            self.lg_parts.append((idx, lg))
+            base = -lrhs[idx] - ye[idx]                      # log of 1/(λα ε)
+            cols = [lgam[idx] + yh[idx] - lg + base]
             if not fin:
-                lhs = lhs + cp.multiply(cp.multiply(c["sigma_u"][idx], g), om[idx])
+                cols.append(lsu[idx] + yo[idx] + base)
             if ps:
-                psiI = cp.Parameter(idx.size, pos=True)
-                self.psi_parts.append((idx, psiI))
-                lhs = lhs + psiI
+                lpsi = cp.Parameter(idx.size)
+                self.lpsi_parts.append((idx, lpsi))
+                cols.append(lpsi - lg + base)
             if sd:
-                lhs = lhs + cp.multiply(cp.multiply(c["sigma_d"][idx], g), t[idx])
-            rel = lhs <= cp.multiply(cp.multiply(lam[idx] * c["alpha_lo"][idx], g), eps[idx])
+                cols.append(lsd[idx] + yt[idx] + base)
+            lhs = cols[0] if len(cols) == 1 else cp.log_sum_exp(cp.vstack(cols), axis=0)
+            rel = lhs <= 0
             self.rel.append((idx, rel))
             cons.append(rel)
-        self.sur = cp.multiply(c["alpha_hi"], eta) <= cp.multiply(c["alpha_lo"], eps)
+        self.sur = np.log(c["alpha_hi"]) + yh <= np.log(c["alpha_lo"]) + ye
         cons.append(self.sur)
         fin_room = np.flatnonzero(np.isfinite(room_a))
         if fin_room.size:
-            cons.append(eps[fin_room] + eta[fin_room] <= opts.target_fraction * room_a[fin_room])
+            cons.append(cp.log_sum_exp(cp.vstack([ye[fin_room], yh[fin_room]]), axis=0)
+                        <= np.log(opts.target_fraction * room_a[fin_room]))
         fi, nf = np.flatnonzero(finite), np.flatnonzero(~finite)
         if fi.size:
-            cons += [om[fi] >= 1.0, om[fi] <= 1.0]
+            cons += [yo[fi] >= 0.0, yo[fi] <= 0.0]
         if nf.size:
             wmax = np.array([float((2 * net.systems[rows[k]].U.radius).max()) for k in nf])
-            cons.append(wmax / (2 * (opts.max_inputs - 1)) <= om[nf])
+            cons.append(np.log(wmax / (2 * (opts.max_inputs - 1))) <= yo[nf])
         if opts.epsilon_max is not None:
-            cons.append(eps <= opts.epsilon_max)
+            cons.append(ye <= math.log(opts.epsilon_max))
         if opts.eta_max is not None:
-            cons.append(eta <= opts.eta_max)
+            cons.append(yh <= math.log(opts.eta_max))
         # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
-        # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly); one vector
-        # parameter per exponent pair (n + j, m)
-        mono: dict = {}
+        # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly); minimised as the
+        # log of the sum (the same minimiser), the log-coefficients one parameter vector
+        gis, js, expo = [], [], []
         for gi, i in enumerate(rows):
             s = net.systems[i]
             n, m = s.n, (0 if finite[gi] else s.m)
             for j in range(len(pattern[gi])):
                 if pattern[gi][j]:
-                    mono.setdefault((n + j, m), []).append((gi, j))
-        self.coef, obj = [], 0
-        for (a_, m), members in mono.items():
-            gis = np.array([gi for gi, _ in members])
-            js = np.array([j for _, j in members])
-            par = cp.Parameter(gis.size, pos=True)
-            self.coef.append((gis, js, par))
-            term = cp.multiply(par, cp.power(eta[gis], -a_))
-            if m:
-                term = cp.multiply(term, cp.power(om[gis], -m))
-            obj = obj + cp.sum(term)
+                    gis.append(gi)
+                    js.append(j)
+                    expo.append((n + j, m))
+        self.gis, self.js = np.array(gis, np.int64), np.array(js, np.int64)
+        a_, m_ = (np.array([e[k] for e in expo], float) for k in (0, 1))
+        self.lcoef = cp.Parameter(len(gis))
+        terms = self.lcoef - cp.multiply(a_, yh[self.gis]) - cp.multiply(m_, yo[self.gis])
         self.lam, self.psi = lam, c[opts.psi]
-        self.prob = cp.Problem(cp.Minimize(obj), cons)
+        self.prob = cp.Problem(cp.Minimize(cp.log_sum_exp(terms)), cons)
+
+    @property
+    def eps(self):
+        return np.exp(self.y_eps.value)
+
+    @property
+    def om(self):
+        return np.exp(self.y_om.value)
+
+    @property
+    def eta(self):
+        return np.exp(self.y_eta.value)
 
     @staticmethod
     def poly(cert, rows, tau, coupling):
@@ -607,27 +627,26 @@ class _FixedTauProgram:
         import cvxpy as cp
 
         lam = self.lam
-        g = -np.expm1(-lam * tau) / lam
-        for idx, par in self.g_parts:
-            par.value = g[idx]
-        psiI = np.maximum(self.psi * intersample_factor(lam, tau, self.opts.intersample), 1e-300)
-        for idx, par in self.psi_parts:
-            par.value = psiI[idx]
-        for gis, js, par in self.coef:
-            par.value = np.array([polys[gi][j] for gi, j in zip(gis.tolist(), js.tolist())])
+        lg = np.log(-np.expm1(-lam * tau) / lam)
+        for idx, par in self.lg_parts:
+            par.value = lg[idx]
+        lpsi = np.log(np.maximum(self.psi * intersample_factor(lam, tau, self.opts.intersample), 1e-300))
+        for idx, par in self.lpsi_parts:
+            par.value = lpsi[idx]
+        self.lcoef.value = np.log([polys[gi][j] for gi, j in zip(self.gis.tolist(), self.js.tolist())])
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": checked below instead
-                self.prob.solve(gp=True, solver=self.opts.solver)
-        except (cp.error.SolverError, cp.error.DGPError):
+                self.prob.solve(solver=self.opts.solver)
+        except cp.error.SolverError:
             return None
-        eps, om, eta = self.eps, self.om, self.eta
-        if self.prob.status not in ("optimal", "optimal_inaccurate") or eps.value is None:
+        if self.prob.status not in ("optimal", "optimal_inaccurate") or self.y_eps.value is None:
             return None
         if self.prob.status == "optimal_inaccurate" and not _constraints_hold(self.cons):
             # an infeasible program can come back "optimal_inaccurate" with garbage (η ≈ 1e-11): treat
             # it as infeasible so that the diagnosis names the killing term, not a 10¹⁵ GiB abstraction
             return None
+        eps, om, eta = self.eps, self.om, self.eta
         slack_rel = np.zeros(self.G)
         for idx, rel in self.rel:
             slack_rel[idx] = np.asarray(rel.dual_value if rel.dual_value is not None else 0.0, float)
@@ -635,9 +654,9 @@ class _FixedTauProgram:
         binding, room, opts = {}, self.room, self.opts
         for gi in range(self.G):
             binding[gi] = "η condition (Cor. 1)" if slack_rel[gi] >= slack_sur[gi] else "surjectivity η ≤ αε/ᾱ"
-            if opts.target_fraction * room[gi] - eps.value[gi] - eta.value[gi] < 1e-6 * max(room[gi], 1):
+            if opts.target_fraction * room[gi] - eps[gi] - eta[gi] < 1e-6 * max(room[gi], 1):
                 binding[gi] += " + target room"
-        return float(self.prob.value), eps.value.copy(), om.value.copy(), eta.value.copy(), binding
+        return float(np.exp(self.prob.value)), eps, om, eta, binding
 
 
 def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling, programs: dict | None = None):
@@ -653,11 +672,12 @@ def _solve_fixed_tau(cert, groups, tau, opts, rows, room, arrays, coupling, prog
 
 
 def _constraints_hold(cons, rel: float = 1e-6) -> bool:
-    """Every GP constraint ``lhs ≤ rhs`` holds at the returned point to a relative tolerance."""
+    """Every constraint ``lhs ≤ rhs`` (or ``≥``) of the log-space program holds at the returned point to
+    ``rel`` in the logarithm (a relative tolerance on the GP's own constraint)."""
     for c in cons:
         lhs, rhs = c.args
         a, b = np.asarray(lhs.value, float), np.asarray(rhs.value, float)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(a <= b * (1 + rel) + 1e-300)):
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(a <= b + rel)):
             return False
     return True
 
