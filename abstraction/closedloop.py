@@ -876,52 +876,66 @@ def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rn
     relation is broken).
 
     The candidates of a row are the grid points of its post inside the relation set's box around q'
-    (half-widths ``rho0``), all of them up to ``window_cap`` per row, else a random sample.  Rows are
-    taken in chunks of at most ``cells`` candidates (≈ 50 MiB of temporaries): those of a network
-    of 10⁶ subsystems would otherwise take several GiB."""
+    (half-widths ``rho0`` = αε·√diag P⁻¹), all of them up to ``window_cap`` per row, else a random
+    sample.  A row that wants only the nearest point (rule 0) searches a smaller box, exactly: the
+    post point x₀ nearest to q' on the grid (q' rounded, clipped to the post) has V(q', x₀) = v₀, so the
+    nearest post point lies in the ellipsoid V ≤ min(v₀, αε) — within √diag P⁻¹ · min(v₀, αε) of q' per
+    axis (|e_k| ≤ V·√(P⁻¹)_kk) — and, that box being a sub-box in the same raster order, ties resolve
+    as in the full box.  Rows are taken per rule group in chunks of at most ``cells`` candidates
+    (≈ 50 MiB of temporaries): those of a network of 10⁶ subsystems would otherwise take several GiB."""
     Q, n = q1.shape
     nq = np.empty(Q, np.int64)
     rel = np.empty(Q)
     shape = np.array(grid.shape)
     base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
-    clo = np.maximum(lo, np.ceil((q1 - rho0 - grid.first) / grid.spacing - 1e-9).astype(np.int64))
-    chi_ = np.minimum(hi, np.floor((q1 + rho0 - grid.first) / grid.spacing + 1e-9).astype(np.int64))
+    x0 = np.clip(base, lo, hi)
+    v0 = cert.V(q1, grid.first + grid.spacing * x0) if Q else np.zeros(0)
+    shrink = np.where(rule == 0, np.minimum(v0 / aeps * (1 + 1e-9) + 1e-12, 1.0), 1.0)
+    rho = rho0[None, :] * shrink[:, None]
+    clo = np.maximum(lo, np.ceil((q1 - rho - grid.first) / grid.spacing - 1e-9).astype(np.int64))
+    chi_ = np.minimum(hi, np.floor((q1 + rho - grid.first) / grid.spacing + 1e-9).astype(np.int64))
     width = np.maximum(chi_ - clo + 1, 0)
-    per_row = int(min(np.prod(width.max(axis=0)) if Q else 1, window_cap))
-    step = max(1, cells // max(per_row, 1))
-    for a in range(0, Q, step):
-        r = slice(a, min(a + step, Q))
-        c_lo, c_hi, w = clo[r], chi_[r], width[r]
-        wmax = w.max(axis=0)
-        if np.prod(wmax) <= window_cap:      # every point of the candidate box
-            offs = np.stack(np.meshgrid(*[np.arange(k) for k in wmax], indexing="ij"), -1).reshape(-1, n)
-            cand = c_lo[:, None, :] + offs[None]                                 # (q, C, n)
-        else:                                # too many: a random sample of each row's box (any related
-            frac = rng.random((c_lo.shape[0], window_cap, n))                # successor is allowed)
-            cand = c_lo[:, None, :] + np.floor(frac * w[:, None, :]).astype(np.int64)
-            cand[:, 0] = np.clip(base[r], c_lo, c_hi)
-        valid = np.all(cand <= c_hi[:, None, :], axis=2) & np.all(w > 0, axis=1)[:, None]
-        e = q1[r, None, :] - (grid.first + grid.spacing * cand)
-        v = np.sqrt(np.sum((e @ cert.P) * e, axis=2))
-        vv = np.where(valid, v, np.inf)
-        near_i = np.argmin(vv, axis=1)
-        best_v = vv[np.arange(vv.shape[0]), near_i]
-        empty = ~np.isfinite(best_v)
-        if empty.any():                      # the post misses the relation box: measure V to its nearest point
-            best_v[empty] = cert.V(q1[r][empty], grid.first + grid.spacing * np.clip(base[r], lo[r], hi[r])[empty])
-        rel[r] = best_v / aeps               # the relation needs *some* related stored successor
-        related = valid & (v <= aeps * (1 + 1e-9))
-        flat = np.ravel_multi_index(tuple(np.clip(cand, 0, shape - 1).transpose(2, 0, 1)), grid.shape)
-        rr = rule[r]
-        # worst: most steps to go (then largest V); reach-avoid's safety phase: closest to the unsafe set
-        sc = score(flat, v, aeps, mem[r], q1[r])
-        pick = np.where(rr[:, None] == 1, np.where(related, v, -np.inf),
-                        np.where(related, sc, -np.inf)).argmax(axis=1)
-        use = (rr > 0) & related.any(axis=1)
-        choice = np.where(use, pick, near_i)
-        chosen = cand[np.arange(cand.shape[0]), choice]
-        chosen = np.where(empty[:, None], np.clip(base[r], lo[r], hi[r]), chosen)   # no related point: nearest
-        nq[r] = grid.flat_index(np.clip(chosen, 0, shape - 1))
+    for rows in (np.flatnonzero(rule == 0), np.flatnonzero(rule != 0)):
+        if rows.size == 0:
+            continue
+        per_row = int(min(np.prod(width[rows].max(axis=0)), window_cap))
+        step = max(1, cells // max(per_row, 1))
+        for a in range(0, rows.size, step):
+            r = rows[a:a + step]
+            c_lo, c_hi, w = clo[r], chi_[r], width[r]
+            wmax = np.maximum(w.max(axis=0), 1)  # ≥ 1 candidate: rows of width 0 are marked invalid below
+            if np.prod(wmax) <= window_cap:      # every point of the candidate box
+                offs = np.stack(np.meshgrid(*[np.arange(k) for k in wmax], indexing="ij"), -1).reshape(-1, n)
+                cand = c_lo[:, None, :] + offs[None]                                 # (q, C, n)
+            else:                                # too many: a random sample of each row's box (any related
+                frac = rng.random((r.size, window_cap, n))                       # successor is allowed)
+                cand = c_lo[:, None, :] + np.floor(frac * w[:, None, :]).astype(np.int64)
+                cand[:, 0] = np.clip(base[r], c_lo, c_hi)
+            valid = np.all(cand <= c_hi[:, None, :], axis=2) & np.all(w > 0, axis=1)[:, None]
+            e = q1[r, None, :] - (grid.first + grid.spacing * cand)
+            v = np.sqrt(np.sum((e @ cert.P) * e, axis=2))
+            vv = np.where(valid, v, np.inf)
+            near_i = np.argmin(vv, axis=1)
+            best_v = vv[np.arange(r.size), near_i]
+            empty = ~np.isfinite(best_v)
+            if empty.any():                  # the post misses the relation box: measure V to its nearest point
+                best_v[empty] = v0[r][empty]
+            rel[r] = best_v / aeps           # the relation needs *some* related stored successor
+            rr = rule[r]
+            if rr.any():
+                related = valid & (v <= aeps * (1 + 1e-9))
+                flat = np.ravel_multi_index(tuple(np.clip(cand, 0, shape - 1).transpose(2, 0, 1)), grid.shape)
+                # worst: most steps to go (then largest V); reach-avoid's safety phase: closest to unsafe
+                sc = score(flat, v, aeps, mem[r], q1[r])
+                pick = np.where(rr[:, None] == 1, np.where(related, v, -np.inf),
+                                np.where(related, sc, -np.inf)).argmax(axis=1)
+                use = (rr > 0) & related.any(axis=1)
+                choice = np.where(use, pick, near_i)
+            else:
+                choice = near_i
+            chosen = cand[np.arange(r.size), choice]
+            chosen = np.where(empty[:, None], x0[r], chosen)   # no related point: the nearest post point
+            nq[r] = grid.flat_index(np.clip(chosen, 0, shape - 1))
     return nq, rel
 
 
