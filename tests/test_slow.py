@@ -20,9 +20,18 @@ def _load(name):
 
 @pytest.mark.slow
 def test_million_state_abstraction_within_budget():
-    r = _load("large_abstraction").main(1000, 50)
-    assert r["states"] >= 10**6 and r["inputs"] >= 50
-    assert r["seconds"] < 300 and r["rss_gib"] < 24 and r["winning"] > 0
+    """In a fresh process (its peak RSS is the job's, not this session's); the script asserts its counts."""
+    import re
+    import subprocess
+
+    out = subprocess.run([sys.executable, str(BENCH / "large_abstraction.py"), "1000", "50"], check=True,
+                         capture_output=True, text=True).stdout
+    seconds = float(re.search(r"total s\s+([0-9.]+) wall", out).group(1))
+    rss = float(re.search(r"peak RSS GiB\s+([0-9.]+)", out).group(1))
+    assert "counts        as recorded" in out
+    # issue 10's budget is 20 s and 1.5 GiB on an idle 2-core machine (10.3 s, 1.00 GiB measured): the
+    # memory is deterministic and asserted as such, the time gets 3× headroom for a shared machine
+    assert seconds < 60 and rss < 1.5, out
 
 
 @pytest.mark.slow
