@@ -36,6 +36,8 @@ from .spec import EmptySpecError
 __all__ = ["RunOptions", "RunResult", "check_specs", "design_network", "run", "paper_hand_choice"]
 
 Progress = Callable[[str, int, int], None]  # (stage, done − 1, total); total 0: a one-off message
+_DIAGNOSED = 8   # distinct subsystems whose too-small domain is diagnosed in full in a retry's log line
+_LISTED = 40     # further ones named (with their fraction) before the line says how many are not shown
 
 
 @dataclass(frozen=True)
@@ -255,10 +257,14 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
         except EmptyDomain as exc:
             small = [f"{exc.name} (empty)"]
         else:
-            small = []
+            small, more = [], []
             for loc in ctrls.distinct:
                 frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
-                if frac < options.min_domain_fraction:
+                if frac < options.min_domain_fraction and len(small) >= _DIAGNOSED:
+                    # the diagnosis samples the real system (RK4 over 256 starts × every input): 0.3 s per
+                    # subsystem, 42 of 144 s with 300 distinct rooms; past the first few only name them
+                    more.append(f"{loc.name} ({frac:.1%})")
+                elif frac < options.min_domain_fraction:
                     why = diagnose_domain(loc)
                     if isinstance(loc.spec, ReachAvoid):
                         i = network.index(loc.name)
@@ -270,6 +276,9 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
                                    f"target states does any input keep it safe for one period (τ = "
                                    f"{design.tau:.3g}); {why}")
                     small.append(f"{loc.name} ({frac:.1%}; {why})")
+            if more:
+                small.append(f"and {len(more)} more: " + ", ".join(more[:_LISTED])
+                             + (f", … ({len(more) - _LISTED} not shown)" if len(more) > _LISTED else ""))
         if not small:
             return cert, design, ctrls, log
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)
