@@ -117,6 +117,27 @@ def design_markdown(res: RunResult, hc: dict | None) -> str:
     return "\n".join(lines)
 
 
+_DESIGN_BARS = 24  # distinct subsystems drawn in design.png beyond which the largest are drawn
+
+
+class _DesignSample:
+    """A :class:`designer.tuning.Design` seen through its ``k`` largest predicted abstractions (by pairs):
+    what ``plotting.design_sizes`` draws for a network of many distinct subsystems; every other attribute
+    (the τ scan, ε, η, ω arrays, names) is the design's own."""
+
+    def __init__(self, design, k: int) -> None:
+        rows = list(design.distinct_rows())
+        pairs = [float(design.sizes[design.names[i]].get("pairs", 0)) for i in rows]
+        keep = sorted(np.argsort(pairs, kind="stable")[::-1][:k].tolist())
+        self._design, self._rows = design, [rows[j] for j in keep]
+
+    def distinct_rows(self):
+        return list(self._rows)
+
+    def __getattr__(self, name):
+        return getattr(self._design, name)
+
+
 def _figure(figs: list, failed: list, fn, path: Path, caption: str, **kw) -> None:
     """Draw one figure; a plotting failure is recorded (and reported), never fatal — the work is done."""
     from . import plotting  # matplotlib only here, never in the algorithm modules
@@ -197,8 +218,14 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
         _figure(figs, failed, "all_trajectories", out / "fig5_all_trajectories.png",
                 f"Fig. 5: all recorded trajectories ({len(drawn.names)} subsystems"
                 + (f", a sample of the {len(net)}" if large else "") + ")", result=drawn)
-    _figure(figs, failed, "design_sizes", out / "design.png",
-            "Tuned parameters and the τ scan of predicted abstraction size", design=res.design)
+    distinct = res.design.distinct_rows()
+    if len(distinct) > _DESIGN_BARS:  # 3 bars and a rotated label per distinct subsystem: 11 s at 300
+        shown = _DesignSample(res.design, _DESIGN_BARS)
+        caption = (f"Tuned parameters of the {_DESIGN_BARS} largest predicted abstractions (of {len(distinct)} "
+                   "distinct subsystems) and the τ scan of predicted abstraction size")
+    else:
+        shown, caption = res.design, "Tuned parameters and the τ scan of predicted abstraction size"
+    _figure(figs, failed, "design_sizes", out / "design.png", caption, design=shown)
     md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs]
     md += [f"- {f} could not be drawn ({why}) — a bug in dbsynth's plotting; the results above are unaffected"
            for f, why, _ in failed]

@@ -6,8 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from designer.lyapunov import (CertificateNotFound, JacobianEnclosure, LyapunovOptions, certify_quadratic,
-                               certify_scalar)
+from designer.lyapunov import CertificateNotFound, JacobianEnclosure, LyapunovOptions, certify_quadratic, certify_scalar
 
 SDP = LyapunovOptions(closed_form_1d=False)
 
