@@ -39,7 +39,7 @@ import inspect
 
 import numpy as np
 
-from ._native import NativeKernel
+from ._native import NativeKernel, num_threads
 
 # numba is imported only to compile a kernel on a cache miss (or to call it when its object code cannot
 # be loaded): a process that finds the kernels in the cache never imports it (see abstraction._native)
@@ -261,17 +261,18 @@ def _width_hist_py(lo_arr, hi_arr, valid, hist, step):
 
 def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
                      has_allowed, alive, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur, corners,
-                     parity):
+                     parity, s_begin, s_end):
     """The pairs alive in Z₀ — usable, box inside the grid, and the count of Z₀'s cells in the box, from
     the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front, strides ``pstrides``),
     equals its volume: O(2ⁿ) per pair whatever the box size — counted for the worklist's index in the
     same pass: a pair within ``W`` (per axis) into ``lo_ptr[c + 2]`` of its box's lower corner c, a wider
-    one into ``rev_ptr[c + 2]`` of every cell c of its box.  Returns the number of wide pairs."""
+    one into ``rev_ptr[c + 2]`` of every cell c of its box.  Only the states ``[s_begin, s_end)`` (a
+    thread's share: it writes their rows of ``alive`` and its own ``lo_ptr``/``rev_ptr``).  Returns the
+    number of wide pairs."""
     n = shape.size
-    S = Z.size
     M = alive.shape[1]
     wide = 0
-    for s in range(S):
+    for s in range(s_begin, s_end):
         if not Z[s]:
             continue
         sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
@@ -332,14 +333,14 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
 
 
 def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
-                    lo_idx, rev_ptr, rev_idx, multi, lo, hi, cur):
+                    lo_idx, rev_ptr, rev_idx, multi, lo, hi, cur, s_begin, s_end):
     """Write the pair ids of the index counted by :func:`_safety_alive_py`: ``ptr[c + 1]`` (after the
-    prefix sum: the start of cell c) is advanced per entry, so that afterwards ``ptr[c]:ptr[c + 1]`` is
-    cell c's list — CSR without a copy of the pointers."""
+    prefix sum: where the states ``[s_begin, s_end)`` start writing in cell c) is advanced per entry, so
+    that afterwards (one range: all states) ``ptr[c]:ptr[c + 1]`` is cell c's list — CSR without a copy
+    of the pointers."""
     n = shape.size
-    S = Z.size
     M = alive.shape[1]
-    for s in range(S):
+    for s in range(s_begin, s_end):
         if not Z[s]:
             continue
         sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
@@ -472,15 +473,50 @@ def _narrow_widths(hist: np.ndarray, total: int, quantile: float = 0.999) -> np.
     return np.maximum(np.argmax(cum >= quantile * total, axis=1), 1).astype(np.int64)
 
 
+def _scratch(n: int) -> list:
+    return [np.zeros(n, np.int64) for _ in range(4)]
+
+
+def _on_threads(job, T: int) -> list:
+    """``[job(t) for t in range(T)]``, on T threads when T > 1 (the kernels release the GIL)."""
+    if T == 1:
+        return [job(0)]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(T) as pool:
+        return list(pool.map(job, range(T)))
+
+
+def _thread_pointers(counts: np.ndarray):
+    """Per-thread counts ``(T, S + 2)`` (cell c's at ``[t, c + 2]``) → the CSR pointers the worklist reads
+    (``ptr[c]:ptr[c + 1]`` is cell c's list, as the serial fill leaves them) and, per thread, the write
+    cursors for the fill (``cur[t, c + 1]``: where thread t starts writing cell c).  The cursors
+    overwrite ``counts``."""
+    G = counts.sum(axis=0, dtype=counts.dtype)
+    np.cumsum(G, out=G)                         # G[c + 1]: the start of cell c
+    final = np.empty_like(G)
+    final[0] = 0
+    final[1:-1] = G[2:]                         # after the fill: ptr[c + 1] = the end of cell c
+    final[-1] = G[-1]
+    before = np.zeros_like(G)                   # per cell, the entries of threads < t
+    for t in range(counts.shape[0]):
+        mine = counts[t].copy()
+        counts[t, :-1] = G[:-1] + before[1:]
+        before += mine
+    return final, counts
+
+
 def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z,
-                       quantile: float = 0.999):
+                       quantile: float = 0.999, threads: int | None = None):
     """νZ.Z₀ ∩ Pre(Z) in place on ``Z (S,)``; returns ``(alive (S, M), removed states)``.
 
     Memory: one int32 (int64 beyond 2³¹ pairs) per alive pair (listed under its box's lower corner)
     plus exact reverse edges only for the few pairs wider than the 99.9 % width quantile — not one
     entry per transition.  Work: the alive pass and the index are linear in the transitions; each
     removed cell scans ∏W lower corners and the pairs listed there.  ``quantile`` (tests): 0 lists every
-    pair wider than 1 by reverse edges, 1 lists every pair by its lower corner.
+    pair wider than 1 by reverse edges, 1 lists every pair by its lower corner.  ``threads``: for the
+    alive pass and the index fill (default: :func:`abstraction._native.num_threads` from 2¹⁷ pairs on);
+    any count gives the same result.
     """
     shape = np.asarray(shape, np.int64)
     n = shape.size
@@ -488,7 +524,6 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     S = Z.size
     M = valid.shape[1]
     geo = (shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr)
-    scratch = [np.zeros(n, np.int64) for _ in range(4)]
     # W from the widths of the valid boxes (a cheap pass over the slices), so that the alive pass can
     # count the index in the same sweep
     hist = np.zeros((n, int(shape.max()) + 2), np.int64)
@@ -500,18 +535,34 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
         np.cumsum(table, axis=k, out=table)
     table = np.pad(table, [(1, 0)] * n).ravel()
     itype = np.int32 if S * M < 2**31 - 1 else np.int64     # pair ids and the lower-corner pointers
-    lo_ptr = np.zeros(S + 2, itype)        # (half the scattered traffic of int64)
-    rev_ptr = np.zeros(S + 2, np.int64)    # the wide pairs' entries count cells, not pairs
-    wide = safety_alive(*geo, valid, allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None,
-                        alive, Z, table, _strides(shape + 1), W, lo_ptr, rev_ptr, *scratch,
-                        np.zeros(1 << n, np.int64), np.zeros(1 << n, np.int64))
-    del table
-    np.cumsum(lo_ptr, out=lo_ptr)
-    if wide:
-        np.cumsum(rev_ptr, out=rev_ptr)
+    # the alive pass and the index fill run on T threads over contiguous state ranges (the kernels
+    # release the GIL): each thread writes its states' rows of `alive` and counts into its own pointer
+    # rows; thread t then writes cell c's entries after those of threads < t, so the lists come out in
+    # the serial order (ascending pair id) — the worklist that follows is serial
+    T = threads if threads is not None else (num_threads() if S * M >= 1 << 17 else 1)
+    cuts = np.linspace(0, S, T + 1).astype(np.int64)
+    lo_ptr = np.zeros((T, S + 2), itype)
+    rev_ptr = np.zeros((T, S + 2), np.int64)
+    tables = (table, _strides(shape + 1), W)
+    flags = (allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None, alive, Z)
+
+    def alive_job(t):
+        return safety_alive(*geo, valid, *flags, *tables, lo_ptr[t], rev_ptr[t], *_scratch(n),
+                            np.zeros(1 << n, np.int64), np.zeros(1 << n, np.int64), cuts[t], cuts[t + 1])
+
+    wide = sum(_on_threads(alive_job, T))
+    del table, tables
+    lo_ptr, lo_cur = _thread_pointers(lo_ptr)
+    rev_ptr, rev_cur = _thread_pointers(rev_ptr) if wide else (rev_ptr[0], rev_ptr)
     lo_idx = np.empty(int(lo_ptr[-1]), itype)
     rev_idx = np.empty(int(rev_ptr[-1]), itype)
-    safety_fill(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, *scratch)
+
+    def fill_job(t):
+        safety_fill(*geo, alive, Z, W, lo_cur[t], lo_idx, rev_cur[t], rev_idx, *_scratch(n)[:4], cuts[t],
+                    cuts[t + 1])
+
+    _on_threads(fill_job, T)
+    del lo_cur, rev_cur
     removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, np.zeros(S, np.int32),
-                              np.empty(S, np.int64), *scratch, *[np.zeros(n, np.int64) for _ in range(2)])
+                              np.empty(S, np.int64), *_scratch(n), *_scratch(n)[:2])
     return alive, int(removed)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._native import num_threads
 from .grid import Grid, SizeError
 
 __all__ = ["MemoryPlan", "plan_memory", "check_budget", "current_rss", "peak_rss", "subsystem_bytes"]
@@ -113,7 +114,9 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
     # numpy engine: the summed-area tester (2ⁿ corner offsets, volume, admissibility per slice pair, the
     # int32 copies of the posts while it is set up) and the same masks
     if _HAVE_NUMBA:
-        safety = P + 4 * P + 16 * (S + 2) + 12 * S
+        # per thread of the alive pass and the fill, int32 + int64 pointer rows; then the merged ones
+        T = num_threads() if P >= 1 << 17 else 1
+        safety = P + 4 * P + 12 * (S + 2) * (T + 1) + 12 * S
         reach = P + P * (4 + 2 * n) + 25 * S + S * ((M + 7) // 8)
         synthesis = max(safety, reach)
     else:

@@ -209,11 +209,12 @@ def _explicit_posts(ab, allowed):
 
 
 @settings(max_examples=120, deadline=None)
-@given(nd_abstractions(), st.sampled_from([0.0, 0.5, 0.999, 1.0]))
-def test_safety_worklist_lower_corner_index_matches_naive(case, quantile):
+@given(nd_abstractions(), st.sampled_from([0.0, 0.5, 0.999, 1.0]), st.sampled_from([1, 2, 3]))
+def test_safety_worklist_lower_corner_index_matches_naive(case, quantile, threads):
     """The safety kernel lists narrow pairs by lower corner and wide ones by reverse edges: any split
     (quantile 0: all but width-1 pairs exact; 1: all by corner) gives the naive fixed point and the
-    maximally permissive inputs, on relative and absolute axes."""
+    maximally permissive inputs, on relative and absolute axes — on any number of threads for the
+    alive pass and the index fill."""
     from abstraction import _kernels
     from abstraction.synthesis import _slice_layout
 
@@ -223,7 +224,7 @@ def test_safety_worklist_lower_corner_index_matches_naive(case, quantile):
     Z = safe.copy()
     dep, sl_strides = _slice_layout(ab)
     alive, removed = _kernels.safety_fixed_point(np.array(ab.states.shape), ab.relative.copy(), dep, sl_strides,
-                                                 ab.lo, ab.hi, ab.valid, allowed, Z, quantile)
+                                                 ab.lo, ab.hi, ab.valid, allowed, Z, quantile, threads)
     assert set(np.flatnonzero(Z).tolist()) == inv
     assert removed == len(set(np.flatnonzero(safe).tolist()) - inv)
     for s in range(ab.n_states):
