@@ -271,6 +271,31 @@ class _Table:
         return out
 
 
+def _rank_moves(ab, rank: np.ndarray, choice: np.ndarray):
+    """Reach-and-stay's rank certificate (:func:`abstraction.games.solve_reach_stay`), per state with a
+    rank: is the chosen pair a *stay* move (some successor has the state's own rank — then the state must
+    be in R and the tube in R ∩ B), and does it break the certificate (a successor of higher rank, or
+    outside the ranked set)?  Ranks never increase and drop on every other move, so a play makes
+    finitely many non-stay moves and then stays in R — which is what ◇□R needs.  Returns
+    ``(stay (S,), bad (S,))``."""
+    S = rank.size
+    stay, bad = np.zeros(S, bool), np.zeros(S, bool)
+    xs = np.flatnonzero((rank >= 0) & (choice >= 0))
+    if xs.size == 0:
+        return stay, bad
+    lo, hi, ok = _decode(ab, xs, choice[xs].astype(np.int64))
+    lo, hi = np.where(ok[:, None], lo, 0), np.where(ok[:, None], hi, 0)
+    vol = np.prod(hi - lo + 1, axis=1)
+    shape = ab.states.shape
+    for L in np.unique(rank[xs]):
+        sel = np.flatnonzero(rank[xs] == L)
+        lower = _Table((rank >= 0) & (rank < L), shape).count(lo[sel], hi[sel]) == vol[sel]
+        within = _Table((rank >= 0) & (rank <= L), shape).count(lo[sel], hi[sel]) == vol[sel]
+        stay[xs[sel]] = ~lower
+        bad[xs[sel]] = ~within | ~ok[sel]
+    return stay, bad
+
+
 # ---------------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class SubsystemCheck:
@@ -569,7 +594,9 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
     game = not hasattr(ctrl, "invariant")          # a memory controller (abstraction.specs / games)
     problem = getattr(loc.abstract_spec, "problem", None)
     if game:   # every (state, chosen input) over the automaton states and modes; phase 2: the second tube
-        stay = (ctrl.steps[:, 0, 0] == 0) & ctrl.winning if ctrl.kind == "reach-stay" else None
+        stay = rank_bad = None
+        if ctrl.kind == "reach-stay":   # the stay moves (tube in R ∩ B) and the rank certificate
+            stay, rank_bad = _rank_moves(ab, ctrl.steps[:, 0, 0], ctrl.choice[:, 0, 0])
         s, u, reach, safe = game_pairs(ctrl, M, stay)
     else:
         s, u, reach, safe = _pairs(ctrl, M)
@@ -595,9 +622,10 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
         # tests); phase 2 (Reach after the target, ReachStay's stay set) inside its own invariant
         dom = (ctrl.steps >= 0).any(axis=(1, 2))
         fail["reach"] = ok & (_Table(dom, grid.shape).count(lo, hi) != vol)
-        if ctrl.kind in ("reach", "reach-stay"):
-            inv2 = (ctrl.steps[:, 1, 0] >= 0) if ctrl.kind == "reach" else stay
-            fail["invariant"] = safe & ok & (_Table(inv2, grid.shape).count(lo, hi) != vol)
+        if ctrl.kind == "reach":
+            fail["invariant"] = safe & ok & (_Table(ctrl.steps[:, 1, 0] >= 0, grid.shape).count(lo, hi) != vol)
+        elif ctrl.kind == "reach-stay":        # a successor of higher rank breaks the certificate
+            fail["invariant"] = rank_bad[s]
         if ctrl.kind == "reach-stay":          # stay states: the relation set inside R
             tsel = np.flatnonzero(safe)
             fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)

@@ -93,3 +93,40 @@ def test_check_specs_refuses_a_region_outside_x():
                                                  "b": net.specs["b"]})
     with pytest.raises(SpecError, match="no interior point inside X'"):
         check_specs(bad)
+
+
+def test_static_check_holds_reach_stay_to_its_rank_certificate():
+    """Reach-and-stay's static check verifies the rank certificate: ranks never increase, and a move
+    that keeps the rank (a stay move) starts in R with its tube in R ∩ B.  Mutation: one state's rank
+    understated to 0 while its chosen post still holds higher ranks must fail the check."""
+    import dataclasses
+
+    from abstraction.closedloop import NetworkControllers
+    from abstraction.verification import _rank_moves, static_check
+
+    res = _run("ltl", runs=4)
+    ctrls = res.controllers
+    assert res.closed_loop.static.ok, res.closed_loop.static.status
+    loc = next(lc for lc in ctrls.distinct if lc.controller.kind == "reach-stay")
+    c = loc.controller
+    rank, choice = c.steps[:, 0, 0], c.choice[:, 0, 0]
+    stay, bad = _rank_moves(loc.abstraction, rank, choice)
+    assert not bad.any() and stay[rank == 0].all() and (rank > 0).any()
+    # a ranked state whose chosen post holds a state of rank ≥ 1 (a progress move out of a higher layer)
+    lo, hi, ok = loc.abstraction.post_box(np.flatnonzero(rank > 0), np.maximum(choice[rank > 0], 0))
+    cand = np.flatnonzero(rank > 0)
+    grid_shape = loc.grid.shape
+    pick = None
+    for x, l_, h_ in zip(cand, lo, hi):
+        box = tuple(slice(a, b + 1) for a, b in zip(l_, h_))
+        if (rank.reshape(grid_shape)[box] >= 1).any():
+            pick = x
+            break
+    assert pick is not None
+    steps = c.steps.copy()
+    steps[pick, 0, 0] = 0
+    bad_loc = dataclasses.replace(loc, controller=dataclasses.replace(c, steps=steps))
+    mutated = NetworkControllers(ctrls.network, ctrls.design,
+                                 tuple(bad_loc if lc is loc else lc for lc in ctrls.locals), ctrls.stats)
+    st = static_check(mutated)
+    assert not st.ok, st.status
