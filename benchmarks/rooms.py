@@ -72,8 +72,8 @@ def network(K: int = 30, *, heater: str = "power") -> Network:
 
 
 def main(Ks) -> None:
+    import json
     import os
-    import re
     import subprocess
     import sys
     import tempfile
@@ -93,9 +93,14 @@ def main(Ks) -> None:
             cpu = (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system)
             print(f"K = {K}: rc {r.returncode}, {wall:.1f} s wall, {cpu:.1f} s CPU (user+sys), "
                   f"load {load0:.1f} → {os.getloadavg()[0]:.1f}")
-            for line in (r.stdout + r.stderr).splitlines():
-                if re.search(r"time|stage|spec|error|held|distinct", line, re.I):
-                    print("   ", line)
+            if r.returncode:
+                print(r.stderr[-2000:])
+                continue
+            rep = json.loads(open(f"{d}/o/report.json").read())
+            print("    " + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in rep["times"].items()))
+            cl = rep["closed_loop"]
+            print(f"    {len(rep['abstractions'])} distinct abstractions; {cl['status'][:60]}…; "
+                  f"{cl['static']['status'][:60]}…; retries: {sum('retry:' in x for x in rep['log'])}")
 
 
 if __name__ == "__main__":
