@@ -13,7 +13,8 @@ spread over τ: ``|Γ_w| w_r``, or ``∫₀^τ|e^{As}E|ds · w_r`` for the robus
     transitions ≈ Π_k |X'_k|/(2η) · Π_l |U'_l|/(2ω) · Π_k (r_k/η + 2),
 
 a posynomial in 1/η and 1/ω.  Every constraint is a posynomial ≤ a monomial, so for fixed τ the
-problem is a geometric program (convex in log variables; solved in log variables as a cvxpy DCP program, see :class:`_FixedTauProgram`).  Subsystems with
+problem is a geometric program (convex in log variables; written in them as a vectorized cvxpy DCP
+program, :class:`_FixedTauProgram`).  Subsystems with
 the same structural key (model, X', U', W') share one variable set, with Cor. 1 imposed for every
 member, so the program has as many blocks as there are distinct subsystems, whatever N.  τ is
 scanned on a log grid and refined by golden-section search on the optimal value.
