@@ -52,6 +52,8 @@ from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avo
 from .transitions import Abstraction, AbstractionOptions, abstract
 from .verification import StaticCheck, _powers, box_form, margin, start_clearance, static_check
 
+_STATUS_CHECKS = 8  # spec monitors listed one by one in the closed loop's status line
+
 __all__ = ["EmptyDomain", "LocalSolution", "NetworkControllers", "ClosedLoopResult", "synthesize_network", "simulate"]
 
 Progress = Callable[[str, int, int], None]
@@ -333,7 +335,16 @@ class ClosedLoopResult:
         if st.get("specs"):
             from .specs import monitor_summary
 
-            out += f"; spec checks: {monitor_summary(st['specs'])}, spec violations {self.spec_violations}"
+            checks = st["specs"]
+            shown = dict(list(checks.items())[:_STATUS_CHECKS])
+            text = monitor_summary(shown)
+            if len(checks) > len(shown):  # 500 "roomK safety" entries made a 8.5 kB status line at 10³ rooms
+                kinds: dict = {}
+                for info in list(checks.values())[len(shown):]:
+                    kinds[info.get("kind")] = kinds.get(info.get("kind"), 0) + 1
+                text += (f"; … {len(checks) - len(shown)} more (" + ", ".join(f"{v} {k}" for k, v in kinds.items())
+                         + ")")
+            out += f"; spec checks: {text}, spec violations {self.spec_violations}"
         if self.static is not None:
             out += "; " + self.static.status
         return out

@@ -48,6 +48,9 @@ def test_rooms_cli_all_specs_hold(tmp_path):
               "spec_violations"):
         assert cl[k] == 0, k
     assert cl["stats"]["subsystems"] == K
+    # the status line lists 8 monitors and counts the rest (12 safety rooms here)
+    assert "room14 safety; … 4 more (4 safety), spec violations 0" in cl["status"]
+    assert set(cl["stats"]["specs"]) == {f"room{k}" for k in range(0, K, 2)}
     st = cl["static"]
     assert st["ok"] and st["pairs_checked"] == st["pairs_ok"] > 0
     # the certificates came from the closed form (one state per room), with λ = −∂f/∂T
