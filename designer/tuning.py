@@ -562,12 +562,16 @@ class _FixedTauProgram:
             rel = lhs <= 0
             self.rel.append((idx, rel))
             cons.append(rel)
-        self.sur = np.log(c["alpha_hi"]) + yh <= np.log(c["alpha_lo"]) + ye
+        # the solver meets a constraint to its tolerance (≈ 1e-8 in the logarithm): the caps that the design
+        # reports as met (surjectivity, the target room, ε/η caps) get a 1e-7 relative margin so that they hold
+        # exactly at the returned point (Cor. 1's η is re-checked and clipped by eta_bound after the search)
+        tight = math.log1p(-1e-7)
+        self.sur = np.log(c["alpha_hi"]) + yh <= np.log(c["alpha_lo"]) + ye + tight
         cons.append(self.sur)
         fin_room = np.flatnonzero(np.isfinite(room_a))
         if fin_room.size:
             cons.append(cp.log_sum_exp(cp.vstack([ye[fin_room], yh[fin_room]]), axis=0)
-                        <= np.log(opts.target_fraction * room_a[fin_room]))
+                        <= np.log(opts.target_fraction * room_a[fin_room]) + tight)
         fi, nf = np.flatnonzero(finite), np.flatnonzero(~finite)
         if fi.size:
             cons += [yo[fi] >= 0.0, yo[fi] <= 0.0]
@@ -575,9 +579,9 @@ class _FixedTauProgram:
             wmax = np.array([float((2 * net.systems[rows[k]].U.radius).max()) for k in nf])
             cons.append(np.log(wmax / (2 * (opts.max_inputs - 1))) <= yo[nf])
         if opts.epsilon_max is not None:
-            cons.append(ye <= math.log(opts.epsilon_max))
+            cons.append(ye <= math.log(opts.epsilon_max) + tight)
         if opts.eta_max is not None:
-            cons.append(yh <= math.log(opts.eta_max))
+            cons.append(yh <= math.log(opts.eta_max) + tight)
         # predicted transitions: Π (|X'_k|/2η) Π (|U'_l|/2ω) Π (r_k/η + 2) expanded into monomials
         # (a finite input set: K instead of Π |U'_l|/2ω, in the coefficient, see poly); minimised as the
         # log of the sum (the same minimiser), the log-coefficients one parameter vector
