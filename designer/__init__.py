@@ -34,6 +34,7 @@ if TYPE_CHECKING:  # static analysers see the eager imports
         LyapunovOptions,
         certificate_from_P,
         certify_quadratic,
+        certify_scalar,
     )
     from .model import Box, ControlSystem, ModelError, Network
     from .smallgain import SmallGain, small_gain
@@ -89,6 +90,7 @@ _WHERE = {
     'LyapunovOptions': '.lyapunov',
     'certificate_from_P': '.lyapunov',
     'certify_quadratic': '.lyapunov',
+    'certify_scalar': '.lyapunov',
     'Box': '.model',
     'ControlSystem': '.model',
     'ModelError': '.model',
@@ -128,7 +130,7 @@ __all__ = [
     "Certification", "CertifyOptions", "SubsystemCertificate", "certify", "jacobian_enclosure",
     "EtaBound", "eta_bound", "intersample_factor", "neighbour_norm", "cascade",
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
-    "certify_quadratic", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
+    "certify_quadratic", "certify_scalar", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",
     "BoxSet", "Complement", "Ellipsoid", "Intersection", "Polytope", "ReachAvoid", "Set", "Spec", "SpecError", "Union",
     "Safety", "Reach", "ReachStay", "Recurrence", "LTL", "DBA", "DPA", "spec_notation",
     "UserError",
