@@ -646,6 +646,67 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+# Ctrl-C during an SDP/LP solve: Clarabel installs its own SIGINT handler (libc ``signal``) for the
+# length of each solve and restores Python's afterwards, so a SIGINT that lands inside a solve is
+# swallowed — the run goes on and exits 0 (tuning solves hundreds of small programs, so this is most of
+# a short run's SIGINTs).  SIGTERM, SIGHUP and SIGUSR1 are not touched.  So the commands that solve
+# programs run in a child process under a supervisor that holds no solver: the supervisor turns SIGINT
+# into SIGUSR1 for the child (which raises KeyboardInterrupt for it: the usual one line, exit 130, staging
+# removed), forwards SIGTERM and SIGHUP, and exits with the child's status.
+_SUPERVISED = "DBSYNTH_SUPERVISED"
+
+
+def _needs_supervisor(argv: list[str]) -> bool:
+    # only as the console process itself: an in-process caller that redirected sys.stdout/sys.stderr
+    # (tests, notebooks) keeps the run in its own process, where its streams are
+    return (os.environ.get(_SUPERVISED) != "1" and bool(argv)
+            and sys.stdout is sys.__stdout__ and sys.stderr is sys.__stderr__
+            and (argv[0] in ("run", "design") or (argv[0] == "verify" and "--rebuild" in argv))
+            and not any(a in ("--help", "-h") for a in argv))
+
+
+def _supervise(argv: list[str]) -> int:
+    """Run ``dbsynth ARGV`` in a child process (see above) and return its exit status."""
+    import signal
+    import subprocess
+
+    def _die_with_parent():  # Linux: the child gets SIGTERM if the supervisor is killed outright
+        try:
+            import ctypes
+
+            ctypes.CDLL(None).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+        except Exception:  # pragma: no cover - not Linux
+            pass
+
+    child = subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv], env={**os.environ, _SUPERVISED: "1"},
+                             preexec_fn=_die_with_parent)
+
+    def forward(signum, _frame):
+        try:
+            child.send_signal(signal.SIGUSR1 if signum == signal.SIGINT else signum)
+        except ProcessLookupError:  # pragma: no cover - it has just exited
+            pass
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, forward)
+    rc = child.wait()
+    return 128 - rc if rc < 0 else rc
+
+
+def _interrupt_once() -> None:
+    """In a supervised child: SIGUSR1 (the supervisor's SIGINT) and SIGINT raise KeyboardInterrupt once;
+    the second copy of a terminal's Ctrl-C (sent to the whole process group) must not break the cleanup."""
+    import signal
+
+    def handler(_signum, _frame):
+        for sig in (signal.SIGINT, signal.SIGUSR1):
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGINT, signal.SIGUSR1):
+        signal.signal(sig, handler)
+
+
 def main() -> None:  # console-script entry point
     """``dbsynth``; ``dbsynth MODEL [...]`` means ``dbsynth run MODEL [...]``.  Usage errors are one line too."""
     from typer._click.exceptions import ClickException
@@ -658,6 +719,10 @@ def main() -> None:  # console-script entry point
         sys.exit(0)
     elif argv[0] not in {"run", "design", "verify", "cache", "--help", "-h"}:
         argv = ["run", *argv]
+    if _needs_supervisor(argv):
+        sys.exit(_supervise(argv))
+    if os.environ.get(_SUPERVISED) == "1":
+        _interrupt_once()
     try:
         rc = app(args=argv, prog_name="dbsynth", standalone_mode=False)
     except ClickException as exc:

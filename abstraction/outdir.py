@@ -204,6 +204,8 @@ def _signals_raise() -> Iterator[None]:
         return
 
     def handler(signum, _frame):
+        for s in (signal.SIGTERM, signal.SIGHUP):   # once: a second copy must not break the cleanup
+            signal.signal(s, signal.SIG_IGN)
         raise Interrupted(signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP)}
