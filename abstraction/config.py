@@ -103,12 +103,20 @@ def _unknown(path, sections) -> None:
             found.append((label, bad, sorted(fields)))
     if not found:
         return
+    # a key of another table (e.g. `relation`, a CertifyOptions field, at the top level): say where it goes
+    home = {}
+    for cls, _table, label, skip in sections:
+        for k in _fields(cls, skip):
+            home.setdefault(k, label.strip() or "the top level")
+    moves = [f"{k} belongs in {home[k]}" for label, bad, _ in found for k in bad
+             if k in home and home[k] != (label.strip() or "the top level")]
+    move = f" ({'; '.join(moves)})" if moves else ""
     if len(found) == 1 and len(found[0][1]) == 1:
         label, bad, fields = found[0]
-        raise ConfigError(f"{path}: {label}{bad[0]}: unknown option — valid keys are {', '.join(fields)}")
+        raise ConfigError(f"{path}: {label}{bad[0]}: unknown option{move} — valid keys are {', '.join(fields)}")
     keys = ", ".join(f"{label}{k}" for label, bad, _ in found for k in bad)
     valid = "; ".join(f"{label.strip() or 'top level'}: {', '.join(fields)}" for label, _, fields in found)
-    raise ConfigError(f"{path}: unknown options {keys} — valid keys are ({valid})")
+    raise ConfigError(f"{path}: unknown options {keys}{move} — valid keys are ({valid})")
 
 
 def _make(cls, table: dict, where: str, skip=()):

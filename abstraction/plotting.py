@@ -280,8 +280,8 @@ def _sets_of(spec):
 
 
 def _named_regions(spec) -> dict:
-    """The regions a Recurrence / LTL / DBA spec names (``R1, R2, …`` for Recurrence's targets)."""
-    if spec is None or getattr(spec, "kind", None) not in ("recurrence", "ltl", "buchi"):
+    """The regions a Recurrence / LTL / DBA / DPA spec names (``R1, R2, …`` for Recurrence's targets)."""
+    if spec is None or getattr(spec, "kind", None) not in ("recurrence", "ltl", "buchi", "parity"):
         return {}
     from .specs import spec_regions
 

@@ -724,6 +724,9 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
         hint += "; or enlarge the target"
     lo, hi = opts.tau_range
     unit = getattr(net, "time_unit", "s")
+    # the bisimulation's conditions are what fail: the growth-bound relation has none of them
+    hint += (f"; or give {net.names[i]!r} the growth-bound relation, which needs no δ-ISS condition "
+             "(CertifyOptions(relation='growth'), --relation growth)")
     return (f"no τ in [{lo:.4g}, {hi:.4g}] {unit} admits η > 0: subsystem {net.names[i]!r} has λαε = "
             f"{eb.terms['lam_alpha_eps'][i]:.3g} {largest}, but {shown} — the term {term} is the largest ({hint})")
 

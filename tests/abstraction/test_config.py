@@ -63,6 +63,17 @@ def test_relation_from_config_and_command_line(tmp_path):
     assert build_options(None, run={}, tuning={}).certify.relation == "auto"
 
 
+def test_a_key_in_the_wrong_table_is_sent_to_its_table(tmp_path):
+    """`relation` (a CertifyOptions field) at the top level, `runs` (a RunOptions field) under [tuning]."""
+    f = tmp_path / "c.toml"
+    f.write_text('relation = "growth"\n')
+    with pytest.raises(ConfigError, match=r"relation: unknown option \(relation belongs in \[certify\]\)"):
+        load_config(f)
+    f.write_text('[tuning]\nruns = 3\nmax_inputs = 9\n')
+    with pytest.raises(ConfigError, match=r"runs belongs in the top level"):
+        load_config(f)
+
+
 def test_several_unknown_keys_in_one_error(tmp_path):
     f = tmp_path / "c.toml"
     f.write_text("bogus = 1\nrunz = 2\n[tuning]\nmax_input = 3\n[certify]\nrelashun = 'auto'\n")

@@ -59,3 +59,15 @@ def test_domain_labels_every_named_region():
         assert np.allclose(texts[names[0]], (1.1, 0.0)) and np.allclose(texts[names[1]], (-1.1, 1.3))
         assert len(ax.patches) >= 2          # both regions drawn as shapes
         plt.close(fig)
+
+
+def test_parity_spec_regions_are_drawn():
+    """A DPA names its regions like a DBA: the figures draw and label them (they were left out)."""
+    from pathlib import Path
+
+    from abstraction.plotting import _named_regions
+    from designer.spec import DPA, BoxSet
+
+    hoa = Path(__file__).parent / "data" / "gf_a_or_fg_b.hoa"
+    a, b = BoxSet([0.8], [1.6]), BoxSet([-1.6], [-0.8])
+    assert _named_regions(DPA(hoa, regions={"a": a, "b": b})) == {"a": a, "b": b}
