@@ -492,6 +492,9 @@ def _thread_pointers(counts: np.ndarray):
     (``ptr[c]:ptr[c + 1]`` is cell c's list, as the serial fill leaves them) and, per thread, the write
     cursors for the fill (``cur[t, c + 1]``: where thread t starts writing cell c).  The cursors
     overwrite ``counts``."""
+    if counts.shape[0] == 1:                    # one thread: the serial layout, in place
+        np.cumsum(counts[0], out=counts[0])     # ptr[c + 1]: the start of cell c; the fill advances it
+        return counts[0], counts                # to the end of cell c, the worklist's ptr[c + 1]
     G = counts.sum(axis=0, dtype=counts.dtype)
     np.cumsum(G, out=G)                         # G[c + 1]: the start of cell c
     final = np.empty_like(G)
@@ -539,7 +542,8 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     # release the GIL): each thread writes its states' rows of `alive` and counts into its own pointer
     # rows; thread t then writes cell c's entries after those of threads < t, so the lists come out in
     # the serial order (ascending pair id) — the worklist that follows is serial
-    T = threads if threads is not None else (num_threads() if S * M >= 1 << 17 else 1)
+    # threads pay from ≈ 2·10⁶ pairs on (the 641,601 × 2 converter: 60 → 79 ms with two)
+    T = threads if threads is not None else (num_threads() if S * M >= 1 << 21 else 1)
     cuts = np.linspace(0, S, T + 1).astype(np.int64)
     lo_ptr = np.zeros((T, S + 2), itype)
     rev_ptr = np.zeros((T, S + 2), np.int64)

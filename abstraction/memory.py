@@ -115,7 +115,7 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
     # int32 copies of the posts while it is set up) and the same masks
     if _HAVE_NUMBA:
         # per thread of the alive pass and the fill, int32 + int64 pointer rows; then the merged ones
-        T = num_threads() if P >= 1 << 17 else 1
+        T = num_threads() if P >= 1 << 21 else 1
         safety = P + 4 * P + 12 * (S + 2) * (T + 1) + 12 * S
         reach = P + P * (4 + 2 * n) + 25 * S + S * ((M + 7) // 8)
         synthesis = max(safety, reach)

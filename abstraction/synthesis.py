@@ -250,10 +250,46 @@ def _dilate(mask: np.ndarray, shape, D) -> np.ndarray:
     return maximum_filter(mask.reshape(shape).view(np.uint8), size=size, mode="constant").ravel().astype(bool)
 
 
+def _packbits_rows(mask: np.ndarray) -> np.ndarray:
+    """``np.packbits(mask, axis=1)`` for a bool ``(S, M)`` mask, without its per-row cost: numpy packs a
+    narrow row at a time (15 ms for 641,601 × 2, 63 ms for 10⁶ × 10); a few column passes (M ≤ 4) or
+    one pack of the rows padded to whole bytes does the same in 2–13 ms."""
+    S, M = mask.shape
+    nb = (M + 7) // 8
+    if M <= 4:
+        out = np.zeros((S, nb), np.uint8)
+        for k in range(M):
+            out[:, 0] |= mask[:, k].view(np.uint8) << np.uint8(7 - k)
+        return out
+    if M % 8:
+        padded = np.zeros((S, 8 * nb), bool)
+        padded[:, :M] = mask
+        mask = padded
+    return np.packbits(np.ascontiguousarray(mask).reshape(-1)).reshape(S, nb)
+
+
+# index of the first set bit of a byte in np.packbits' order (bit 7 is column 0); 8 for a zero byte
+_FIRST_BIT = np.array([8] + [7 - int(v).bit_length() + 1 for v in range(1, 256)], np.int32)
+
+
+def _first_true(packed: np.ndarray, M: int) -> np.ndarray:
+    """Per row of a packed ``(S, ⌈M/8⌉)`` mask the first True column (np.argmax's choice), −1 for none."""
+    if packed.shape[1] == 1:
+        idx = _FIRST_BIT[packed[:, 0]]          # 8 (≥ M) on an empty row
+    else:
+        nz = packed != 0
+        j = np.argmax(nz, axis=1)
+        idx = 8 * j.astype(np.int32) + _FIRST_BIT[packed[np.arange(packed.shape[0]), j]]
+        idx[~nz.any(axis=1)] = M
+    idx = idx.astype(np.int32)
+    idx[idx >= M] = -1
+    return idx
+
+
 def _pack(adm: np.ndarray, states: np.ndarray, S: int, M: int, into: np.ndarray | None = None) -> np.ndarray:
     out = np.zeros((S, (M + 7) // 8), np.uint8) if into is None else into
     if states.size:
-        out[states] = np.packbits(adm, axis=1)
+        out[states] = _packbits_rows(np.asarray(adm, bool).reshape(states.size, M))
     return out
 
 
@@ -324,9 +360,8 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
     if alive is not None:
         # the worklist leaves a removed (or never safe) state without alive pairs, so the whole
         # table packs as it is: no (domain, inputs) copy
-        choice = np.argmax(alive, axis=1).astype(np.int32)
-        choice[~Z] = -1
-        packed = np.packbits(alive, axis=1)
+        packed = _packbits_rows(alive)
+        choice = _first_true(packed, M)   # the first admissible input, −1 outside the domain
     else:
         dom = np.flatnonzero(Z)
         adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)
