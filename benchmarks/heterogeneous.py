@@ -26,6 +26,10 @@ X = Box([-2.0, -2.0], [2.0, 2.0])
 U = Box([-3.0], [3.0])
 OBSTACLE = BoxSet([-0.6, -1.0], [0.2, 1.0])
 TUNING = dict(tau_cap=0.3, max_inputs=41, tau_points=5, golden_steps=2)
+# finer grids than the spec needs, so that each distinct subsystem's task is ≈ 1 s of work: with the
+# compiled affine kernels the spec's own grids (4·10⁵ pairs each) take 0.06 s, less than a task's
+# scheduling and transfer, and a comparison of executors would measure Dask's overhead alone
+ETA_MAX = 0.006
 
 
 def network(K: int = 16, *, coupling: float = 0.2, shift: dict | None = None) -> Network:
@@ -56,7 +60,7 @@ def _design(K: int):
     t0 = time.perf_counter()
     cert = certify(net)
     t1 = time.perf_counter()
-    design = tune(cert, options=TuningOptions(**TUNING))
+    design = tune(cert, options=TuningOptions(**TUNING, eta_max=ETA_MAX))
     t2 = time.perf_counter()
     return net, design, t1 - t0, t2 - t1
 
