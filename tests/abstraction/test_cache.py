@@ -46,12 +46,15 @@ def filled(tmp_path_factory):
     return net, design, store, first, again, t1 - t0, t2 - t1
 
 
-def test_second_run_hits_everything_in_a_tenth_of_the_time(filled):
+def test_second_run_hits_everything_in_a_fraction_of_the_time(filled):
     net, design, store, first, again, t_first, t_again = filled
     assert first.stats["cache"]["misses"] == 3 and first.stats["cache"]["hits"] == 0
     assert again.stats["cache"] == {"dir": str(store.root), "hits": 3, "misses": 0} and again.stats["tasks"] == 0
     assert [loc.stats["cache"] for loc in again.distinct] == ["hit"] * 3
-    assert t_again < 0.1 * t_first, (t_again, t_first)
+    # a hit reads and sha256-checks every stored array (≈ 34 per subsystem): with the compiled kernels
+    # this small problem's first run is 0.2–0.3 s, and the checked load 0.03–0.05 s of it (was < 10 %
+    # when the posts were numpy) — the bound says that a hit is much cheaper than the work, not 10×
+    assert t_again < 0.25 * t_first, (t_again, t_first)
     _same(first, again)                                # the first run computed everything (all misses)
     assert store.info()["entries"] == 3
 
