@@ -104,3 +104,27 @@ def run_cli(argv: list[str]) -> tuple[int, str, str]:
     finally:
         sys.argv = old
     return rc, out.getvalue(), err.getvalue()
+
+
+def dense_violations(sysm, region, X, U, eps, W, rng, tau, *, pieces=4, steps_per_piece=50) -> int:
+    """Pairs (x̂, û) whose sampled real trajectory leaves ``region`` on dense time: a start anywhere in
+    B∞(x̂, ε) (corners favoured), piecewise-constant neighbour signals in W (bang-bang half the time),
+    RK4 with ``pieces × steps_per_piece`` fine steps over one period ``tau``, checked at every step."""
+    k, n = X.shape
+    corners = np.where(rng.random((k, n)) < 0.5, -1.0, 1.0)
+    off = np.where(rng.random((k, 1)) < 0.5, corners, rng.uniform(-1, 1, (k, n))) * eps
+    Q = X + off
+    bad = ~region.contains_ball(Q, 0.0)
+    h = tau / (pieces * steps_per_piece)
+    for _ in range(pieces):
+        bang = rng.random((k, 1)) < 0.5
+        w = np.where(bang, np.where(rng.random((k, sysm.p)) < 0.5, W.lower, W.upper),
+                     rng.uniform(W.lower, W.upper, (k, sysm.p)))
+        for _ in range(steps_per_piece):
+            k1 = sysm.fn_batch(Q, U, w)
+            k2 = sysm.fn_batch(Q + 0.5 * h * k1, U, w)
+            k3 = sysm.fn_batch(Q + 0.5 * h * k2, U, w)
+            k4 = sysm.fn_batch(Q + h * k3, U, w)
+            Q = Q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            bad |= ~region.contains_ball(Q, 0.0)
+    return int(bad.sum())

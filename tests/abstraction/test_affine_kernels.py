@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from models import dense_violations
 
 from abstraction import AbstractionOptions, Grid, abstract, intersample_allowed
 from abstraction import _affine_kernels as ak
@@ -228,29 +229,6 @@ def test_bad_tube_engine_is_a_user_error():
 TAU = 0.1
 
 
-def _dense_violations(sysm, region, X, U, eps, W, rng, tau, *, pieces=4, steps_per_piece=40):
-    """Pairs whose sampled real trajectory (RK4, fine steps, start anywhere in B∞(x̂, ε) with corners
-    favoured, piecewise-constant and bang-bang neighbour signals in W) leaves ``region`` on dense time."""
-    k, n = X.shape
-    corners = np.where(rng.random((k, n)) < 0.5, -1.0, 1.0)
-    off = np.where(rng.random((k, 1)) < 0.5, corners, rng.uniform(-1, 1, (k, n))) * eps
-    Q = X + off
-    bad = ~region.contains_ball(Q, 0.0)
-    h = tau / (pieces * steps_per_piece)
-    for _ in range(pieces):
-        bang = rng.random((k, 1)) < 0.5
-        w = np.where(bang, np.where(rng.random((k, sysm.p)) < 0.5, W.lower, W.upper),
-                     rng.uniform(W.lower, W.upper, (k, sysm.p)))
-        for _ in range(steps_per_piece):
-            k1 = sysm.fn_batch(Q, U, w)
-            k2 = sysm.fn_batch(Q + 0.5 * h * k1, U, w)
-            k3 = sysm.fn_batch(Q + 0.5 * h * k2, U, w)
-            k4 = sysm.fn_batch(Q + h * k3, U, w)
-            Q = Q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            bad |= ~region.contains_ball(Q, 0.0)
-    return int(bad.sum())
-
-
 def _cascade_setup():
     net = cascade(1)
     s, W, spec = net["s2_1"], net.W("s2_1"), net.specs["s2_1"]
@@ -274,7 +252,7 @@ def test_affine_tube_holds_on_the_real_ode(samples):
     near = ~region.contains_ball(states.points(si), eps + 0.5)
     pick = np.concatenate([rng.choice(np.flatnonzero(near), samples // 2), rng.integers(0, si.size, samples // 2)])
     X, U = states.points(si[pick]), inputs.points(ui[pick])
-    assert _dense_violations(s, region, X, U, eps, W, rng, TAU) == 0
+    assert dense_violations(s, region, X, U, eps, W, rng, TAU, steps_per_piece=40) == 0
 
 
 def test_the_affine_sampler_has_teeth():
@@ -288,7 +266,8 @@ def test_the_affine_sampler_has_teeth():
     assert si.size > 0
     rng = np.random.default_rng(5)
     pick = rng.integers(0, si.size, 4000)
-    assert _dense_violations(s, region, states.points(si[pick]), inputs.points(ui[pick]), eps, W, rng, TAU) > 0
+    assert dense_violations(s, region, states.points(si[pick]), inputs.points(ui[pick]), eps, W, rng, TAU,
+                            steps_per_piece=40) > 0
 
 
 # --- transition count ----------------------------------------------------------------------------------

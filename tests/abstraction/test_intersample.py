@@ -8,7 +8,7 @@ finds violations — so the test can fail.
 
 import numpy as np
 import pytest
-from models import pendulum_network
+from models import dense_violations, pendulum_network
 
 from abstraction.grid import Grid
 from abstraction.intersample import intersample_allowed
@@ -28,29 +28,6 @@ def _setup():
     return pend, W, safe, states, inputs
 
 
-def _dense_violations(sysm, region, X, U, eps, W, rng, *, pieces=4, steps_per_piece=50):
-    """Count pairs whose sampled dense-time trajectory (real RK4, fine steps) leaves ``region``."""
-    k, n = X.shape
-    corners = np.where(rng.random((k, n)) < 0.5, -1.0, 1.0)
-    inside = rng.uniform(-1, 1, (k, n))
-    off = np.where(rng.random((k, 1)) < 0.5, corners, inside) * eps
-    Q = X + off
-    bad = ~region.contains_ball(Q, 0.0)
-    h = TAU / (pieces * steps_per_piece)
-    for _ in range(pieces):
-        bang = rng.random((k, 1)) < 0.5
-        w = np.where(bang, np.where(rng.random((k, sysm.p)) < 0.5, W.lower, W.upper),
-                     rng.uniform(W.lower, W.upper, (k, sysm.p)))
-        for _ in range(steps_per_piece):
-            k1 = sysm.fn_batch(Q, U, w)
-            k2 = sysm.fn_batch(Q + 0.5 * h * k1, U, w)
-            k3 = sysm.fn_batch(Q + 0.5 * h * k2, U, w)
-            k4 = sysm.fn_batch(Q + h * k3, U, w)
-            Q = Q + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            bad |= ~region.contains_ball(Q, 0.0)
-    return int(bad.sum())
-
-
 @pytest.mark.parametrize("samples", [20000])
 def test_nonlinear_tube_holds_on_the_real_ode(samples):
     pend, W, safe, states, inputs = _setup()
@@ -65,7 +42,7 @@ def test_nonlinear_tube_holds_on_the_real_ode(samples):
     rng = np.random.default_rng(7)
     pick = rng.integers(0, s.size, samples)
     X, U = states.points(s[pick]), inputs.points(u[pick])
-    assert _dense_violations(pend, region, X, U, eps, W, rng) == 0
+    assert dense_violations(pend, region, X, U, eps, W, rng, TAU) == 0
 
 
 def test_the_sampler_has_teeth():
@@ -80,7 +57,7 @@ def test_the_sampler_has_teeth():
     assert s.size > 0
     rng = np.random.default_rng(3)
     pick = rng.integers(0, s.size, 4000)
-    assert _dense_violations(pend, region, states.points(s[pick]), inputs.points(u[pick]), eps, W, rng) > 0
+    assert dense_violations(pend, region, states.points(s[pick]), inputs.points(u[pick]), eps, W, rng, TAU) > 0
 
 
 def test_sharper_than_the_chi_tau_half_envelope():
