@@ -229,7 +229,7 @@ class ResultCache:
             return None
 
     def _read(self, d: Path, key: str, network, i: int):
-        from .integrity import IntegrityError, array_digest, meta_digest
+        from .integrity import IntegrityError, array_digests, meta_digest
         from .specs import load_any_controller, problem_key
         from .synthesis import controller_key
 
@@ -243,8 +243,9 @@ class ResultCache:
         rec = meta["arrays_sha256"]
         if set(rec) != set(arrays):
             raise IntegrityError(f"local.npz: arrays {sorted(set(rec) ^ set(arrays))} missing or added")
-        for k, a in arrays.items():
-            if array_digest(k, a) != rec[k]:
+        got = array_digests(arrays)
+        for k in arrays:
+            if got[k] != rec[k]:
                 raise IntegrityError(f"local.npz: array {k!r} does not match its sha256")
         ctrl = load_any_controller(d / "controller.npz")   # reach-avoid Controller or GameController
         ctrl = dataclasses.replace(ctrl, stats=_decode(meta["controller_stats"], arrays, {}))
@@ -263,7 +264,7 @@ class ResultCache:
 
     def save(self, key: str, loc) -> bool:
         """Publish ``loc`` under ``key`` (atomic; a concurrent writer of the same key may win)."""
-        from .integrity import array_digest, meta_digest
+        from .integrity import array_digests, meta_digest
 
         d = self.path(key)
         if d.is_dir():
@@ -279,7 +280,7 @@ class ResultCache:
             warnings.warn(f"dbsynth cache: {loc.name!r} not cached (cannot store {exc})", CacheWarning, stacklevel=2)
             return False
         meta = {"format": FORMAT, "key": key, "name": loc.name, "local": body, "controller_stats": cstats,
-                "arrays_sha256": {k: array_digest(k, a) for k, a in arrays.items()}}
+                "arrays_sha256": array_digests(arrays)}
         meta["sha256"] = meta_digest(meta)
         tmp = None
         try:

@@ -18,7 +18,7 @@ import numpy as np
 
 from designer.errors import UserError
 
-__all__ = ["IntegrityError", "array_digest", "meta_digest", "file_sha256", "save_archive"]
+__all__ = ["IntegrityError", "array_digest", "array_digests", "meta_digest", "file_sha256", "save_archive"]
 
 
 class IntegrityError(UserError, ValueError):
@@ -29,8 +29,21 @@ def array_digest(name: str, a: np.ndarray) -> str:
     """sha256 of ``name``, dtype (with byte order), shape and the C-order bytes of ``a``."""
     a = np.asarray(a)
     h = hashlib.sha256(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-    h.update(np.ascontiguousarray(a).tobytes())
+    c = np.ascontiguousarray(a)
+    # the buffer itself, not a tobytes() copy (same bytes, same digest; 0.13 s of a 409 MiB cache hit)
+    h.update(c.data.cast("B") if c.size else b"")
     return h.hexdigest()
+
+
+def array_digests(arrays: dict) -> dict:
+    """``{name: array_digest(name, a)}``, on two threads for large arrays (hashlib releases the GIL)."""
+    items = list(arrays.items())
+    if sum(np.asarray(a).nbytes for _, a in items) < 1 << 24:
+        return {k: array_digest(k, a) for k, a in items}
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        return dict(zip([k for k, _ in items], pool.map(lambda kv: array_digest(*kv), items)))
 
 
 def meta_digest(meta: dict) -> str:
@@ -43,7 +56,7 @@ def save_archive(path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
     """Write ``arrays`` and ``meta`` (plus a sha256 per array and one over everything) to a compressed
     ``.npz``; returns the path numpy wrote (``.npz`` appended when missing)."""
     path = Path(path)
-    meta = {**meta, "arrays_sha256": {k: array_digest(k, v) for k, v in arrays.items()}}
+    meta = {**meta, "arrays_sha256": array_digests(arrays)}
     meta["sha256"] = meta_digest(meta)
     np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
     return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
