@@ -618,6 +618,14 @@ class GameSpec(AbstractSpec):
     problem: GameProblem | None = None
 
 
+
+def _gap_verdict(info) -> str:
+    """"longest gap [15, 15] within the bound 26" (or "exceeds"): the gap between visits against the
+    controller's bound, as a verdict rather than a question."""
+    gaps = np.atleast_1d(np.asarray(info["max_gap"]))
+    word = "within" if np.all(gaps <= info["bound"]) else "EXCEEDS"
+    return f"longest gap {info['max_gap']} {word} the bound {info['bound']}"
+
 def monitor_summary(checks: dict) -> str:
     """One line per the monitors' ``info`` dicts: visit counts, stays, acceptance."""
     parts = []
@@ -628,11 +636,10 @@ def monitor_summary(checks: dict) -> str:
                          f"{info['odd_cycles']} odd; memory mismatches {info['memory_mismatches']}")
         elif k == "buchi":
             parts.append(f"{name} accepting visits per acceptance set min {info['visits_min']} mean "
-                         f"{info['visits_mean']} over {info['horizon'] + 1} samples (longest gap {info['max_gap']} "
-                         f"≤ bound {info['bound']}?)")
+                         f"{info['visits_mean']} over {info['horizon'] + 1} samples ({_gap_verdict(info)})")
         elif k == "recurrence":
             parts.append(f"{name} visits per target min {info['visits_min']} mean {info['visits_mean']} over "
-                         f"{info['horizon'] + 1} samples (longest gap {info['max_gap']} ≤ bound {info['bound']}?)")
+                         f"{info['horizon'] + 1} samples ({_gap_verdict(info)})")
         elif k == "ltl":
             parts.append(f"{name} accepted {info['accepted']}/{info['runs']} (flloat disagrees on "
                          f"{info['monitor_disagreements']})")
