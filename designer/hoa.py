@@ -353,6 +353,9 @@ def parse_hoa_table(text: str, where: str = "HOA", *, parity: bool = False) -> H
                     j += 1
                 j += 1
             continue
+        if kind == "hdr":   # a keyword in the body that is not State: (e.g. a misspelt 'Stat:')
+            raise HOAError(f"{where}: line {line}: unknown keyword {tok!r} in the body — expected 'State:' or an "
+                           "edge [label] target")
         if cur is None:
             raise HOAError(f"{where}: line {line}: an edge before any State:")
         if tok != "[":

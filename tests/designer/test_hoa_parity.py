@@ -140,3 +140,14 @@ def test_cli_exit_2_on_a_bad_parity_file(tmp_path):
     rc, out, err = run_cli(["run", f"{tmp_path / 'm.py'}:net", "--out", str(tmp_path / "out")])
     assert rc == 2, out + err
     assert "is not a parity condition" in out + err
+
+
+def test_a_misspelt_body_keyword_is_named():
+    """'Stat:' for 'State:' (a new user's typo): the error names the keyword, not a missing edge label."""
+    from pathlib import Path
+
+    from designer.hoa import HOAError, parse_hoa_table
+
+    text = (Path(__file__).parents[1] / "abstraction" / "data" / "gf_a_or_fg_b.hoa").read_text()
+    with pytest.raises(HOAError, match=r"unknown keyword 'Stat:' in the body — expected 'State:'"):
+        parse_hoa_table(text.replace("State: 1", "Stat: 1", 1), "typo.hoa", parity=True)
