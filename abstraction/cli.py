@@ -659,7 +659,7 @@ _SUPERVISED = "DBSYNTH_SUPERVISED"
 def _needs_supervisor(argv: list[str]) -> bool:
     # only as the console process itself: an in-process caller that redirected sys.stdout/sys.stderr
     # (tests, notebooks) keeps the run in its own process, where its streams are
-    return (os.environ.get(_SUPERVISED) != "1" and bool(argv)
+    return (os.name == "posix" and os.environ.get(_SUPERVISED) != "1" and bool(argv)   # SIGUSR1, prctl: POSIX
             and sys.stdout is sys.__stdout__ and sys.stderr is sys.__stderr__
             and (argv[0] in ("run", "design") or (argv[0] == "verify" and "--rebuild" in argv))
             and not any(a in ("--help", "-h") for a in argv))
