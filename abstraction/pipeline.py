@@ -24,6 +24,7 @@ import numpy as np
 
 from designer.certify import Certification, CertifyOptions, certify, demote_to_growth
 from designer.conditions import eta_bound
+from designer.errors import UserError
 from designer.model import Network
 from designer.spec import ReachAvoid, SpecError
 from designer.tuning import Design, DesignInfeasible, DesignTooLarge, TuningOptions, tune
@@ -317,7 +318,12 @@ def single_threaded_blas():
     single-threaded already.  ``DBSYNTH_BLAS_THREADS`` overrides the limit (0: leave BLAS alone)."""
     import os
 
-    n = int(os.environ.get("DBSYNTH_BLAS_THREADS", "1"))
+    raw = os.environ.get("DBSYNTH_BLAS_THREADS", "1")
+    try:
+        n = int(raw)
+    except ValueError:
+        raise UserError(f"DBSYNTH_BLAS_THREADS={raw!r}: expected an integer (1: BLAS on one thread, the default; "
+                        "0: leave BLAS alone)") from None
     if n <= 0:
         return contextlib.nullcontext()
     from threadpoolctl import threadpool_limits

@@ -417,3 +417,11 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig):
     lines = [ln for ln in err.strip().splitlines() if not re.match(r"^\[\d\d:\d\d:\d\d\] ", ln)]
     assert len(lines) == 1 and "interrupted" in lines[0] and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == []   # no DIR, no .o.tmp-*, no log
+
+
+def test_bad_blas_threads_variable_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.setenv("DBSYNTH_BLAS_THREADS", "two")
+    rc, _out, err = _main(["run", "--pairs", "1", "--out", str(tmp_path / "o"), "--no-cache"])
+    assert rc == 2 and err.strip().splitlines()[-1].startswith("error: DBSYNTH_BLAS_THREADS='two': expected an "
+                                                               "integer"), err
+    assert "Traceback" not in err and not (tmp_path / "o").exists()
