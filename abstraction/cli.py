@@ -233,6 +233,7 @@ def _guard(fn):
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
             typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+            _SAID["interrupted"] = True
             raise typer.Exit(code=130) from None
         except Interrupted as exc:
             typer.echo(f"error: {exc}; nothing was written", err=True)
@@ -654,6 +655,7 @@ def _version() -> str:
 # into SIGUSR1 for the child (which raises KeyboardInterrupt for it: the usual one line, exit 130, staging
 # removed), forwards SIGTERM and SIGHUP, and exits with the child's status.
 _SUPERVISED = "DBSYNTH_SUPERVISED"
+_SAID: dict = {}   # whether the interrupted line was printed (by the command wrapper)
 
 
 def _needs_supervisor(argv: list[str]) -> bool:
@@ -678,18 +680,32 @@ def _supervise(argv: list[str]) -> int:
         except Exception:  # pragma: no cover - not Linux
             pass
 
-    child = subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv], env={**os.environ, _SUPERVISED: "1"},
-                             preexec_fn=_die_with_parent)
+    started: list = []      # the child, once it exists
+    early: list[int] = []   # signals that arrived before it did
 
-    def forward(signum, _frame):
+    def send(signum):
         try:
-            child.send_signal(signal.SIGUSR1 if signum == signal.SIGINT else signum)
+            started[0].send_signal(signal.SIGUSR1 if signum == signal.SIGINT else signum)
         except ProcessLookupError:  # pragma: no cover - it has just exited
             pass
 
+    def forward(signum, _frame):
+        if started:
+            send(signum)
+        else:
+            early.append(signum)
+
+    # the handlers first: a Ctrl-C while the child starts must not become this process's traceback
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, forward)
-    rc = child.wait()
+    started.append(subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv],
+                                    env={**os.environ, _SUPERVISED: "1"}, preexec_fn=_die_with_parent))
+    for signum in early:
+        send(signum)
+    rc = started[0].wait()
+    if rc == -signal.SIGUSR1:   # the Ctrl-C came before the child's handler existed: it had done nothing yet
+        typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+        return 128 + signal.SIGINT
     return 128 - rc if rc < 0 else rc
 
 
@@ -732,6 +748,10 @@ def main() -> None:  # console-script entry point
     except KeyboardInterrupt:
         typer.echo("error: interrupted (SIGINT)", err=True)
         rc = 130
+    else:
+        if rc == 130 and not _SAID.get("interrupted"):
+            # typer turns a KeyboardInterrupt while it parses the arguments into a silent Exit(130)
+            typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 
