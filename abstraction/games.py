@@ -323,6 +323,14 @@ def _mask(m, S, what):
     return m
 
 
+def _automaton_safe(abs_, automaton, safe, who: str, kind: str, what: str, use: str) -> np.ndarray:
+    """The product games' common entry: ``automaton`` must be of ``kind``; the safe mask (default all)."""
+    if automaton.kind != kind:
+        raise UserError(f"{who}: needs {what} (kind {kind!r}), got {automaton.kind!r} — use {use}")
+    S = abs_.n_states
+    return np.ones(S, bool) if safe is None else _mask(safe, S, "safe")
+
+
 def _key(abs_, kind, *parts) -> str:
     """Content hash of the abstraction's key, the kind and every mask/table the game used."""
     h = hashlib.sha256(abs_.key.encode() + kind.encode())
@@ -415,10 +423,7 @@ def solve_buchi(abs_: Abstraction, automaton: Automaton, labels: Labelling, safe
     """The product game with a deterministic (generalized) Büchi automaton, inside ``safe`` (default: all)."""
     t0 = time.perf_counter()
     S = abs_.n_states
-    if automaton.kind != "dba":
-        raise UserError(f"solve_buchi: needs a Büchi automaton (kind 'dba'), got {automaton.kind!r} — use solve_ltl "
-                        "for a DFA")
-    B = np.ones(S, bool) if safe is None else _mask(safe, S, "safe")
+    B = _automaton_safe(abs_, automaton, safe, "solve_buchi", "dba", "a Büchi automaton", "solve_ltl for a DFA")
     prod = _Product(abs_, automaton, labels, allowed)
     Q = prod.Q
     F = np.repeat(automaton.accepting[:, None, :], S, axis=1).reshape(automaton.accepting.shape[0], S * Q)
@@ -439,10 +444,7 @@ def solve_ltl(abs_: Abstraction, automaton: Automaton, labels: Labelling, safe: 
 
     t0 = time.perf_counter()
     S = abs_.n_states
-    if automaton.kind != "dfa":
-        raise UserError(f"solve_ltl: needs a DFA (kind 'dfa'), got {automaton.kind!r} — use solve_buchi for a Büchi "
-                        "automaton")
-    B = np.ones(S, bool) if safe is None else _mask(safe, S, "safe")
+    B = _automaton_safe(abs_, automaton, safe, "solve_ltl", "dfa", "a DFA", "solve_buchi for a Büchi automaton")
     inv = solve_safety(abs_, B, allowed=allowed, engine="numba")
     prod = _Product(abs_, automaton, labels, allowed)
     Q = prod.Q
@@ -544,10 +546,8 @@ def solve_parity(abs_: Abstraction, automaton: Automaton, labels: Labelling, saf
     """
     t0 = time.perf_counter()
     S = abs_.n_states
-    if automaton.kind != "dpa":
-        raise UserError(f"solve_parity: needs a parity automaton (kind 'dpa'), got {automaton.kind!r} — use "
+    B = _automaton_safe(abs_, automaton, safe, "solve_parity", "dpa", "a parity automaton",
                         "solve_buchi for a Büchi automaton, solve_ltl for a DFA")
-    B = np.ones(S, bool) if safe is None else _mask(safe, S, "safe")
     prod = _Product(abs_, automaton, labels, allowed)
     Q = prod.Q
     prio = automaton.priorities

@@ -287,10 +287,18 @@ def _rank_moves(ab, rank: np.ndarray, choice: np.ndarray):
     lo, hi = np.where(ok[:, None], lo, 0), np.where(ok[:, None], hi, 0)
     vol = np.prod(hi - lo + 1, axis=1)
     shape = ab.states.shape
+    tables: dict = {}
+
+    def below(t):   # the table of the ranked cells of rank < t (rank ≤ L is rank < L + 1: built once each)
+        if t not in tables:
+            tables[t] = _Table((rank >= 0) & (rank < t), shape)
+        return tables[t]
+
     for L in np.unique(rank[xs]):
         sel = np.flatnonzero(rank[xs] == L)
-        lower = _Table((rank >= 0) & (rank < L), shape).count(lo[sel], hi[sel]) == vol[sel]
-        within = _Table((rank >= 0) & (rank <= L), shape).count(lo[sel], hi[sel]) == vol[sel]
+        lower = below(L).count(lo[sel], hi[sel]) == vol[sel]
+        within = below(L + 1).count(lo[sel], hi[sel]) == vol[sel]
+        tables.pop(L, None)     # the next level asks for L + 1 and L + 2 only
         stay[xs[sel]] = ~lower
         bad[xs[sel]] = ~within | ~ok[sel]
     return stay, bad

@@ -363,7 +363,7 @@ def _combine_masks(parts, axes, r, inside, op):
         m = p.ball_mask_on_axes(axes, r, inside)
         if m is None:
             return None
-        out = m if out is None else op(out, m, out=out if out is not m else None)
+        out = m if out is None else op(out, m, out=out)   # each part's mask is a fresh array
     return out
 
     def __repr__(self):
@@ -461,6 +461,11 @@ def _room(sets, safe, lower, upper) -> float:
     box = BoxSet(lower, upper)
     r = [max_inradius(s & safe & box if safe is not None else s & box, lower, upper)[0] for s in sets]
     return float(min(r)) if r else float("inf")
+
+
+def _region_sets(regions: dict, safe) -> dict[str, Set]:
+    """The sets a region-naming spec (LTL, DBA/DPA) validates: each region, and B where given."""
+    return {f"region {k}": s for k, s in regions.items()} | ({} if safe is None else {"safe": safe})
 
 
 class _Typed(Spec):
@@ -652,8 +657,7 @@ class LTL(_Typed):
         return self._parsed
 
     def sets(self) -> dict[str, Set]:
-        return {f"region {k}": s for k, s in self.regions.items()} | ({} if self.safe is None else
-                                                                        {"safe": self.safe})
+        return _region_sets(self.regions, self.safe)
 
     def _needs_room(self):
         from .ltl import positive_atoms
@@ -733,8 +737,7 @@ class DBA(_Typed):
         return self._table
 
     def sets(self) -> dict[str, Set]:
-        return {f"region {k}": s for k, s in self.regions.items()} | ({} if self.safe is None else
-                                                                        {"safe": self.safe})
+        return _region_sets(self.regions, self.safe)
 
     def _needs_room(self):
         # every AP may be needed positively by some accepting cycle; deflating all of them is the safe side
