@@ -473,8 +473,9 @@ def _narrow_widths(hist: np.ndarray, total: int, quantile: float = 0.999) -> np.
     return np.maximum(np.argmax(cum >= quantile * total, axis=1), 1).astype(np.int64)
 
 
-def _scratch(n: int) -> list:
-    return [np.zeros(n, np.int64) for _ in range(4)]
+def _scratch(n: int, k: int = 4) -> list:
+    """``k`` zeroed int64 work vectors of length n (the kernels' multi, lo, hi, cur, …)."""
+    return [np.zeros(n, np.int64) for _ in range(k)]
 
 
 def _on_threads(job, T: int) -> list:
@@ -562,11 +563,11 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     rev_idx = np.empty(int(rev_ptr[-1]), itype)
 
     def fill_job(t):
-        safety_fill(*geo, alive, Z, W, lo_cur[t], lo_idx, rev_cur[t], rev_idx, *_scratch(n)[:4], cuts[t],
+        safety_fill(*geo, alive, Z, W, lo_cur[t], lo_idx, rev_cur[t], rev_idx, *_scratch(n), cuts[t],
                     cuts[t + 1])
 
     _on_threads(fill_job, T)
     del lo_cur, rev_cur
     removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, np.zeros(S, np.int32),
-                              np.empty(S, np.int64), *_scratch(n), *_scratch(n)[:2])
+                              np.empty(S, np.int64), *_scratch(n, 6))
     return alive, int(removed)
