@@ -20,7 +20,9 @@ workers are asked for it only when every worker advertises ``MEMORY`` (start the
 
 Results stream back as they finish (``as_completed``) and drive the caller's callback.  A worker that
 dies mid-task has its task rescheduled by the scheduler (``distributed.scheduler.allowed-failures``);
-a task raising an unexpected exception is retried once (``retries=1``).  A task failing with a
+a task raising an unexpected exception is retried once (``retries=1``); a task cancelled because its
+input was lost (every worker holding the scattered network died) is resubmitted with the network
+scattered again.  A task failing with a
 :class:`designer.errors.UserError` fails the whole map with that same error type and message; when
 several fail, the one of the earliest job in submission order wins (as in a serial run), so the
 pipeline's retry logic sees what it would see serially.
@@ -165,29 +167,54 @@ class DaskExecutor(Executor):
         return int(min(mem))
 
     def map(self, fn, network, design, jobs, on_result) -> dict:
+        from concurrent.futures import CancelledError
+
         from distributed import as_completed
 
         if not jobs:
             return {"executor": self.label, "tasks": 0}
         cap = self._memory_capacity()
         blob = dumps_shared((network, design))
-        shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=True)  # travels once per worker
         order = {job.key: k for k, job in enumerate(jobs)}
         futures = {}
-        for job in jobs:
+        shared = None
+        resubmitted = 0
+
+        def submit(job):
+            nonlocal shared
+            if shared is None or shared.status != "finished":
+                # a fresh key each time (hash=False): re-scattering a hashed key while the scheduler is
+                # still releasing it from an earlier map cancels the new tasks ("lost dependencies",
+                # dask/distributed#4612); broadcast: a killed worker does not take the only copy along
+                shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=False)  # once per worker
             # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
             res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
-            fut = self.client.submit(_run_task, fn, shared, job.args, key=f"dbsynth-{job.key}-{_token(blob, job)}",
-                                     resources=res, retries=1, pure=False)
+            fut = self.client.submit(_run_task, fn, shared, job.args, key=f"dbsynth-{job.key}-{_token(blob, job)}"
+                                     f"-{resubmitted}", resources=res, retries=1, pure=False)
             futures[fut] = job
+            return fut
+
+        for job in jobs:
+            submit(job)
         first_fail: tuple[int, UserError] | None = None
         try:
-            for fut in as_completed(list(futures), loop=self.client.loop):
+            pending = as_completed(list(futures), loop=self.client.loop)
+            for fut in pending:
                 job = futures.pop(fut)  # released below: the worker need not keep the result
                 k = order[job.key]
                 if first_fail is not None and k > first_fail[0]:
                     continue  # cancelled or irrelevant: an earlier job already failed
-                result = fut.result()  # an unexpected exception (a bug) re-raises here
+                try:
+                    result = fut.result()  # an unexpected exception (a bug) re-raises here
+                except CancelledError:
+                    # not cancelled by us: the scheduler lost the task's input (every worker holding the
+                    # scattered network died); scatter it again and resubmit, a bounded number of times
+                    if resubmitted >= 2 * len(jobs):
+                        raise ExecutorError(f"dask cancelled task {job.key} {resubmitted} times (workers lost)"
+                                            " — check the cluster's workers, or run with --workers 1") from None
+                    resubmitted += 1
+                    pending.add(submit(job))
+                    continue
                 fut.release()
                 if isinstance(result, _Failure):
                     first_fail = (k, result.exception())

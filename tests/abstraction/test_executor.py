@@ -217,3 +217,32 @@ def test_unreachable_scheduler_is_one_user_error():
     with pytest.raises(ExecutorError, match="cannot reach the scheduler"):
         resolve_executor("tcp://127.0.0.1:9", connect_timeout=1.0)
     assert time.perf_counter() - t0 < 15
+
+
+def _die_once(network, design, marker: str):
+    """A task that kills its own worker process the first time it runs (marker file), then succeeds."""
+    if not os.path.exists(marker):
+        Path(marker).write_text("killed")
+        os._exit(1)
+    return (os.getpid(), len(network.names), float(design.tau))
+
+
+def test_task_whose_input_died_with_its_worker_is_resubmitted(serial, tmp_path):
+    """One job: its scattered input lives on one worker only (no broadcast for one task); that worker
+    dies mid-task, so the scheduler cancels the task for lost dependencies.  The map scatters again and
+    resubmits: the run completes on the restarted/other worker instead of failing with CancelledError."""
+    from abstraction.executor import DaskExecutor
+
+    net, design, _ = serial
+    address, procs = _start_cluster(tmp_path, 2, nanny=True)
+    try:
+        with distributed.Client(address, set_as_default=False, timeout="30s") as client:
+            got = []
+            stats = DaskExecutor(client, "test").map(_die_once, net, design,
+                                                     [Job("only", (str(tmp_path / "marker"),))],
+                                                     lambda job, r: got.append((job.key, r)))
+        assert (tmp_path / "marker").read_text() == "killed"   # the first attempt really died
+        assert [k for k, _ in got] == ["only"] and got[0][1][1:] == (3, float(design.tau))
+        assert stats["tasks"] == 1
+    finally:
+        _stop(procs)
