@@ -9,10 +9,14 @@ the row; plus the source of the modules that compute the result and the versions
 casadi and numba (a code change is a miss, never a stale hit).  So re-running a network in which one
 subsystem changed (and the design of the others did not) recomputes exactly that subsystem.
 
-An entry is a directory ``ROOT/ab/<key>/`` with ``controller.npz`` (:meth:`Controller.save`, its
-own per-array sha256) and ``local.npz`` (the abstraction's post arrays, the inter-sample mask, the
-abstract spec, the stats; uncompressed — written and read at disk speed — with a sha256 per array
-and over the metadata, :mod:`abstraction.integrity`).  Why cache the abstraction too: a hit must
+An entry is a directory ``ROOT/ab/<key>/`` holding ``entry.json`` and one plain ``.npy`` file per
+array (``0000.npy``, …): the abstraction's post arrays, the inter-sample mask, the abstract spec and
+the controller, each a dataclass stored by its fields (arrays by reference, the rest in the JSON).
+``entry.json`` records, per array, its file, the sha256 of the *whole file* (header and data), the
+header's length, dtype and shape, and a sha256 over itself.  Why plain files and not one ``.npz`` (format 1): a hit reads each file once
+into the buffer that becomes the array (no zip CRC pass, no second copy) and hashes it on two
+threads, which took a 409 MiB hit of the heterogeneous benchmark from 0.74–0.88 s to the figures in
+the README; the controller's own archive (compressed, read twice to learn its class) cost 0.14 s more.  Why cache the abstraction too: a hit must
 still yield the ``Abstraction`` (simulation and the static check use it), and rebuilding it is not
 cheap next to synthesis — on the cascade, abstraction + inter-sample mask take 3–4× the fixed-point
 synthesis (s2_1: 1.3 s + 4.1 s vs 1.5 s) — while loading its arrays takes milliseconds.  The price is
@@ -35,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -48,7 +53,7 @@ from designer.errors import UserError
 
 __all__ = ["CacheError", "CacheWarning", "ResultCache", "default_cache_dir", "FORMAT"]
 
-FORMAT = 1  # bump when the layout of an entry changes
+FORMAT = 2  # bump when the layout of an entry changes (1: local.npz + controller.npz)
 
 # modules whose code determines a LocalSolution (a change in any of them changes every key)
 _CODE = ("abstraction.closedloop", "abstraction.transitions", "abstraction.synthesis", "abstraction.spec",
@@ -131,15 +136,17 @@ def _allowed_classes() -> dict:
 
     from .automata import Automaton, Labelling
     from .closedloop import LocalSolution
+    from .games import GameController
     from .grid import Grid
     from .spec import AbstractSpec
     from .specs import GameProblem, GameSpec
+    from .synthesis import Controller
     from .transitions import Abstraction
 
     # game specs (non-ReachAvoid) carry their problem: masks, tube masks, the automaton, the labels and
     # the stay/phase region (a designer.spec set, stored by its fields like everything else)
     return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec, GameSpec, GameProblem,
-                                    Automaton, Labelling, BoxSet, Ellipsoid, Polytope, Complement, Intersection,
+                                    Controller, GameController, Automaton, Labelling, BoxSet, Ellipsoid, Polytope, Complement, Intersection,
                                     Union)}
 
 
@@ -149,6 +156,8 @@ class _Unencodable(TypeError):
 
 def _encode(obj, path: str, arrays: dict, classes: dict):
     if isinstance(obj, np.ndarray):
+        if obj.dtype.hasobject:
+            raise _Unencodable(f"{path}: object array")
         arrays[path] = obj
         return {"$nd": path}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -229,28 +238,30 @@ class ResultCache:
             return None
 
     def _read(self, d: Path, key: str, network, i: int):
-        from .integrity import IntegrityError, array_digests, meta_digest
-        from .specs import load_any_controller, problem_key
+        from .integrity import IntegrityError, meta_digest
+        from .specs import problem_key
         from .synthesis import controller_key
 
-        with np.load(d / "local.npz", allow_pickle=False) as z:
-            meta = json.loads(str(z["__meta__"]))
-            arrays = {k: z[k] for k in z.files if k != "__meta__"}
-        if meta.get("sha256") != meta_digest(meta):
-            raise IntegrityError("local.npz: the metadata does not match its sha256")
+        meta = json.loads((d / "entry.json").read_text())
+        if not isinstance(meta, dict) or meta.get("sha256") != meta_digest(meta):
+            raise IntegrityError("entry.json: the metadata does not match its sha256")
         if meta.get("key") != key or meta.get("format") != FORMAT:
-            raise IntegrityError("local.npz: recorded for another key")
-        rec = meta["arrays_sha256"]
-        if set(rec) != set(arrays):
-            raise IntegrityError(f"local.npz: arrays {sorted(set(rec) ^ set(arrays))} missing or added")
-        got = array_digests(arrays)
-        for k in arrays:
-            if got[k] != rec[k]:
-                raise IntegrityError(f"local.npz: array {k!r} does not match its sha256")
-        ctrl = load_any_controller(d / "controller.npz")   # reach-avoid Controller or GameController
-        ctrl = dataclasses.replace(ctrl, stats=_decode(meta["controller_stats"], arrays, {}))
+            raise IntegrityError("entry.json: recorded for another key")
+        rec = meta["arrays"]                   # {name: [file, sha256 of the file, header bytes, dtype, shape]}
+        files = {r[0] for r in rec.values()}
+        present = {p.name for p in d.iterdir()} - {"entry.json"}
+        if present != files:
+            raise IntegrityError(f"files {sorted(present ^ files)} missing or added")
+        names = list(rec)
+        got = _map_large([(d / rec[k][0], rec[k][1:]) for k in names], int(meta["nbytes"]))
+        arrays = {}
+        for k, (a, digest) in zip(names, got):
+            if digest != rec[k][1]:
+                raise IntegrityError(f"array {k!r} ({rec[k][0]}) does not match its sha256")
+            arrays[k] = a
         classes = _allowed_classes()
         fields = {k: _decode(v, arrays, classes) for k, v in meta["local"].items()}
+        ctrl = _decode(meta["controller"], arrays, classes)
         name = network.names[i]
         loc = classes["LocalSolution"](**fields, spec=network.specs.get(name), controller=ctrl)
         game = getattr(loc.abstract_spec, "problem", None)
@@ -264,7 +275,7 @@ class ResultCache:
 
     def save(self, key: str, loc) -> bool:
         """Publish ``loc`` under ``key`` (atomic; a concurrent writer of the same key may win)."""
-        from .integrity import array_digests, meta_digest
+        from .integrity import meta_digest
 
         d = self.path(key)
         if d.is_dir():
@@ -273,21 +284,23 @@ class ResultCache:
         arrays: dict[str, np.ndarray] = {}
         try:
             body = {f.name: _encode(getattr(loc, f.name), f.name, arrays, classes)
-                    for f in dataclasses.fields(loc) if f.name not in ("spec", "controller")}
+                    for f in dataclasses.fields(loc) if f.name not in ("spec", "controller", "stats")}
             body["stats"] = _encode({k: v for k, v in loc.stats.items() if k != "cache"}, "stats", arrays, classes)
-            cstats = _encode(loc.controller.stats, "controller_stats", arrays, {})
+            ctrl = _encode(loc.controller, "controller", arrays, classes)
         except _Unencodable as exc:
             warnings.warn(f"dbsynth cache: {loc.name!r} not cached (cannot store {exc})", CacheWarning, stacklevel=2)
             return False
-        meta = {"format": FORMAT, "key": key, "name": loc.name, "local": body, "controller_stats": cstats,
-                "arrays_sha256": array_digests(arrays)}
-        meta["sha256"] = meta_digest(meta)
         tmp = None
         try:
             d.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key[:12]}-", dir=d.parent))
-            np.savez(tmp / "local.npz", __meta__=np.array(json.dumps(meta)), **arrays)
-            loc.controller.save(tmp / "controller.npz", system=loc.name, cache_key=key)
+            files = {k: f"{n:04d}.npy" for n, k in enumerate(arrays)}
+            nbytes = sum(a.nbytes for a in arrays.values())
+            digests = _map_large([(tmp / files[k], a) for k, a in arrays.items()], nbytes, _write_npy)
+            meta = {"format": FORMAT, "key": key, "name": loc.name, "local": body, "controller": ctrl,
+                    "arrays": {k: [files[k], *r] for k, r in zip(arrays, digests)}, "nbytes": nbytes}
+            meta["sha256"] = meta_digest(meta)
+            (tmp / "entry.json").write_text(json.dumps(meta))
             try:
                 os.replace(tmp, d)  # atomic publish of the whole entry
                 tmp = None
@@ -341,6 +354,56 @@ class ResultCache:
                     except OSError:
                         pass
         return len(ents)
+
+
+# ---------------------------------------------------------------------------------------------------
+# one array per plain .npy file, hashed as a whole file (header + data) while it is in memory
+def _write_npy(item) -> list:
+    """Write ``a`` to ``path`` as a version-1.0 ``.npy`` file; returns ``[sha256 of the file, header
+    length, dtype, shape]`` for ``entry.json``."""
+    path, a = item
+    c = np.ascontiguousarray(a)
+    hdr = io.BytesIO()
+    np.lib.format.write_array_header_1_0(hdr, np.lib.format.header_data_from_array_1_0(c))
+    data = c.reshape(-1).view(np.uint8) if c.size else b""
+    h = hashlib.sha256(hdr.getvalue())
+    h.update(data)
+    with open(path, "wb") as fh:
+        fh.write(hdr.getvalue())
+        fh.write(data)
+    return [h.hexdigest(), len(hdr.getvalue()), c.dtype.str, list(c.shape)]
+
+
+def _read_npy(item) -> tuple[np.ndarray, str]:
+    """The array of a ``.npy`` file written by :func:`_write_npy` and the file's sha256: one read into
+    the buffer the array views.  The header is not parsed (``ast.literal_eval``, ≈ 80 µs a file):
+    its bytes are under the file's digest, and what it says is recorded in ``entry.json``."""
+    path, (_, offset, dtype, shape) = item
+    buf = np.fromfile(path, np.uint8)
+    digest = hashlib.sha256(buf).hexdigest()      # releases the GIL: two files hash at once
+    dtype = np.dtype(dtype)
+    if dtype.hasobject or offset % 64:
+        raise ValueError(f"{path.name}: recorded dtype {dtype} / header length {offset}")
+    data = buf[offset:]
+    if data.size != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize:
+        raise ValueError(f"{path.name}: {data.size} data bytes for shape {shape} of {dtype}")
+    return data.view(dtype).reshape(shape), digest
+
+
+_POOL = None
+
+
+def _map_large(items: list, nbytes: int, fn=_read_npy) -> list:
+    """``[fn(x) for x in items]``, on two threads when the entry is large (file reads, sha256 and
+    writes release the GIL)."""
+    global _POOL
+    if nbytes < 1 << 20 or len(items) < 2:
+        return [fn(x) for x in items]
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(2, thread_name_prefix="dbsynth-cache")
+    return list(_POOL.map(fn, items))
 
 
 def _one_line(exc: BaseException) -> str:

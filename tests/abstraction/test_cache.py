@@ -73,37 +73,45 @@ def test_one_changed_subsystem_is_exactly_one_miss(filled):
     assert got.distinct[1].spec is net2.specs["r1"] and got.distinct[1].stats["cache"] == "miss"
 
 
+def _entry_files(entry: Path) -> tuple[dict, dict]:
+    """The entry's metadata and ``{array name: file}``."""
+    meta = json.loads((entry / "entry.json").read_text())
+    return meta, {k: entry / r[0] for k, r in meta["arrays"].items()}
+
+
+def _flip(p: Path) -> None:
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))
+
+
 def _corrupt(entry: Path, how: str) -> None:
-    if how == "flip-local":
-        p = entry / "local.npz"
-        b = bytearray(p.read_bytes())
-        b[len(b) // 2] ^= 0xFF
-        p.write_bytes(bytes(b))
+    meta, files = _entry_files(entry)
+    largest = max(files.values(), key=lambda p: p.stat().st_size)
+    if how == "flip-array":
+        _flip(largest)
     elif how == "flip-controller":
-        p = entry / "controller.npz"
-        b = bytearray(p.read_bytes())
-        b[len(b) // 2] ^= 0xFF
-        p.write_bytes(bytes(b))
+        _flip(files["controller.choice"])
+    elif how == "flip-header":                   # the .npy header (shape/dtype) is under the digest too
+        b = bytearray(largest.read_bytes())
+        i = b.index(b"'shape': (") + len("'shape': (")
+        b[i] = ord("9") if b[i] != ord("9") else ord("8")
+        largest.write_bytes(bytes(b))
     elif how == "truncated":
-        p = entry / "local.npz"
-        p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
-    elif how == "missing-controller":
-        (entry / "controller.npz").unlink()
-    elif how == "edited-array-resigned-file":   # an array edited, the npz rewritten: its digest catches it
-        p = entry / "local.npz"
-        with np.load(p) as z:
-            d = {k: z[k] for k in z.files}
-        k = next(k for k in d if k.endswith("allowed"))
-        d[k] = ~d[k]
-        np.savez(p, **d)
+        largest.write_bytes(largest.read_bytes()[: largest.stat().st_size // 3])
+    elif how == "missing-array":
+        files["controller.choice"].unlink()
+    elif how == "added-file":
+        np.save(entry / "extra.npy", np.zeros(3))
+    elif how == "edited-array-resaved":          # an array edited and written back as a valid .npy file
+        k = next(k for k in files if k.endswith("allowed"))
+        np.save(files[k], ~np.load(files[k]))
     elif how == "meta-edited":                    # metadata changed without its digest
-        p = entry / "local.npz"
-        with np.load(p) as z:
-            d = {k: z[k] for k in z.files}
-        meta = json.loads(str(d["__meta__"]))
         meta["local"]["epsilon"] = meta["local"]["epsilon"] * 0.5
-        d["__meta__"] = np.array(json.dumps(meta))
-        np.savez(p, **d)
+        (entry / "entry.json").write_text(json.dumps(meta))
+    elif how == "meta-truncated":
+        p = entry / "entry.json"
+        p.write_text(p.read_text()[:100])
     elif how == "other-entry":                    # a complete, valid entry filed under the wrong key
         other = next(e for e in entry.parent.parent.glob("*/*") if e != entry)
         shutil.rmtree(entry)
@@ -112,8 +120,8 @@ def _corrupt(entry: Path, how: str) -> None:
         raise AssertionError(how)
 
 
-KINDS = ["flip-local", "flip-controller", "truncated", "missing-controller", "edited-array-resigned-file",
-         "meta-edited", "other-entry"]
+KINDS = ["flip-array", "flip-controller", "flip-header", "truncated", "missing-array", "added-file",
+         "edited-array-resaved", "meta-edited", "meta-truncated", "other-entry"]
 
 
 @pytest.mark.parametrize("how", KINDS)
@@ -138,7 +146,7 @@ def test_corrupt_entry_is_recomputed(filled, tmp_path):
     net, design, store, first, *_ = filled
     copy = ResultCache(tmp_path / "c")
     shutil.copytree(store.root, copy.root)
-    _corrupt(copy.path(entry_key(net, design, design.distinct_rows()[2])), "flip-local")
+    _corrupt(copy.path(entry_key(net, design, design.distinct_rows()[2])), "flip-array")
     with pytest.warns(CacheWarning):
         got = synthesize_network(net, design, cache=copy)
     assert got.stats["cache"]["hits"] == 2 and got.stats["cache"]["misses"] == 1

@@ -108,11 +108,11 @@ def test_corrupt_game_entry_is_discarded_and_recomputed(solved, tmp_path):
                  if getattr(first.locals[i].abstract_spec, "problem", None) is not None]
     i = game_rows[0]
     d = store.path(store.key(net, design, i))
-    with np.load(d / "local.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    name = next(k for k in arrays if ".problem." in k and "masks" in k)
-    arrays[name] = ~arrays[name]
-    np.savez(d / "local.npz", **arrays)
+    import json
+
+    files = {k: d / r[0] for k, r in json.loads((d / "entry.json").read_text())["arrays"].items()}
+    name = next(k for k in files if ".problem." in k and "masks" in k)
+    np.save(files[name], ~np.load(files[name]))
     with pytest.warns(CacheWarning, match="corrupt"):
         again = synthesize_network(net, design, cache=store)
     assert again.stats["cache"]["misses"] == 1
