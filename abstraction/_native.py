@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import contextlib
 import hashlib
 import json
 import os
@@ -56,9 +57,14 @@ def native_enabled() -> bool:
     return os.environ.get("DBSYNTH_NATIVE", "1") != "0"
 
 
+_THREAD_CAP: list[int] = []   # innermost limit_threads() first
+
+
 def num_threads() -> int:
-    """Threads for the kernels: numba's setting when numba is loaded (``numba.set_num_threads``), else
-    ``$NUMBA_NUM_THREADS`` or the CPUs this process may run on."""
+    """Threads for the kernels: the innermost :func:`limit_threads`, else numba's setting when numba is
+    loaded (``numba.set_num_threads``), else ``$NUMBA_NUM_THREADS`` or the CPUs this process may run on."""
+    if _THREAD_CAP:
+        return _THREAD_CAP[0]
     if "numba" in sys.modules:
         import numba
 
@@ -70,6 +76,19 @@ def num_threads() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def limit_threads(n: int):
+    """Run the kernels on at most ``n`` threads inside the block (process-wide; nests).  A Dask task
+    runs under ``limit_threads(1)``: its worker is one of N processes sharing the cores, and kernels
+    spreading over every core from each of them oversubscribed the machine — on the heterogeneous
+    benchmark two such workers spent 3.2× the serial abstraction time and 1.5× its synthesis time."""
+    _THREAD_CAP.insert(0, max(1, int(n)))
+    try:
+        yield
+    finally:
+        _THREAD_CAP.pop(0)
 
 
 # --- llvmlite, once per process ----------------------------------------------------------------------

@@ -128,13 +128,130 @@ class _Failure:
         return exc
 
 
-def _run_task(fn: Callable, shared: bytes, args: tuple):
-    """What a worker runs: the job on the shared (network, design); user errors come back as data."""
+class _Spilled:
+    """A task's result whose large buffers wait in a file on this machine's shared memory (tmpfs):
+    the pickle stream with its buffers out of band (protocol 5), and where each buffer lies in the file.
+
+    Why: Dask ships a result over its TCP comm (serialize, frames, copy, deserialize) at a few hundred
+    MB/s on loopback — 16 results of the heterogeneous benchmark (437 MiB) took 1.3–1.6 s of a 4.3–4.8 s
+    map, on the same two cores as the work.  A file in ``/dev/shm`` is one memcpy on the worker and a
+    copy-on-write ``mmap`` on the client (no copy until written).  Only for workers that see the
+    client's spool directory with its random token (same machine and namespace: a LocalCluster, or
+    ``dask worker`` processes beside the client); any other worker returns its result through Dask."""
+
+    def __init__(self, path: str, data: bytes, spans: list[tuple[int, int]]):
+        self.path, self.data, self.spans = path, data, spans
+
+    def load(self):
+        import mmap
+        import os
+
+        with open(self.path, "rb") as fh:
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)   # private: arrays stay writable
+        os.unlink(self.path)                      # the mapping keeps the pages; nothing left behind
+        view = memoryview(mm)
+        return pickle.loads(self.data, buffers=[view[a:a + n] for a, n in self.spans])
+
+
+def _spill(result, spool: tuple[str, str]):
+    """``result`` as a :class:`_Spilled` in the spool directory, or itself when small, unpicklable out
+    of band, when this worker does not see the client's spool (another machine: the token file is
+    absent or different) or when the tmpfs lacks room (then Dask's comm carries it as before)."""
+    import os
+    import shutil
+    import uuid
+
+    spool, token = spool
+    try:
+        with open(os.path.join(spool, "token")) as fh:
+            if fh.read() != token:
+                return result
+    except OSError:
+        return result
+    buffers: list = []
+    try:
+        data = pickle.dumps(result, protocol=5,
+                            buffer_callback=lambda b: b.raw().nbytes < 1 << 16 or buffers.append(b))
+    except Exception:  # noqa: BLE001 - whatever pickle refuses, Dask's own serializers may carry
+        return result
+    total = sum(b.raw().nbytes for b in buffers)
+    if total < 1 << 20:
+        return result
+    try:
+        if shutil.disk_usage(spool).free < 2 * total + (64 << 20):
+            return result
+        path = os.path.join(spool, f"{uuid.uuid4().hex}.buf")
+        spans, pos = [], 0
+        with open(path, "wb") as fh:
+            for b in buffers:
+                raw = b.raw()
+                pad = -pos % 64                    # 64-byte aligned buffers, as numpy allocates them
+                fh.write(b"\0" * pad)
+                pos += pad
+                fh.write(raw)
+                spans.append((pos, raw.nbytes))
+                pos += raw.nbytes
+    except OSError:                                # the spool went away (map cancelled) or filled up
+        return result
+    return _Spilled(path, data, spans)
+
+
+def _spool_dir() -> tuple[str, str] | None:
+    """A fresh private directory on this machine's tmpfs (``/dev/shm``) holding a random token, and
+    the token; None without a tmpfs.  Spools left by a client that died (its pid is in the name) are
+    removed first: tmpfs files hold memory until deleted."""
+    import os
+    import shutil
+    import tempfile
+
+    if not os.path.isdir("/dev/shm") or not os.access("/dev/shm", os.W_OK | os.X_OK):
+        return None
+    try:
+        for old in os.listdir("/dev/shm"):
+            parts = old.split("-")
+            if old.startswith("dbsynth-spool-") and len(parts) == 4 and parts[2].isdigit():
+                if not _alive(int(parts[2])) and os.path.isfile(os.path.join("/dev/shm", old, "token")):
+                    shutil.rmtree(os.path.join("/dev/shm", old), ignore_errors=True)
+        d = tempfile.mkdtemp(prefix=f"dbsynth-spool-{os.getpid()}-", dir="/dev/shm")
+        token = os.urandom(16).hex()
+        with open(os.path.join(d, "token"), "w") as fh:
+            fh.write(token)
+        return d, token
+    except OSError:
+        return None
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # someone else's process
+        return True
+    return True
+
+
+def _run_task(fn: Callable, shared: bytes, args: tuple, spool: tuple[str, str] | None = None):
+    """What a worker runs: the job on the shared (network, design); user errors come back as data;
+    with ``spool`` (the client's spool directory and token) a large result comes back as a
+    :class:`_Spilled` when this worker shares the client's machine.
+
+    One core per task thread, the dask convention (its nanny sets ``OMP_NUM_THREADS=1``): the compiled
+    kernels and BLAS run on one thread (:func:`abstraction._native.limit_threads`), since the worker's
+    siblings hold the other cores."""
+    from threadpoolctl import threadpool_limits
+
+    from ._native import limit_threads
+
     network, design = loads_shared(shared)
     try:
-        return fn(network, design, *args)
+        with limit_threads(1), threadpool_limits(limits=1, user_api="blas"):
+            result = fn(network, design, *args)
     except UserError as exc:
         return _Failure(exc)
+    return result if spool is None else _spill(result, spool)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -179,6 +296,8 @@ class DaskExecutor(Executor):
         futures = {}
         shared = None
         resubmitted = 0
+        spool = _spool_dir()
+        spilled = 0
 
         def submit(job):
             nonlocal shared
@@ -189,7 +308,7 @@ class DaskExecutor(Executor):
                 shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=False)  # once per worker
             # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
             res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
-            fut = self.client.submit(_run_task, fn, shared, job.args, key=f"dbsynth-{job.key}-{_token(blob, job)}"
+            fut = self.client.submit(_run_task, fn, shared, job.args, spool, key=f"dbsynth-{job.key}-{_token(blob, job)}"
                                      f"-{resubmitted}", resources=res, retries=1, pure=False)
             futures[fut] = job
             return fut
@@ -216,6 +335,9 @@ class DaskExecutor(Executor):
                     pending.add(submit(job))
                     continue
                 fut.release()
+                if isinstance(result, _Spilled):
+                    result = result.load()
+                    spilled += 1
                 if isinstance(result, _Failure):
                     first_fail = (k, result.exception())
                     later = [f for f, j in futures.items() if order[j.key] > k]
@@ -226,9 +348,13 @@ class DaskExecutor(Executor):
         finally:
             if futures:
                 self.client.cancel(list(futures))
+            if spool is not None:
+                import shutil
+
+                shutil.rmtree(spool[0], ignore_errors=True)   # the token, results of cancelled tasks
         if first_fail is not None:
             raise first_fail[1]
-        return {"executor": self.label, "tasks": len(jobs),
+        return {"executor": self.label, "tasks": len(jobs), "spilled": spilled,
                 "memory_resource": "MEMORY" if cap is not None else "none (workers advertise no MEMORY resource)"}
 
     def close(self) -> None:

@@ -105,6 +105,10 @@ def test_local_cluster_gives_the_serial_controllers(serial, local_client):
     got = synthesize_network(net, design, executor=local_client, progress=lambda s, k, n: seen.append((s, k, n)))
     _same(ref, got)
     assert got.stats["tasks"] == 3 and got.stats["memory_resource"] == "MEMORY"
+    # the workers share this machine: every (≥ 1 MiB) result came back through the tmpfs spool, which
+    # is gone after the map
+    assert got.stats["spilled"] == 3
+    assert not [d for d in os.listdir("/dev/shm") if d.startswith(f"dbsynth-spool-{os.getpid()}-")]
     done = [(s, k, n) for s, k, n in seen if n]
     assert [k for _, k, _ in done] == [0, 1, 2] and all(n == 3 for *_, n in done)   # streamed, counted
     assert {s.split()[1] for s, _, _ in done} == {"r0", "r1", "r2"}
@@ -246,3 +250,73 @@ def test_task_whose_input_died_with_its_worker_is_resubmitted(serial, tmp_path):
         assert stats["tasks"] == 1
     finally:
         _stop(procs)
+
+
+# ---------------------------------------------------------------------------------------------------
+# results through the tmpfs spool (executor._Spilled)
+@pytest.fixture
+def spool():
+    import shutil
+
+    from abstraction.executor import _spool_dir
+
+    got = _spool_dir()
+    if got is None:
+        pytest.skip("no writable /dev/shm")
+    yield got
+    shutil.rmtree(got[0], ignore_errors=True)
+
+
+def test_spilled_result_round_trips_writable_and_leaves_nothing(spool):
+    from abstraction.executor import _spill, _Spilled
+
+    rng = np.random.default_rng(1)
+    obj = {"lo": rng.integers(-99, 99, (3000, 24, 2)).astype(np.int16), "valid": rng.random((3000, 24)) < 0.5,
+           "f": np.asfortranarray(rng.random((400, 300))), "small": np.arange(3), "name": "r0", "t": (1.5, None)}
+    sp = _spill(obj, spool)
+    assert isinstance(sp, _Spilled) and len(sp.data) < 1 << 16       # the arrays travel out of band
+    got = sp.load()
+    assert sorted(os.listdir(spool[0])) == ["token"]                # the file is unlinked once mapped
+    for k in ("lo", "valid", "f", "small"):
+        assert got[k].dtype == obj[k].dtype and np.array_equal(got[k], obj[k]), k
+    assert got["f"].flags.f_contiguous and got["name"] == "r0" and got["t"] == (1.5, None)
+    got["lo"][0, 0, 0] += 1                                          # copy-on-write: writable, private
+    assert got["lo"][0, 0, 0] == obj["lo"][0, 0, 0] + 1
+
+
+def test_spill_falls_back_to_dask_when_it_cannot_share(spool, monkeypatch, tmp_path):
+    import shutil as _shutil
+    from collections import namedtuple
+
+    from abstraction.executor import _spill
+
+    big = {"a": np.zeros(1 << 18)}                                    # 2 MiB
+    assert _spill({"a": np.zeros(10)}, spool)["a"].size == 10          # small: as it is
+    assert _spill(big, (spool[0], "0" * 32)) is big                    # another machine: token differs
+    assert _spill(big, (str(tmp_path / "absent"), spool[1])) is big    # no spool there at all
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(_shutil, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 1 << 20))
+    assert _spill(big, spool) is big                                   # tmpfs without room
+    assert sorted(os.listdir(spool[0])) == ["token"]
+
+
+def test_spools_of_dead_clients_are_removed(spool):
+    import shutil
+
+    from abstraction.executor import _spool_dir
+
+    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(p.stdout)                                               # exited: its pid is free
+    stale = f"/dev/shm/dbsynth-spool-{dead}-abcd1234"
+    foreign = f"/dev/shm/dbsynth-spool-{dead}-notours00"                # no token: not ours, kept
+    os.makedirs(stale)
+    Path(stale, "token").write_text("x")
+    Path(stale, "r.buf").write_bytes(b"\0" * 4096)
+    os.makedirs(foreign)
+    try:
+        again = _spool_dir()
+        assert not os.path.exists(stale) and os.path.isdir(foreign) and os.path.isdir(spool[0])
+        shutil.rmtree(again[0])
+    finally:
+        shutil.rmtree(stale, ignore_errors=True)
+        shutil.rmtree(foreign, ignore_errors=True)
