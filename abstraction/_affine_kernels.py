@@ -39,13 +39,11 @@ ball form) return ``None`` and the caller keeps numpy.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
-import inspect
 
 import numpy as np
 
-from ._native import NativeKernel, num_threads
+from ._native import NativeKernel, code_key, num_threads
 
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
@@ -209,7 +207,7 @@ def _count_py(s0, s1, shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, 
 
 def _kernel(py, ret: str = "v") -> NativeKernel:
     """The compiled form of ``py`` (object code cached by its source text)."""
-    key = hashlib.sha256(inspect.getsource(py).encode()).hexdigest()
+    key = code_key(py)
 
     def factory():
         if not HAVE_NUMBA:  # pragma: no cover - the pure-Python kernel

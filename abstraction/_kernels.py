@@ -33,13 +33,11 @@ it with :mod:`ctypes` and never imports numba (numba compiles on a cache miss).
 # ruff: noqa: F821 - the kernels call _source_slice/_pair_box, module globals bound by _jit_helpers
 from __future__ import annotations
 
-import hashlib
 import importlib.util
-import inspect
 
 import numpy as np
 
-from ._native import NativeKernel, num_threads
+from ._native import NativeKernel, code_key, num_threads
 
 # numba is imported only to compile a kernel on a cache miss (or to call it when its object code cannot
 # be loaded): a process that finds the kernels in the cache never imports it (see abstraction._native)
@@ -55,6 +53,31 @@ def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
     for k in range(shape.size - 1, -1, -1):
         multi[k] = r % shape[k]
         r //= shape[k]
+    sl = 0
+    for j in range(dep_axes.size):
+        sl += multi[dep_axes[j]] * slice_strides[j]
+    return sl
+
+
+def _scan_slice_py(s, s_begin, shape, dep_axes, slice_strides, multi):
+    """:func:`_source_slice_py` for a scan ``s = s_begin, s_begin + 1, …`` that calls it for every s:
+    the first call unravels, the others advance ``multi`` by one in C order (no integer division: the
+    four divisions per state of a 2-D unravel were a fifth of the safety alive pass)."""
+    if s == s_begin:
+        r = s
+        for k in range(shape.size - 1, -1, -1):
+            multi[k] = r % shape[k]
+            r //= shape[k]
+    else:
+        k = shape.size - 1
+        while k > 0:
+            multi[k] += 1
+            if multi[k] < shape[k]:
+                break
+            multi[k] = 0
+            k -= 1
+        if k == 0:
+            multi[0] += 1
     sl = 0
     for j in range(dep_axes.size):
         sl += multi[dep_axes[j]] * slice_strides[j]
@@ -85,9 +108,11 @@ def _jit_helpers():
             jit = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
             g["_source_slice"] = jit(_source_slice_py)
             g["_pair_box"] = jit(_pair_box_py)
+            g["_scan_slice"] = jit(_scan_slice_py)
         else:  # pragma: no cover
             g["_source_slice"] = _source_slice_py
             g["_pair_box"] = _pair_box_py
+            g["_scan_slice"] = _scan_slice_py
     return g["_source_slice"]
 
 
@@ -198,8 +223,7 @@ def _strides(shape) -> np.ndarray:
 
 def _kernel(py, ret: str = "v") -> NativeKernel:
     """The compiled form of the pure-Python kernel ``py`` (object code cached by its source text)."""
-    key = hashlib.sha256((inspect.getsource(_source_slice_py) + inspect.getsource(_pair_box_py)
-                          + inspect.getsource(py)).encode()).hexdigest()
+    key = code_key(_source_slice_py, _scan_slice_py, _pair_box_py, py)
 
     def factory():
         if not HAVE_NUMBA:  # pragma: no cover
@@ -273,9 +297,9 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
     M = alive.shape[1]
     wide = 0
     for s in range(s_begin, s_end):
+        sl = _scan_slice(s, s_begin, shape, dep_axes, slice_strides, multi)
         if not Z[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
             if not valid[sl, u] or (has_allowed and not allowed[s, u]):
                 continue
@@ -341,9 +365,9 @@ def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
     n = shape.size
     M = alive.shape[1]
     for s in range(s_begin, s_end):
+        sl = _scan_slice(s, s_begin, shape, dep_axes, slice_strides, multi)
         if not Z[s]:
             continue
-        sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
         for u in range(M):
             if not alive[s, u]:
                 continue
@@ -457,7 +481,23 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
     return qt
 
 
+def _pack_rows_py(alive, packed, choice):
+    """Per row of the bool ``alive (S, M)``: its bits into ``packed (S, ⌈M/8⌉)`` (zeroed; np.packbits'
+    order, column 0 in bit 7) and its first True column into ``choice`` (−1 for none) — one pass, where
+    numpy's packbits + argmax took 6 ms for 641,601 × 2 and 17 ms for 10⁶ × 4."""
+    S, M = alive.shape
+    for s in range(S):
+        first = -1
+        for u in range(M):
+            if alive[s, u]:
+                if first < 0:
+                    first = u
+                packed[s, u >> 3] |= np.uint8(128 >> (u & 7))
+        choice[s] = first
+
+
 width_hist = _kernel(_width_hist_py)
+pack_rows = _kernel(_pack_rows_py)
 safety_alive = _kernel(_safety_alive_py, ret="i")
 safety_fill = _kernel(_safety_fill_py)
 safety_worklist = _kernel(_safety_worklist_py, ret="i")

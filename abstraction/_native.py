@@ -23,9 +23,9 @@ dispatcher, which gives the same results (it is the same compiled code).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
-import contextlib
 import hashlib
 import json
 import os
@@ -273,6 +273,42 @@ def _shared_library(ll, ir: str, undefined: list[str], path: Path) -> bytes | No
             return so.read_bytes() if r.returncode == 0 else None
     except Exception:
         return None
+
+
+def _const_repr(c) -> str:
+    """repr of a code constant, set members sorted (string hashing, hence set order, varies per process)."""
+    if isinstance(c, (frozenset, set)):
+        return "{" + ",".join(sorted(_const_repr(x) for x in c)) + "}"
+    if isinstance(c, tuple):
+        return "(" + ",".join(_const_repr(x) for x in c) + ")"
+    return f"{type(c).__name__}:{c!r}"
+
+
+def code_key(*funcs) -> str:
+    """A sha256 over what the Python functions ``funcs`` compute: bytecode, constants (nested code
+    recursively), names, argument layout and defaults — not their line numbers.  The kernels' object
+    code is cached by it.  Why not their source text (``inspect.getsource``): tokenizing a module to
+    find each function cost 28 ms at the first kernel call of every process (15 look-ups), 40 % of
+    the converter's safety synthesis in a fresh process.  Why not ``marshal.dumps``: its output
+    depends on reference counts (not reproducible across processes).  Deterministic for one Python
+    version; another version is a different key (a recompilation, never a stale object)."""
+    h = hashlib.sha256()
+
+    def feed(co) -> None:
+        h.update(co.co_code)
+        h.update(repr((co.co_names, co.co_varnames, co.co_freevars, co.co_cellvars, co.co_argcount,
+                       co.co_kwonlyargcount, co.co_flags)).encode())
+        for c in co.co_consts:
+            if hasattr(c, "co_code"):
+                feed(c)
+            else:
+                h.update(_const_repr(c).encode())
+
+    for f in funcs:
+        h.update(f.__qualname__.encode() + b"\0")
+        feed(f.__code__)
+        h.update(repr(f.__defaults__).encode())
+    return h.hexdigest()
 
 
 def _builder_key() -> str:

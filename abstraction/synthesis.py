@@ -268,24 +268,6 @@ def _packbits_rows(mask: np.ndarray) -> np.ndarray:
     return np.packbits(np.ascontiguousarray(mask).reshape(-1)).reshape(S, nb)
 
 
-# index of the first set bit of a byte in np.packbits' order (bit 7 is column 0); 8 for a zero byte
-_FIRST_BIT = np.array([8] + [7 - int(v).bit_length() + 1 for v in range(1, 256)], np.int32)
-
-
-def _first_true(packed: np.ndarray, M: int) -> np.ndarray:
-    """Per row of a packed ``(S, ⌈M/8⌉)`` mask the first True column (np.argmax's choice), −1 for none."""
-    if packed.shape[1] == 1:
-        idx = _FIRST_BIT[packed[:, 0]]          # 8 (≥ M) on an empty row
-    else:
-        nz = packed != 0
-        j = np.argmax(nz, axis=1)
-        idx = 8 * j.astype(np.int32) + _FIRST_BIT[packed[np.arange(packed.shape[0]), j]]
-        idx[~nz.any(axis=1)] = M
-    idx = idx.astype(np.int32)
-    idx[idx >= M] = -1
-    return idx
-
-
 def _pack(adm: np.ndarray, states: np.ndarray, S: int, M: int, into: np.ndarray | None = None) -> np.ndarray:
     out = np.zeros((S, (M + 7) // 8), np.uint8) if into is None else into
     if states.size:
@@ -358,10 +340,14 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
     Z, iters, alive, tester = _safety_core(abs_, safe, allowed, engine)
     S, M = abs_.n_states, abs_.n_inputs
     if alive is not None:
+        from ._kernels import pack_rows
+
         # the worklist leaves a removed (or never safe) state without alive pairs, so the whole
-        # table packs as it is: no (domain, inputs) copy
-        packed = _packbits_rows(alive)
-        choice = _first_true(packed, M)   # the first admissible input, −1 outside the domain
+        # table packs as it is (no (domain, inputs) copy), with the first admissible input as the
+        # choice (−1 outside the domain) in the same pass
+        packed = np.zeros((S, (M + 7) // 8), np.uint8)
+        choice = np.empty(S, np.int32)
+        pack_rows(alive, packed, choice)
     else:
         dom = np.flatnonzero(Z)
         adm = tester.inside(tester.table(Z), dom) if dom.size else np.zeros((0, abs_.n_inputs), bool)

@@ -240,13 +240,18 @@ def test_safety_worklist_lower_corner_index_matches_naive(case, quantile, thread
 @settings(max_examples=80, deadline=None)
 @given(st.integers(0, 70), st.integers(0, 40), st.floats(0, 0.7), st.integers(0, 2**31 - 1))
 def test_row_packing_and_first_input_equal_numpy(M, S, p, seed):
-    """The controllers' admissible bits and first choices (synthesis._packbits_rows / _first_true) are
-    np.packbits(axis=1) and np.argmax(axis=1) (−1 on empty rows), for every row width."""
-    from abstraction.synthesis import _first_true, _packbits_rows
+    """The controllers' admissible bits and first choices (synthesis._packbits_rows, the compiled
+    _kernels.pack_rows of the safety engine) are np.packbits(axis=1) and np.argmax(axis=1) (−1 on empty
+    rows), for every row width."""
+    from abstraction._kernels import pack_rows
+    from abstraction.synthesis import _packbits_rows
 
     M = max(M, 1)
     A = np.random.default_rng(seed).random((S, M)) < p
-    P = _packbits_rows(A)
-    np.testing.assert_array_equal(P, np.packbits(A, axis=1))
+    want_bits = np.packbits(A, axis=1)
+    np.testing.assert_array_equal(_packbits_rows(A), want_bits)
     want = np.where(A.any(axis=1), np.argmax(A, axis=1) if S else np.zeros(0, int), -1)
-    np.testing.assert_array_equal(_first_true(P, M), want)
+    P, first = np.zeros_like(want_bits), np.full(S, 7, np.int32)
+    pack_rows(A, P, first)
+    np.testing.assert_array_equal(P, want_bits)
+    np.testing.assert_array_equal(first, want)
