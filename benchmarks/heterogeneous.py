@@ -14,6 +14,7 @@ are shared) and the whole ``dbsynth run`` pipeline with ``--workers 1`` (serial,
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -30,6 +31,7 @@ TUNING = dict(tau_cap=0.3, max_inputs=41, tau_points=5, golden_steps=2)
 # compiled affine kernels the spec's own grids (4·10⁵ pairs each) take 0.06 s, less than a task's
 # scheduling and transfer, and a comparison of executors would measure Dask's overhead alone
 ETA_MAX = 0.006
+REPEAT = 3
 
 
 def network(K: int = 16, *, coupling: float = 0.2, shift: dict | None = None) -> Network:
@@ -74,19 +76,26 @@ def main(K: int = 16) -> None:
     sizes = [design.sizes[n]["pairs"] for n in design.names]
     print(f"{K} subsystems, {len(design.distinct_rows())} distinct; certify {tc:.1f} s, tune {tt:.1f} s; "
           f"{sum(sizes):.3g} (state, input) pairs in all, τ = {design.tau:.4g}")
-    times = {}
+    times: dict[str, list[float]] = {}
     keys = {}
-    for label, workers in (("1", 1), ("2 (cold: starts the LocalCluster)", 2), ("2 (warm: cluster reused)", 2)):
+    # serial and warm distributed runs interleaved, REPEAT of each (this VM's speed drifts by up to 1.8×
+    # between minutes: medians of interleaved runs compare like with like)
+    plan = [("1", 1), ("2 (cold: starts the LocalCluster)", 2)] + [("1", 1), ("2 (warm: cluster reused)", 2)] * REPEAT
+    for label, workers in plan:
         t0 = time.perf_counter()
         ctrls = synthesize_network(net, design, executor=workers)
-        times[label] = time.perf_counter() - t0
+        times.setdefault(label, []).append(time.perf_counter() - t0)
         keys[label] = [loc.controller.key for loc in ctrls.distinct]
-        print(f"synthesis stage, --workers {label}: {times[label]:.2f} s wall ({ctrls.stats['executor']})")
+        print(f"synthesis stage, --workers {label}: {times[label][-1]:.2f} s wall ({ctrls.stats['executor']}"
+              + (f", {ctrls.stats['spilled']} results through the tmpfs spool)" if workers > 1 else ")"))
     close_executors()
     assert len({tuple(v) for v in keys.values()}) == 1, "serial and distributed controllers differ"
-    base = times["1"]
-    for label in list(times)[1:]:
-        print(f"ratio --workers {label} / --workers 1: {times[label] / base:.2f} (target ≤ 0.6)")
+    med = {k: statistics.median(v) for k, v in times.items()}
+    base = med["1"]
+    print(f"medians: --workers 1 {base:.2f} s over {len(times['1'])} runs (range {min(times['1']):.2f}–"
+          f"{max(times['1']):.2f})")
+    for label in list(med)[1:]:
+        print(f"ratio --workers {label} / --workers 1 (medians): {med[label] / base:.2f} (target ≤ 0.6)")
     print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as d:
         cache = ResultCache(d)
