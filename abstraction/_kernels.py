@@ -284,7 +284,7 @@ def _width_hist_py(lo_arr, hi_arr, valid, hist, step):
 
 
 def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed,
-                     has_allowed, alive, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur, corners,
+                     has_allowed, alive, count, Z, table, pstrides, W, lo_ptr, rev_ptr, multi, lo, hi, cur, corners,
                      parity, s_begin, s_end):
     """The pairs alive in Z₀ — usable, box inside the grid, and the count of Z₀'s cells in the box, from
     the 2ⁿ corners of Z₀'s summed-area table ``table`` (zero-padded in front, strides ``pstrides``),
@@ -315,23 +315,28 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                 base += lo[k] * pstrides[k]
                 cur[k] = (hi[k] + 1 - lo[k]) * pstrides[k]   # the box's extent in the padded table
             # inclusion–exclusion over the 2ⁿ corners: corner b = base + Σ_{k ∈ b} extent_k, sign
-            # (−1)^(n − |b|); each corner from the one without b's lowest bit (corners[], parity[])
-            corners[0] = base
-            parity[0] = n & 1
-            cnt = -table[base] if n & 1 else table[base]
-            for b in range(1, 1 << n):
-                k = 0
-                while not (b >> k) & 1:
-                    k += 1
-                corners[b] = corners[b ^ (1 << k)] + cur[k]
-                parity[b] = parity[b ^ (1 << k)] ^ 1
-                if parity[b]:
-                    cnt -= table[corners[b]]
-                else:
-                    cnt += table[corners[b]]
+            # (−1)^(n − |b|); each corner from the one without b's lowest bit (corners[], parity[]);
+            # the plane, the common case, in straight-line code
+            if n == 2:
+                cnt = table[base + cur[0] + cur[1]] - table[base + cur[0]] - table[base + cur[1]] + table[base]
+            else:
+                corners[0] = base
+                parity[0] = n & 1
+                cnt = -table[base] if n & 1 else table[base]
+                for b in range(1, 1 << n):
+                    k = 0
+                    while not (b >> k) & 1:
+                        k += 1
+                    corners[b] = corners[b ^ (1 << k)] + cur[k]
+                    parity[b] = parity[b ^ (1 << k)] ^ 1
+                    if parity[b]:
+                        cnt -= table[corners[b]]
+                    else:
+                        cnt += table[corners[b]]
             if cnt != vol:
                 continue
             alive[s, u] = True
+            count[s] += 1
             cell = 0
             for k in range(n):
                 cur[k] = lo[k]
@@ -371,8 +376,18 @@ def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
         for u in range(M):
             if not alive[s, u]:
                 continue
-            _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
             p = s * M + u
+            if n == 2:
+                # the plane in straight-line code: the lower corner of a narrow box (alive pairs lie
+                # inside the grid), else the general path below
+                l0 = lo_arr[sl, u, 0] + (multi[0] if relative[0] else 0)
+                l1 = lo_arr[sl, u, 1] + (multi[1] if relative[1] else 0)
+                if (hi_arr[sl, u, 0] - lo_arr[sl, u, 0] < W[0]) and (hi_arr[sl, u, 1] - lo_arr[sl, u, 1] < W[1]):
+                    cell = l0 * strides[0] + l1
+                    lo_idx[lo_ptr[cell + 1]] = p
+                    lo_ptr[cell + 1] += 1
+                    continue
+            _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
             narrow = True
             cell = 0
             for k in range(n):
@@ -402,7 +417,8 @@ def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
 
 def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
                         lo_idx, rev_ptr, rev_idx, count, queue, multi, lo, hi, cm, wlo, cur):
-    """Predecessor counting: a state without alive pairs is removed and queued once; popping cell c
+    """Predecessor counting (``count``: each state's alive pairs, from the alive pass): a state without
+    alive pairs is removed and queued once; popping cell c
     kills every alive pair whose box contains c — the wide ones from c's reverse-edge list, the narrow
     ones among the pairs listed under a lower corner in the window ``[c − W + 1, c]`` (a narrow box that
     contains c has its lower corner there), checked against their boxes.  Returns the removed count."""
@@ -410,17 +426,12 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
     S = Z.size
     M = alive.shape[1]
     qt = 0
-    for s in range(S):
-        if Z[s]:
-            c = 0
-            for u in range(M):
-                if alive[s, u]:
-                    c += 1
-            count[s] = c
-            if c == 0:
-                Z[s] = False
-                queue[qt] = s
-                qt += 1
+    for s in range(S):             # count[s]: the alive pairs of s (the alive pass counted them)
+        if Z[s] and count[s] == 0:
+            Z[s] = False
+            queue[qt] = s
+            qt += 1
+    all_dep = dep_axes.size == n   # no translation-invariant axis: pair p's slice is its state
     qh = 0
     while qh < qt:
         c = queue[qh]
@@ -453,13 +464,16 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
                 u = p - s * M
                 if not alive[s, u]:
                     continue
-                sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
-                _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
-                inside = True
-                for k in range(n):
-                    if hi[k] < cm[k]:
-                        inside = False
-                        break
+                if n == 2 and all_dep:     # the plane, absolute boxes: straight-line, no unravel
+                    inside = hi_arr[s, u, 0] >= cm[0] and hi_arr[s, u, 1] >= cm[1]
+                else:
+                    sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
+                    _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
+                    inside = True
+                    for k in range(n):
+                        if hi[k] < cm[k]:
+                            inside = False
+                            break
                 if inside:
                     alive[s, u] = False
                     count[s] -= 1
@@ -536,18 +550,35 @@ def _thread_pointers(counts: np.ndarray):
     if counts.shape[0] == 1:                    # one thread: the serial layout, in place
         np.cumsum(counts[0], out=counts[0])     # ptr[c + 1]: the start of cell c; the fill advances it
         return counts[0], counts                # to the end of cell c, the worklist's ptr[c + 1]
-    G = counts.sum(axis=0, dtype=counts.dtype)
-    np.cumsum(G, out=G)                         # G[c + 1]: the start of cell c
-    final = np.empty_like(G)
-    final[0] = 0
-    final[1:-1] = G[2:]                         # after the fill: ptr[c + 1] = the end of cell c
-    final[-1] = G[-1]
-    before = np.zeros_like(G)                   # per cell, the entries of threads < t
-    for t in range(counts.shape[0]):
-        mine = counts[t].copy()
-        counts[t, :-1] = G[:-1] + before[1:]
-        before += mine
+    final = np.empty(counts.shape[1], counts.dtype)
+    thread_pointers(counts, final)              # one compiled pass (numpy's took 16 ms at 10⁶ cells)
     return final, counts
+
+
+def _thread_pointers_py(counts, final):
+    """:func:`_thread_pointers` for T ≥ 2 in one pass over the cells.  With G[c] the prefix sum of the
+    column totals: ``final[0] = 0``, ``final[c] = G[c + 1]`` (1 ≤ c ≤ L − 2), ``final[L − 1] = G[L − 1]``;
+    the cursor ``counts[t, c] = G[c] + Σ_{t' < t} counts[t', c + 1]`` for c ≤ L − 2 (the last column
+    is left as it is).  Column c is overwritten only after its totals are read; column c + 1 is read
+    before it is written."""
+    T, L = counts.shape
+    final[0] = 0
+    g = 0
+    for c in range(L):
+        for t in range(T):
+            g += counts[t, c]
+        if c >= 2:
+            final[c - 1] = g
+        if c <= L - 2:
+            b = 0
+            for t in range(T):
+                v = counts[t, c + 1]
+                counts[t, c] = g + b
+                b += v
+    final[L - 1] = g
+
+
+thread_pointers = _kernel(_thread_pointers_py)
 
 
 def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z,
@@ -574,6 +605,7 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     width_hist(lo_arr, hi_arr, valid, hist, max(1, lo_arr.shape[0] // (1 << 16)))
     W = _narrow_widths(hist, int(hist[0].sum()), quantile)
     alive = np.zeros((S, M), bool)
+    count = np.zeros(S, np.int32)
     table = Z.reshape(tuple(shape)).astype(np.int64 if S >= 2**31 else np.int32)
     for k in range(n):
         np.cumsum(table, axis=k, out=table)
@@ -589,7 +621,7 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     lo_ptr = np.zeros((T, S + 2), itype)
     rev_ptr = np.zeros((T, S + 2), np.int64)
     tables = (table, _strides(shape + 1), W)
-    flags = (allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None, alive, Z)
+    flags = (allowed if allowed is not None else np.ones((1, 1), bool), allowed is not None, alive, count, Z)
 
     def alive_job(t):
         return safety_alive(*geo, valid, *flags, *tables, lo_ptr[t], rev_ptr[t], *_scratch(n),
@@ -608,6 +640,6 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
 
     _on_threads(fill_job, T)
     del lo_cur, rev_cur
-    removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, np.zeros(S, np.int32),
+    removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, count,
                               np.empty(S, np.int64), *_scratch(n, 6))
     return alive, int(removed)

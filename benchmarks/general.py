@@ -151,15 +151,18 @@ def run(case: str = "dcdc") -> dict:
 
 
 def numpy_pass_s(transitions: int) -> tuple[float, float]:
-    """Wall and CPU seconds of one numpy pass (a sum) over an int32 array with one entry per transition,
-    in 4 M-entry blocks so that the measurement does not raise the peak RSS (the same yardstick as
+    """Wall and CPU seconds of one numpy pass (a sum) over an int32 array with one entry per transition
+    (the fastest of five: the strictest yardstick), in 4 M-entry blocks so that the measurement does not raise the peak RSS (the same yardstick as
     benchmarks/vehicle.py).  On a shared machine the CPU ratio is the steadier one."""
     block = np.ones(1 << 22, np.int32)
-    t, c = time.perf_counter(), time.process_time()
-    for _ in range(transitions // block.size):
-        block.sum()
-    block[: transitions % block.size].sum()
-    return time.perf_counter() - t, time.process_time() - c
+    best = (float("inf"), float("inf"))
+    for _ in range(5):   # the fastest of 5: this VM's memory speed drifts 1.5× between seconds
+        t, c = time.perf_counter(), time.process_time()
+        for _ in range(transitions // block.size):
+            block.sum()
+        block[: transitions % block.size].sum()
+        best = min(best, (time.perf_counter() - t, time.process_time() - c))
+    return best
 
 
 def _arg(name: str, default):

@@ -237,6 +237,25 @@ def test_safety_worklist_lower_corner_index_matches_naive(case, quantile, thread
     np.testing.assert_array_equal(a.admissible, b.admissible)
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 4), st.integers(2, 60), st.sampled_from([np.int32, np.int64]), st.integers(0, 2**31 - 1))
+def test_thread_pointers_kernel_equals_the_prefix_sum_formula(T, L, dtype, seed):
+    """The compiled per-thread CSR layout (_kernels.thread_pointers) is the numpy formula: final pointers
+    from the prefix sum G of the column totals, cursors G[c] + the counts of the threads before."""
+    from abstraction import _kernels
+
+    counts = np.random.default_rng(seed).integers(0, 5, (T, L)).astype(dtype)
+    G = np.cumsum(counts.sum(axis=0))
+    want_final = np.concatenate([[0], G[2:], [G[-1]]])
+    before = np.vstack([np.zeros(L, dtype), np.cumsum(counts, axis=0)[:-1]])
+    want_cur = counts.copy()
+    want_cur[:, :-1] = G[:-1] + before[:, 1:]
+    final, cur = _kernels._thread_pointers(counts)
+    np.testing.assert_array_equal(final, want_final)
+    np.testing.assert_array_equal(cur, want_cur)
+    assert final.dtype == dtype
+
+
 @settings(max_examples=80, deadline=None)
 @given(st.integers(0, 70), st.integers(0, 40), st.floats(0, 0.7), st.integers(0, 2**31 - 1))
 def test_row_packing_and_first_input_equal_numpy(M, S, p, seed):
