@@ -606,10 +606,14 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     W = _narrow_widths(hist, int(hist[0].sum()), quantile)
     alive = np.zeros((S, M), bool)
     count = np.zeros(S, np.int32)
-    table = Z.reshape(tuple(shape)).astype(np.int64 if S >= 2**31 else np.int32)
+    # the zero-padded summed-area table, built in its final buffer (no unpadded copy to pad)
+    padded = np.zeros(tuple(shape + 1), np.int64 if S >= 2**31 else np.int32)
+    inner = padded[(slice(1, None),) * n]
+    inner[...] = Z.reshape(tuple(shape))
     for k in range(n):
-        np.cumsum(table, axis=k, out=table)
-    table = np.pad(table, [(1, 0)] * n).ravel()
+        np.cumsum(inner, axis=k, out=inner)
+    table = padded.ravel()
+    del padded, inner
     itype = np.int32 if S * M < 2**31 - 1 else np.int64     # pair ids and the lower-corner pointers
     # the alive pass and the index fill run on T threads over contiguous state ranges (the kernels
     # release the GIL): each thread writes its states' rows of `alive` and counts into its own pointer
@@ -641,5 +645,5 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     _on_threads(fill_job, T)
     del lo_cur, rev_cur
     removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, count,
-                              np.empty(S, np.int64), *_scratch(n, 6))
+                              np.empty(S, np.int64 if S >= 2**31 else np.int32), *_scratch(n, 6))
     return alive, int(removed)

@@ -314,9 +314,7 @@ def code_key(*funcs) -> str:
 def _builder_key() -> str:
     """Hash of the wrapper generator: a change to it is a cache miss, never a stale object."""
     if "builder" not in _STATE:
-        import inspect
-
-        _STATE["builder"] = hashlib.sha256(inspect.getsource(_build).encode()).hexdigest()[:16]
+        _STATE["builder"] = code_key(_build)[:16]
     return _STATE["builder"]
 
 

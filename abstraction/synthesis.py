@@ -354,7 +354,8 @@ def solve_safety(abs_: Abstraction, safe: np.ndarray, *, allowed: np.ndarray | N
         choice = np.full(S, -1, np.int32)
         choice[dom] = np.argmax(adm, axis=1)
         packed = _pack(adm, dom, S, M)
-    steps = np.where(Z, 0, -1).astype(np.int32)
+    steps = np.full(S, -1, np.int32)
+    steps[Z] = 0
     key = controller_key(abs_, "safety", safe, allowed)
     return Controller("safety", abs_.name, Z, steps, choice, packed, M, key,
                       dict(abs_.params), {"seconds": time.perf_counter() - t0, "iterations": iters})
