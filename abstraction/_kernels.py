@@ -416,10 +416,11 @@ def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
 
 
 def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, hi_arr, alive, Z, W, lo_ptr,
-                        lo_idx, rev_ptr, rev_idx, count, queue, multi, lo, hi, cm, wlo, cur):
+                        lo_idx, rev_ptr, rev_idx, has_wide, count, queue, multi, lo, hi, cm, wlo, cur):
     """Predecessor counting (``count``: each state's alive pairs, from the alive pass): a state without
     alive pairs is removed and queued once; popping cell c
-    kills every alive pair whose box contains c — the wide ones from c's reverse-edge list, the narrow
+    kills every alive pair whose box contains c — the wide ones from c's reverse-edge list (read only
+    when ``has_wide``), the narrow
     ones among the pairs listed under a lower corner in the window ``[c − W + 1, c]`` (a narrow box that
     contains c has its lower corner there), checked against their boxes.  Returns the removed count."""
     n = shape.size
@@ -436,7 +437,7 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
     while qh < qt:
         c = queue[qh]
         qh += 1
-        for e in range(rev_ptr[c], rev_ptr[c + 1]):
+        for e in range(rev_ptr[c] if has_wide else 0, rev_ptr[c + 1] if has_wide else 0):
             p = rev_idx[e]
             s = p // M
             u = p - s * M
@@ -542,14 +543,37 @@ def _on_threads(job, T: int) -> list:
         return list(pool.map(job, range(T)))
 
 
+def _prefix_axes_py(a, shape):
+    """In place, the running sum of the C-order array ``a`` (flat) of ``shape`` along every axis in turn
+    — a summed-area table, or a prefix sum for one axis.  numpy's ``cumsum`` runs at ≈ 3 ns an entry
+    on any axis (its accumulate loop is generic); here the inner loop adds whole rows (contiguous)
+    except along the last axis."""
+    n = shape.size
+    for k in range(n):
+        inner = 1
+        for j in range(k + 1, n):
+            inner *= shape[j]
+        mid = shape[k]
+        outer = a.size // (mid * inner)
+        for o in range(outer):
+            base = o * mid * inner
+            for m in range(1, mid):
+                row = base + m * inner
+                for i in range(inner):
+                    a[row + i] += a[row - inner + i]
+
+
+prefix_axes = _kernel(_prefix_axes_py)
+
+
 def _thread_pointers(counts: np.ndarray):
     """Per-thread counts ``(T, S + 2)`` (cell c's at ``[t, c + 2]``) → the CSR pointers the worklist reads
     (``ptr[c]:ptr[c + 1]`` is cell c's list, as the serial fill leaves them) and, per thread, the write
     cursors for the fill (``cur[t, c + 1]``: where thread t starts writing cell c).  The cursors
     overwrite ``counts``."""
     if counts.shape[0] == 1:                    # one thread: the serial layout, in place
-        np.cumsum(counts[0], out=counts[0])     # ptr[c + 1]: the start of cell c; the fill advances it
-        return counts[0], counts                # to the end of cell c, the worklist's ptr[c + 1]
+        prefix_axes(counts[0], np.array([counts.shape[1]], np.int64))  # ptr[c + 1]: the start of cell c;
+        return counts[0], counts                # the fill advances it to the end of cell c
     final = np.empty(counts.shape[1], counts.dtype)
     thread_pointers(counts, final)              # one compiled pass (numpy's took 16 ms at 10⁶ cells)
     return final, counts
@@ -608,12 +632,10 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
     count = np.zeros(S, np.int32)
     # the zero-padded summed-area table, built in its final buffer (no unpadded copy to pad)
     padded = np.zeros(tuple(shape + 1), np.int64 if S >= 2**31 else np.int32)
-    inner = padded[(slice(1, None),) * n]
-    inner[...] = Z.reshape(tuple(shape))
-    for k in range(n):
-        np.cumsum(inner, axis=k, out=inner)
+    padded[(slice(1, None),) * n] = Z.reshape(tuple(shape))
     table = padded.ravel()
-    del padded, inner
+    prefix_axes(table, shape + 1)   # the zero rows in front stay zero
+    del padded
     itype = np.int32 if S * M < 2**31 - 1 else np.int64     # pair ids and the lower-corner pointers
     # the alive pass and the index fill run on T threads over contiguous state ranges (the kernels
     # release the GIL): each thread writes its states' rows of `alive` and counts into its own pointer
@@ -644,6 +666,7 @@ def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr,
 
     _on_threads(fill_job, T)
     del lo_cur, rev_cur
-    removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, count,
+    # without wide pairs the reverse-edge pointers are never read (their zero pages never mapped)
+    removed = safety_worklist(*geo, alive, Z, W, lo_ptr, lo_idx, rev_ptr, rev_idx, int(wide > 0), count,
                               np.empty(S, np.int64 if S >= 2**31 else np.int32), *_scratch(n, 6))
     return alive, int(removed)

@@ -238,6 +238,23 @@ def test_safety_worklist_lower_corner_index_matches_naive(case, quantile, thread
 
 
 @settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(1, 7), min_size=1, max_size=4), st.sampled_from([np.int32, np.int64]),
+       st.integers(0, 2**31 - 1))
+def test_prefix_axes_kernel_is_cumsum_along_every_axis(shape, dtype, seed):
+    """The compiled summed-area table / prefix sum (_kernels.prefix_axes) equals numpy's cumsum along
+    each axis in turn, in place on the flat array."""
+    from abstraction import _kernels
+
+    a = np.random.default_rng(seed).integers(0, 3, shape).astype(dtype)
+    want = a.copy()
+    for k in range(a.ndim):
+        want = np.cumsum(want, axis=k, dtype=dtype)
+    flat = a.ravel()
+    _kernels.prefix_axes(flat, np.array(shape, np.int64))
+    np.testing.assert_array_equal(flat.reshape(shape), want)
+
+
+@settings(max_examples=60, deadline=None)
 @given(st.integers(2, 4), st.integers(2, 60), st.sampled_from([np.int32, np.int64]), st.integers(0, 2**31 - 1))
 def test_thread_pointers_kernel_equals_the_prefix_sum_formula(T, L, dtype, seed):
     """The compiled per-thread CSR layout (_kernels.thread_pointers) is the numpy formula: final pointers
