@@ -13,14 +13,17 @@ An entry is a directory ``ROOT/ab/<key>/`` holding ``entry.json`` and one plain 
 array (``0000.npy``, …): the abstraction's post arrays, the inter-sample mask, the abstract spec and
 the controller, each a dataclass stored by its fields (arrays by reference, the rest in the JSON).
 ``entry.json`` records, per array, its file, the sha256 of the *whole file* (header and data), the
-header's length, dtype and shape, and a sha256 over itself.  Why plain files and not one ``.npz`` (format 1): a hit reads each file once
-into the buffer that becomes the array (no zip CRC pass, no second copy) and hashes it on two
-threads, which took a 409 MiB hit of the heterogeneous benchmark from 0.74–0.88 s to the figures in
-the README; the controller's own archive (compressed, read twice to learn its class) cost 0.14 s more.  Why cache the abstraction too: a hit must
-still yield the ``Abstraction`` (simulation and the static check use it), and rebuilding it is not
-cheap next to synthesis — on the cascade, abstraction + inter-sample mask take 3–4× the fixed-point
-synthesis (s2_1: 1.3 s + 4.1 s vs 1.5 s) — while loading its arrays takes milliseconds.  The price is
-disk: ≈ (2n·2 + 1)·slices·inputs + states·inputs bytes per entry (≈ 50 MB for the cascade's largest).
+header's length, dtype and shape, and a sha256 over itself. Why plain files and not one ``.npz``
+(format 1): a hit reads each file once into the buffer that becomes the array (no zip CRC pass, no
+second copy) and hashes it on two threads, which took a 409 MiB hit of the heterogeneous benchmark
+from 0.74–0.88 s to 0.31–0.50 s; the controller's own archive (compressed, read twice
+to learn its class) cost 0.14 s more.
+
+Why cache the abstraction too: a hit must still yield the ``Abstraction`` (simulation and the static
+check use it), and rebuilding it is not cheap next to synthesis — on the cascade, abstraction +
+inter-sample mask take 3–4× the fixed-point synthesis (s2_1: 1.3 s + 4.1 s vs 1.5 s) — while loading
+its arrays takes milliseconds. The price is disk: ≈ (2n·2 + 1)·slices·inputs + states·inputs bytes
+per entry (≈ 50 MB for the cascade's largest).
 
 Writers build an entry in a private temporary directory and publish it with one ``os.replace`` of
 the directory: readers see a complete entry or none, and of two concurrent writers of one key the
