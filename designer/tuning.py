@@ -139,7 +139,10 @@ class TuningOptions:
     ``safety_fraction``: for a pure ``Safety(B)`` spec, ε + η may use this fraction of B's
     ∞-inradius (the certified set is B deflated by ε: keep it small);
     ``growth_pairs`` / ``growth_inputs``: the size target in (state, input) pairs and the input points
-    per axis of a growth-bound subsystem (no Cor. 1 condition sets its η and ω; :func:`_growth_grid`).
+    per axis of a growth-bound subsystem (no Cor. 1 condition sets its η and ω; :func:`_growth_grid`);
+    ``growth_cells_per_axis``: no axis of such a subsystem gets more cells than this from the size
+    target alone (the pair count spread over one or two axes made a 1-D lag 190,651 cells); the spec's
+    room still refines η below it.
     """
 
     tau_range: tuple[float, float] | None = None
@@ -158,6 +161,7 @@ class TuningOptions:
     safety_fraction: float = 0.1
     growth_pairs: int = 1 << 21
     growth_inputs: int = 11
+    growth_cells_per_axis: int = 1024
 
     def __post_init__(self) -> None:
         if self.tau_range is not None:
@@ -189,6 +193,9 @@ class TuningOptions:
         if self.growth_inputs < 2:
             raise ValueError(f"TuningOptions.growth_inputs must be >= 2 (input points per axis of a growth-bound "
                              f"subsystem), got {self.growth_inputs}")
+        if self.growth_cells_per_axis < 2:
+            raise ValueError(f"TuningOptions.growth_cells_per_axis must be >= 2 (cells per axis of a growth-bound "
+                             f"subsystem), got {self.growth_cells_per_axis}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -964,8 +971,8 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
 
     * ω: ``min(growth_inputs, max_inputs)`` input points on the widest input axis (the bounds included);
       a finite input set keeps its K points, ω = 0;
-    * η: the cubic cell that gives ``growth_pairs`` (state, input) pairs, refined where the spec needs
-      it — the target must keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
+    * η: the cubic cell that gives ``growth_pairs`` (state, input) pairs, but no more than
+      ``growth_cells_per_axis`` cells on any axis, refined where the spec needs it — the target must keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
       (then the η-deflated target contains a grid point) — and coarsened to fit ``memory_budget``;
       a target too small for the budget is refused here, naming both.
     """
@@ -981,6 +988,10 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
     states = max(1.0, options.growth_pairs / n_in)
     eta = 0.5 * float(np.prod(width[live]) / states) ** (1 / max(1, int(live.sum()))) if live.any() else 1.0
     why = f"growth: η from the size target growth_pairs = {options.growth_pairs:.3g}"
+    # a pair count is a size for the plane or space; on one axis it is absurdly fine: cap cells per axis
+    floor = float(width[live].max()) / (2 * options.growth_cells_per_axis) if live.any() else 0.0
+    if eta < floor:
+        eta, why = floor, f"growth: η from growth_cells_per_axis = {options.growth_cells_per_axis} cells per axis"
     cap = options.target_fraction * room if math.isfinite(room) else math.inf
     if eta > cap:
         eta, why = cap, f"growth: η ≤ {options.target_fraction:g}·inradius of the target (cells inside it)"

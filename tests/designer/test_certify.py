@@ -259,4 +259,13 @@ def test_tuning_of_growth_subsystems():
     assert coarse.sizes["g"]["bytes"] <= 1 << 16 and "memory" in coarse.binding["g"]
     row = [ln for ln in d.table().splitlines() if ln.strip().startswith("g ")][0]
     assert "growth" in row and "—" in row
+    # the default size target on one axis: at most growth_cells_per_axis cells (was 190,651 for a 1-D lag)
+    dflt = tune(certify(Network((g,), {}, {"g": wide})))
+    assert dflt.sizes["g"]["states"] <= 1024 + 1 and "cells per axis" in dflt.binding["g"]
+    assert dflt.eta[0] == pytest.approx(2.0 / (2 * 1024))
+    few = tune(certify(Network((g,), {}, {"g": wide})), options=TuningOptions(growth_cells_per_axis=100))
+    assert few.sizes["g"]["states"] <= 101
+    # ... and the target's room still refines it
+    fine = tune(cert_n, options=TuningOptions(growth_cells_per_axis=10))
+    assert fine.eta[0] <= 0.5 * 0.01 * (1 + 1e-12) and "inradius" in fine.binding["g"]
     assert d.to_dict()["subsystems"]["g"]["relation"] == "growth"
