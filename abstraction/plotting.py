@@ -506,7 +506,9 @@ def all_trajectories(result, *, path=None, max_lines: int = 4000, axes: Axes | N
         kind, n = key
         idx = kinds[key]
         local = result.locals[idx[0]]
-        title = f"{kind}_* ({len(idx)} subsystem{'s' if len(idx) != 1 else ''}{f', {n}-D' if mixed else ''})"
+        # a kind of one subsystem is named as it is ('a', 'r3'), a kind of several by its prefix ('s1_*')
+        label = result.names[idx[0]] if len(idx) == 1 else f"{kind}_*"
+        title = f"{label} ({len(idx)} subsystem{'s' if len(idx) != 1 else ''}{f', {n}-D' if mixed else ''})"
         comps = domain(ax, local.grid, local.controller.winning, local.spec, title=title,
                        labels=local.abstraction.params.get("state_labels"),
                        axes=axes if n > 1 else None)

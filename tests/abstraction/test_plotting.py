@@ -253,6 +253,9 @@ def test_mixed_dimensions_in_one_network(locals_, tmp_path):
     assert axs[0].get_xlim() == pytest.approx((0, 6 * TAU))
     fig = plotting.all_trajectories(res, axes=(1, 0), path=tmp_path / "a.png")
     assert (tmp_path / "a.png").stat().st_size > 5000
+    # a kind with one subsystem is titled by its name, not by a prefix pattern
+    titles = [ax.get_title() for ax in fig.axes if ax.axison]
+    assert all("_*" not in t for t in titles) and any(t.startswith("two (1 subsystem") for t in titles), titles
     # axes must be valid for every subsystem with ≥ 2 states; the 1-D one stays a timeline
     with pytest.raises(ValueError, match=r"axes=\(0, 2\).*'two' with 2 states.*names="):
         plotting.closed_loop(res, axes=(0, 2))
@@ -299,6 +302,7 @@ def test_many_subsystems_are_capped(locals_, tmp_path):
     assert "first 16 of 40" in fig.get_suptitle()
     fig = plotting.all_trajectories(res, max_panels=6, path=tmp_path / "a.png")
     assert (tmp_path / "a.png").stat().st_size > 2000
+    assert fig.axes[0].get_title().startswith("k0_x (1 subsystem")
     assert len(fig.axes) == 8 and sum(ax.axison for ax in fig.axes) == 6
     assert "first 6 of 40 kinds" in fig.get_suptitle()
     with pytest.raises(ValueError, match="max_panels"):
