@@ -557,7 +557,10 @@ def solve_parity(abs_: Abstraction, automaton: Automaton, labels: Labelling, saf
     win = prod.initially_winning(W)
     steps = np.where(W, 0, -1).astype(np.int32)
     stats = {"seconds": time.perf_counter() - t0, "zielonka_calls": calls, "priorities": int(prio.max()) + 1,
-             "invariant": int(G0.sum()), "label_classes": prod.n_classes, "ambiguous_states": labels.n_ambiguous}
+             # states (as for every other controller) from which some memory state keeps □B; the
+             # product count beside it
+             "invariant": int(G0.reshape(S, Q).any(axis=1).sum()), "invariant_product": int(G0.sum()),
+             "label_classes": prod.n_classes, "ambiguous_states": labels.n_ambiguous}
     return _pack("parity", abs_.name, prod, win, choice[None], steps[None], automaton.table, np.ones((1, S)),
                  automaton.accepting, automaton.initial, automaton.atoms,
                  _key(abs_, "parity", B, allowed, automaton.table, automaton.accepting, labels.must, labels.may), stats)

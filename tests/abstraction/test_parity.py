@@ -106,6 +106,9 @@ def test_parity_product_matches_naive_zielonka_and_holds(case, aut, pb):
     assert np.array_equal(c.steps[..., 0] >= 0, np.array([[(x, q) in W for q in range(nv.Q)] for x in range(S)]))
     assert _set(c.winning) == {x for x in range(S) if nv.init(x) <= W}
     _check_closed_loop(c, nv, aut.priorities, B)
+    # the report's invariant counts states (some memory state keeps □B), not product states
+    assert c.stats["invariant"] <= S and c.stats["invariant"] <= c.stats["invariant_product"]
+    assert c.stats["invariant"] >= c.domain_size
 
 
 def _as_parity(dba: Automaton) -> Automaton:
