@@ -394,6 +394,14 @@ def domain(ax, grid, winning: np.ndarray, spec=None, *, title: str = "", axes: A
 
 
 # --- figures --------------------------------------------------------------------------------------------
+def _lines(ax, traces: list, **style) -> None:
+    """Polylines ``traces`` (each ``(T, 2)``) as one LineCollection (axis limits are set by the caller)."""
+    if traces:
+        from matplotlib.collections import LineCollection
+
+        ax.add_collection(LineCollection(traces, **style))
+
+
 def _finish(fig, path):
     fig.tight_layout()
     if path:
@@ -458,16 +466,18 @@ def closed_loop(result, *, names=None, path=None, axes: Axes | None = None, max_
                        labels=local.abstraction.params.get("state_labels"),
                        axes=axes if n > 1 else None)
         cols = [off + k for k in comps]
-        for r in range(result.dense.shape[0]):
-            xs, xa = result.dense[r][:, cols], result.abstract[r][:, cols]
+        if result.dense.shape[0]:
+            # one artist per kind of mark for all runs (an artist per run made 16 panels × 120 runs ×
+            # 3 artists: 3.5 s to lay out and render)
+            xs, xa = result.dense[:, :, cols], result.abstract[:, :, cols]     # (runs, times, 1 or 2)
             if len(cols) == 1:
-                ax.plot(td, xs[:, 0], "r-", lw=0.8)
-                ax.plot(ts, xa[:, 0], "b.", ms=1.5)
-                ax.plot(td[0], xs[0, 0], "o", color="#2ca02c", ms=4)
+                _lines(ax, [np.column_stack([td, x[:, 0]]) for x in xs], colors="r", linewidths=0.8)
+                ax.plot(np.tile(ts, xa.shape[0]), xa[:, :, 0].ravel(), "b.", ms=1.5)
+                ax.plot(np.full(xs.shape[0], td[0]), xs[:, 0, 0], "o", color="#2ca02c", ms=4)
             else:
-                ax.plot(xs[:, 0], xs[:, 1], "r-", lw=0.8)
-                ax.plot(xa[:, 0], xa[:, 1], "b.", ms=1.5)
-                ax.plot(*xs[0], "o", color="#2ca02c", ms=4)
+                _lines(ax, list(xs), colors="r", linewidths=0.8)
+                ax.plot(xa[:, :, 0].ravel(), xa[:, :, 1].ravel(), "b.", ms=1.5)
+                ax.plot(xs[:, 0, 0], xs[:, 0, 1], "o", color="#2ca02c", ms=4)
         if result.samples.shape[0]:   # the order of the visits to the named regions along the first run
             n_i = local.grid.dim
             _draw_visit_order(ax, local.spec, result.samples[0][:, off:off + n_i], ts, comps)
@@ -512,18 +522,15 @@ def all_trajectories(result, *, path=None, max_lines: int = 4000, axes: Axes | N
         comps = domain(ax, local.grid, local.controller.winning, local.spec, title=title,
                        labels=local.abstraction.params.get("state_labels"),
                        axes=axes if n > 1 else None)
-        count = 0
+        traces = []
         for i in idx:
             cols = [result.offsets[i] + k for k in comps]
-            for r in range(result.dense.shape[0]):
-                if count >= max_lines:
-                    break
+            for r in range(min(result.dense.shape[0], max_lines - len(traces))):
                 xs = result.dense[r][:, cols]
-                if len(cols) == 1:
-                    ax.plot(td, xs[:, 0], "-", lw=0.4, alpha=0.6)
-                else:
-                    ax.plot(xs[:, 0], xs[:, 1], "-", lw=0.4, alpha=0.6)
-                count += 1
+                traces.append(np.column_stack([td, xs[:, 0]]) if len(cols) == 1 else xs)
+        # one collection, the colour cycle per trace as separate lines would get it
+        cycle = plt.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"])
+        _lines(ax, traces, colors=[cycle[k % len(cycle)] for k in range(len(traces))], linewidths=0.4, alpha=0.6)
         if len(comps) == 1:
             ax.set_xlabel(tlabel)
             if td[-1] > 0:
