@@ -149,8 +149,8 @@ def _allowed_classes() -> dict:
     # game specs (non-ReachAvoid) carry their problem: masks, tube masks, the automaton, the labels and
     # the stay/phase region (a designer.spec set, stored by its fields like everything else)
     return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec, GameSpec, GameProblem,
-                                    Controller, GameController, Automaton, Labelling, BoxSet, Ellipsoid, Polytope, Complement, Intersection,
-                                    Union)}
+                                    Controller, GameController, Automaton, Labelling, BoxSet, Ellipsoid, Polytope,
+                                    Complement, Intersection, Union)}
 
 
 class _Unencodable(TypeError):

@@ -308,8 +308,9 @@ class DaskExecutor(Executor):
                 shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=False)  # once per worker
             # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
             res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
-            fut = self.client.submit(_run_task, fn, shared, job.args, spool, key=f"dbsynth-{job.key}-{_token(blob, job)}"
-                                     f"-{resubmitted}", resources=res, retries=1, pure=False)
+            fut = self.client.submit(_run_task, fn, shared, job.args, spool,
+                                     key=f"dbsynth-{job.key}-{_token(blob, job)}-{resubmitted}", resources=res,
+                                     retries=1, pure=False)
             futures[fut] = job
             return fut
 

@@ -972,7 +972,8 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
     * ω: ``min(growth_inputs, max_inputs)`` input points on the widest input axis (the bounds included);
       a finite input set keeps its K points, ω = 0;
     * η: the cubic cell that gives ``growth_pairs`` (state, input) pairs, but no more than
-      ``growth_cells_per_axis`` cells on any axis, refined where the spec needs it — the target must keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
+      ``growth_cells_per_axis`` cells on any axis, refined where the spec needs it — the target must
+      keep whole cells, ``η ≤ target_fraction · inradius(target ∩ safe ∩ X')``
       (then the η-deflated target contains a grid point) — and coarsened to fit ``memory_budget``;
       a target too small for the budget is refused here, naming both.
     """
