@@ -1,0 +1,95 @@
+"""The ``dbsynth`` console script: a light launcher in front of :mod:`abstraction.cli`.
+
+Ctrl-C during an SDP/LP solve: Clarabel installs its own SIGINT handler (libc ``signal``) for the
+length of each solve and restores Python's afterwards, so a SIGINT that lands inside a solve is
+swallowed — the run goes on and exits 0 (tuning solves hundreds of small programs, so this is most of
+a short run's SIGINTs).  SIGTERM, SIGHUP and SIGUSR1 are not touched.  So the commands that solve
+programs (``run``, ``design``, ``verify --rebuild``) run in a child process under a supervisor that
+holds no solver: it turns SIGINT into SIGUSR1 for the child (which raises KeyboardInterrupt there: the
+usual one line, exit 130, staging removed), forwards SIGTERM and SIGHUP, and exits with the child's
+status.
+
+Why a module of its own: the supervisor only waits, so it imports nothing of the CLI (typer, rich,
+numpy).  When it was :func:`abstraction.cli.main` itself, every supervised command paid that import
+twice — 0.22 s and 35 MB of a ``dbsynth run``'s start-up (measured: ``import abstraction.cli`` 0.26 s,
+this module 0.04 s, the interpreter alone 0.04 s).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_SUPERVISED = "DBSYNTH_SUPERVISED"
+_COMMANDS = {"run", "design", "verify", "cache", "--help", "-h"}
+
+
+def normalize_argv(argv: list[str]) -> list[str]:
+    """``dbsynth`` alone is ``--help``; ``dbsynth MODEL [...]`` is ``dbsynth run MODEL [...]``."""
+    if not argv:
+        return ["--help"]
+    if argv[0] in ("--version", "-V") or argv[0] in _COMMANDS:
+        return list(argv)
+    return ["run", *argv]
+
+
+def _needs_supervisor(argv: list[str]) -> bool:
+    # only as the console process itself: an in-process caller that redirected sys.stdout/sys.stderr
+    # (tests, notebooks) keeps the run in its own process, where its streams are
+    return (os.name == "posix" and os.environ.get(_SUPERVISED) != "1" and bool(argv)   # SIGUSR1, prctl: POSIX
+            and sys.stdout is sys.__stdout__ and sys.stderr is sys.__stderr__
+            and (argv[0] in ("run", "design") or (argv[0] == "verify" and "--rebuild" in argv))
+            and not any(a in ("--help", "-h") for a in argv))
+
+
+def _supervise(argv: list[str]) -> int:
+    """Run ``dbsynth ARGV`` in a child process (module docstring) and return its exit status."""
+    import signal
+    import subprocess
+
+    def _die_with_parent():  # Linux: the child gets SIGTERM if the supervisor is killed outright
+        try:
+            import ctypes
+
+            ctypes.CDLL(None).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+        except Exception:  # pragma: no cover - not Linux
+            pass
+
+    started: list = []      # the child, once it exists
+    early: list[int] = []   # signals that arrived before it did
+
+    def send(signum):
+        try:
+            started[0].send_signal(signal.SIGUSR1 if signum == signal.SIGINT else signum)
+        except ProcessLookupError:  # pragma: no cover - it has just exited
+            pass
+
+    def forward(signum, _frame):
+        if started:
+            send(signum)
+        else:
+            early.append(signum)
+
+    # the handlers first: a Ctrl-C while the child starts must not become this process's traceback
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, forward)
+    started.append(subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv],
+                                    env={**os.environ, _SUPERVISED: "1"}, preexec_fn=_die_with_parent))
+    for signum in early:
+        send(signum)
+    rc = started[0].wait()
+    if rc == -signal.SIGUSR1:   # the Ctrl-C came before the child's handler existed: it had done nothing yet
+        sys.stderr.write("error: interrupted (SIGINT); nothing was written\n")
+        sys.stderr.flush()
+        return 128 + signal.SIGINT
+    return 128 - rc if rc < 0 else rc
+
+
+def main() -> None:  # console-script entry point
+    """``dbsynth``: supervise the solving commands, hand everything else to :func:`abstraction.cli.main`."""
+    argv = normalize_argv(sys.argv[1:])
+    if _needs_supervisor(argv):
+        sys.exit(_supervise(argv))
+    from .cli import main as cli_main
+
+    cli_main()
