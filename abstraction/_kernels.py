@@ -316,9 +316,14 @@ def _safety_alive_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, 
                 cur[k] = (hi[k] + 1 - lo[k]) * pstrides[k]   # the box's extent in the padded table
             # inclusion–exclusion over the 2ⁿ corners: corner b = base + Σ_{k ∈ b} extent_k, sign
             # (−1)^(n − |b|); each corner from the one without b's lowest bit (corners[], parity[]);
-            # the plane, the common case, in straight-line code
+            # the plane and space, the common cases, in straight-line code
             if n == 2:
                 cnt = table[base + cur[0] + cur[1]] - table[base + cur[0]] - table[base + cur[1]] + table[base]
+            elif n == 3:
+                e0, e1, e2 = cur[0], cur[1], cur[2]
+                cnt = (table[base + e0 + e1 + e2] - table[base + e0 + e1] - table[base + e0 + e2]
+                       - table[base + e1 + e2] + table[base + e0] + table[base + e1] + table[base + e2]
+                       - table[base])
             else:
                 corners[0] = base
                 parity[0] = n & 1
@@ -384,6 +389,16 @@ def _safety_fill_py(shape, strides, relative, dep_axes, slice_strides, lo_arr, h
                 l1 = lo_arr[sl, u, 1] + (multi[1] if relative[1] else 0)
                 if (hi_arr[sl, u, 0] - lo_arr[sl, u, 0] < W[0]) and (hi_arr[sl, u, 1] - lo_arr[sl, u, 1] < W[1]):
                     cell = l0 * strides[0] + l1
+                    lo_idx[lo_ptr[cell + 1]] = p
+                    lo_ptr[cell + 1] += 1
+                    continue
+            elif n == 3:   # the same in space
+                l0 = lo_arr[sl, u, 0] + (multi[0] if relative[0] else 0)
+                l1 = lo_arr[sl, u, 1] + (multi[1] if relative[1] else 0)
+                l2 = lo_arr[sl, u, 2] + (multi[2] if relative[2] else 0)
+                if ((hi_arr[sl, u, 0] - lo_arr[sl, u, 0] < W[0]) and (hi_arr[sl, u, 1] - lo_arr[sl, u, 1] < W[1])
+                        and (hi_arr[sl, u, 2] - lo_arr[sl, u, 2] < W[2])):
+                    cell = l0 * strides[0] + l1 * strides[1] + l2
                     lo_idx[lo_ptr[cell + 1]] = p
                     lo_ptr[cell + 1] += 1
                     continue
@@ -467,6 +482,8 @@ def _safety_worklist_py(shape, strides, relative, dep_axes, slice_strides, lo_ar
                     continue
                 if n == 2 and all_dep:     # the plane, absolute boxes: straight-line, no unravel
                     inside = hi_arr[s, u, 0] >= cm[0] and hi_arr[s, u, 1] >= cm[1]
+                elif n == 3 and all_dep:   # space
+                    inside = hi_arr[s, u, 0] >= cm[0] and hi_arr[s, u, 1] >= cm[1] and hi_arr[s, u, 2] >= cm[2]
                 else:
                     sl = _source_slice(s, shape, dep_axes, slice_strides, multi)
                     _pair_box(s, u, sl, shape, relative, lo_arr, hi_arr, multi, lo, hi)
