@@ -82,7 +82,86 @@ def _supervise(argv: list[str]) -> int:
         sys.stderr.write("error: interrupted (SIGINT); nothing was written\n")
         sys.stderr.flush()
         return 128 + signal.SIGINT
-    return 128 - rc if rc < 0 else rc
+    if rc < 0:
+        # killed by a signal it could not handle (SIGKILL: the OOM killer or kill -9; a crash): it left
+        # its staging directory and its tmpfs spool behind, and said nothing
+        removed = _clean_after(started[0].pid, argv)
+        try:
+            name = signal.Signals(-rc).name
+        except ValueError:  # pragma: no cover - an unknown signal number
+            name = f"signal {-rc}"
+        hint = (" (out of memory? see `dmesg`; --memory-budget lowers the predicted peak)"
+                if -rc == signal.SIGKILL else "")
+        sys.stderr.write(f"error: the dbsynth process was killed by {name}{hint}; output is published only when "
+                         f"complete, so --out holds no partial run{' (its staging was removed)' if removed else ''}\n")
+        sys.stderr.flush()
+        return 128 - rc
+    sweep_spools()
+    return rc
+
+
+def _out_dir(argv: list[str]) -> str:
+    """The ``--out``/``-o`` of a command line (the CLI's default otherwise)."""
+    for k, a in enumerate(argv):
+        if a in ("--out", "-o") and k + 1 < len(argv):
+            return argv[k + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return "dbsynth_out"
+
+
+def _clean_after(pid: int, argv: list[str]) -> int:
+    """Remove what the dead child ``pid`` left: its staging directory next to ``--out`` (tagged with
+    its pid by :mod:`abstraction.outdir`) and its tmpfs spools.  Returns how many were removed."""
+    import glob
+    import shutil
+
+    removed = 0
+    out = os.path.abspath(_out_dir(argv))
+    parent, name = os.path.dirname(out), os.path.basename(out)
+    for d in glob.glob(os.path.join(glob.escape(parent), f".{glob.escape(name)}.tmp-{pid}-*")):
+        try:
+            with open(os.path.join(d, ".dbsynth-staging")) as fh:
+                ours = fh.read().split()[:1] == [str(pid)]
+        except OSError:
+            ours = False
+        if ours:
+            shutil.rmtree(d, ignore_errors=True)
+            removed += 1
+    return removed + sweep_spools(pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # someone else's process
+        return True
+    return True
+
+
+def sweep_spools(pid: int | None = None) -> int:
+    """Remove the tmpfs spools (:mod:`abstraction.executor`) of ``pid``, or of every process that is
+    gone: ``/dev/shm/dbsynth-spool-<pid>-*`` holding a ``token`` — tmpfs files hold memory until
+    deleted.  Returns how many were removed."""
+    import shutil
+
+    try:
+        names = os.listdir("/dev/shm")
+    except OSError:
+        return 0
+    removed = 0
+    for old in names:
+        parts = old.split("-")
+        if not (old.startswith("dbsynth-spool-") and len(parts) == 4 and parts[2].isdigit()):
+            continue
+        owner = int(parts[2])
+        if (owner == pid if pid is not None else not _alive(owner)) and os.path.isfile(
+                os.path.join("/dev/shm", old, "token")):
+            shutil.rmtree(os.path.join("/dev/shm", old), ignore_errors=True)
+            removed += 1
+    return removed
 
 
 def main() -> None:  # console-script entry point

@@ -201,17 +201,14 @@ def _spool_dir() -> tuple[str, str] | None:
     the token; None without a tmpfs.  Spools left by a client that died (its pid is in the name) are
     removed first: tmpfs files hold memory until deleted."""
     import os
-    import shutil
     import tempfile
 
     if not os.path.isdir("/dev/shm") or not os.access("/dev/shm", os.W_OK | os.X_OK):
         return None
+    from ._launch import sweep_spools
+
+    sweep_spools()
     try:
-        for old in os.listdir("/dev/shm"):
-            parts = old.split("-")
-            if old.startswith("dbsynth-spool-") and len(parts) == 4 and parts[2].isdigit():
-                if not _alive(int(parts[2])) and os.path.isfile(os.path.join("/dev/shm", old, "token")):
-                    shutil.rmtree(os.path.join("/dev/shm", old), ignore_errors=True)
         d = tempfile.mkdtemp(prefix=f"dbsynth-spool-{os.getpid()}-", dir="/dev/shm")
         token = os.urandom(16).hex()
         with open(os.path.join(d, "token"), "w") as fh:
@@ -219,18 +216,6 @@ def _spool_dir() -> tuple[str, str] | None:
         return d, token
     except OSError:
         return None
-
-
-def _alive(pid: int) -> bool:
-    import os
-
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:   # someone else's process
-        return True
-    return True
 
 
 def _run_task(fn: Callable, shared: bytes, args: tuple, spool: tuple[str, str] | None = None):
@@ -268,6 +253,9 @@ class Executor:
         return {"executor": self.label, "tasks": len(jobs)}
 
 
+NO_WORKERS_WAIT_S = 10.0   # how long a map waits for a scheduler's first worker
+
+
 class DaskExecutor(Executor):
     in_process = False
 
@@ -283,6 +271,19 @@ class DaskExecutor(Executor):
             return None
         return int(min(mem))
 
+    def _require_workers(self) -> None:
+        """A scheduler without workers would take the tasks and never run them (dask's scatter gives
+        up with "No valid workers found"): wait ``NO_WORKERS_WAIT_S`` for one, else one user error."""
+        timeout = NO_WORKERS_WAIT_S
+        if self.client.scheduler_info().get("workers"):
+            return
+        try:
+            self.client.wait_for_workers(1, timeout=timeout)
+        except (TimeoutError, OSError):
+            address = getattr(self.client.scheduler, "address", "?")
+            raise ExecutorError(f"scheduler {address} has no workers (none joined within {timeout:g} s) — start "
+                                f"some with `dask worker {address} --nthreads 1`, or run with --workers N") from None
+
     def map(self, fn, network, design, jobs, on_result) -> dict:
         from concurrent.futures import CancelledError
 
@@ -290,6 +291,7 @@ class DaskExecutor(Executor):
 
         if not jobs:
             return {"executor": self.label, "tasks": 0}
+        self._require_workers()
         cap = self._memory_capacity()
         blob = dumps_shared((network, design))
         order = {job.key: k for k, job in enumerate(jobs)}
@@ -314,10 +316,10 @@ class DaskExecutor(Executor):
             futures[fut] = job
             return fut
 
-        for job in jobs:
-            submit(job)
         first_fail: tuple[int, UserError] | None = None
         try:
+            for job in jobs:
+                submit(job)
             pending = as_completed(list(futures), loop=self.client.loop)
             for fut in pending:
                 job = futures.pop(fut)  # released below: the worker need not keep the result
@@ -481,7 +483,7 @@ def resolve_executor(spec, *, connect_timeout: float = 10.0) -> Executor:
         try:
             client = Client(spec, timeout=f"{connect_timeout}s", set_as_default=False)
         except (OSError, TimeoutError) as exc:
-            raise ExecutorError(f"executor = {spec!r}: cannot reach the scheduler ({type(exc).__name__}: "
+            raise ExecutorError(f"scheduler address {spec!r}: cannot reach the scheduler ({type(exc).__name__}: "
                                 f"{str(exc).splitlines()[0] if str(exc) else 'timeout'}) — start one with "
                                 "`dask scheduler` and give its address") from None
         ex = _REMOTE[spec] = DaskExecutor(client, f"scheduler {spec}", owned=True)

@@ -419,6 +419,34 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig):
     assert sorted(p.name for p in tmp_path.iterdir()) == []   # no DIR, no .o.tmp-*, no log
 
 
+def test_killed_child_is_one_line_and_leaves_no_staging_or_spool(tmp_path):
+    """SIGKILL of the working process (the OOM killer, kill -9), not of the supervisor: the supervisor
+    says so in one line, exits 137 and removes the staging directory and tmpfs spools the child left."""
+    exe = Path(sys.executable).with_name("dbsynth")
+    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path.parent / "cache")}
+    proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    stage = list(tmp_path.glob(".o.tmp-*"))
+    assert stage, "the run never started staging"
+    child = int(stage[0].name.split("-")[1])        # the staging directory carries the worker's pid
+    assert child != proc.pid
+    spool = Path(f"/dev/shm/dbsynth-spool-{child}-test")   # as if a Dask map had been under way
+    if Path("/dev/shm").is_dir():
+        spool.mkdir()
+        (spool / "token").write_text("t")
+    os.kill(child, signal.SIGKILL)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGKILL, err
+    import re
+
+    lines = [ln for ln in err.strip().splitlines() if not re.match(r"^\[\d\d:\d\d:\d\d\] ", ln)]
+    assert len(lines) == 1 and "killed by SIGKILL" in lines[0] and "out of memory" in lines[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [] and not spool.exists()
+
+
 def test_bad_blas_threads_variable_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setenv("DBSYNTH_BLAS_THREADS", "two")
     rc, _out, err = _main(["run", "--pairs", "1", "--out", str(tmp_path / "o"), "--no-cache"])

@@ -144,7 +144,8 @@ def _start_cluster(tmp: Path, workers: int, nanny: bool = True):
                                        *([] if nanny else ["--no-nanny"])], env=env, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL, start_new_session=True))
     with distributed.Client(address, set_as_default=False, timeout="30s") as c:
-        c.wait_for_workers(workers, timeout=60)
+        if workers:
+            c.wait_for_workers(workers, timeout=60)
     return address, procs
 
 
@@ -320,3 +321,23 @@ def test_spools_of_dead_clients_are_removed(spool):
     finally:
         shutil.rmtree(stale, ignore_errors=True)
         shutil.rmtree(foreign, ignore_errors=True)
+
+
+def test_scheduler_without_workers_is_one_user_error_and_leaves_no_spool(serial, tmp_path, monkeypatch):
+    """A `dask scheduler` nobody joined: one ExecutorError naming the fix (was an internal TimeoutError
+    from dask's scatter, with the tmpfs spool left behind)."""
+    from abstraction import executor
+    from abstraction.executor import close_executors
+
+    net, design, _ = serial
+    monkeypatch.setattr(executor, "NO_WORKERS_WAIT_S", 1.0)
+    address, procs = _start_cluster(tmp_path, 0)
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(ExecutorError, match=r"has no workers .* start some with `dask worker"):
+            synthesize_network(net, design, executor=address)
+        assert time.perf_counter() - t0 < 20
+        assert not [d for d in os.listdir("/dev/shm") if d.startswith(f"dbsynth-spool-{os.getpid()}-")]
+    finally:
+        close_executors()
+        _stop(procs)
