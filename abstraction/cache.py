@@ -230,6 +230,14 @@ class ResultCache:
         """The cached LocalSolution of row ``i``, or None (absent; corrupt: warned, discarded)."""
         d = self.path(key)
         if not d.is_dir():
+            if os.path.lexists(d):   # a file (or link) where the entry's directory belongs: it would block
+                name = network.names[i]   # every later write of this key
+                warnings.warn(f"dbsynth cache: entry {key[:12]} for {name!r} is not a directory; removed and "
+                              "recomputed", CacheWarning, stacklevel=2)
+                try:
+                    os.unlink(d)
+                except OSError:
+                    pass
             return None
         try:
             return self._read(d, key, network, i)
@@ -331,31 +339,49 @@ class ResultCache:
 
     # -- maintenance -------------------------------------------------------------------------------
     def entries(self) -> list[Path]:
+        """The paths named like an entry (``ab/<40 hex digits starting ab>``), directories or not: a
+        directory or file with another name is not dbsynth's, and neither counted nor removed."""
         if not self.root.is_dir():
             return []
-        return sorted(p for sub in self.root.iterdir() if sub.is_dir() and len(sub.name) == 2
-                      for p in sub.iterdir() if p.is_dir() and not p.name.startswith("."))
+        return sorted(p for sub in self.root.iterdir() if sub.is_dir() and _is_hex(sub.name, 2)
+                      for p in sub.iterdir() if _is_hex(p.name, 40) and p.name.startswith(sub.name))
 
     def info(self) -> dict:
-        ents = self.entries()
+        ents = [e for e in self.entries() if e.is_dir()]
         size = sum(f.stat().st_size for e in ents for f in e.iterdir() if f.is_file())
         return {"root": str(self.root), "entries": len(ents), "bytes": size}
 
     def clear(self) -> int:
-        """Remove every entry (and leftovers of interrupted writers); returns the entries removed."""
+        """Remove every entry (and leftovers of interrupted writers); returns the entries removed, or
+        raises :class:`CacheError` naming those that could not be removed."""
         ents = self.entries()
         for e in ents:
-            self._discard(e)
+            if e.is_dir() and not e.is_symlink():
+                self._discard(e)
+            else:                    # a file blocking an entry's path
+                try:
+                    os.unlink(e)
+                except OSError:
+                    pass
+        left = [e for e in ents if os.path.lexists(e)]
         if self.root.is_dir():
             for sub in self.root.iterdir():
                 if sub.is_dir() and len(sub.name) == 2:
                     for p in sub.iterdir():
                         if p.name.startswith((".tmp-", ".trash-")):
                             shutil.rmtree(p, ignore_errors=True)
+                            if p.name.startswith(".trash-") and p.exists():
+                                left.append(p)   # moved aside, but its files would not go
                     try:
                         sub.rmdir()
                     except OSError:
                         pass
+        if left:
+            why = "permission denied" if not os.access(left[0].parent, os.W_OK) else "not removable"
+            raise CacheError(f"cache {self.root}: removed {len(ents) - len(left)} of {len(ents)} entries, {len(left)} "
+                             f"could not be removed ({left[0]}: {why}) — fix their permissions (chattr -i, chmod) "
+                             "and run "
+                             "`dbsynth cache clear` again")
         return len(ents)
 
 
@@ -407,6 +433,10 @@ def _map_large(items: list, nbytes: int, fn=_read_npy) -> list:
 
         _POOL = ThreadPoolExecutor(2, thread_name_prefix="dbsynth-cache")
     return list(_POOL.map(fn, items))
+
+
+def _is_hex(name: str, n: int) -> bool:
+    return len(name) == n and all(c in "0123456789abcdef" for c in name)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from _hetero import designed, keys
 
-from abstraction.cache import CacheWarning, ResultCache, default_cache_dir, entry_key
+from abstraction.cache import CacheError, CacheWarning, ResultCache, default_cache_dir, entry_key
 from abstraction.closedloop import synthesize_network
 
 
@@ -171,7 +172,7 @@ while len(list(bar.iterdir())) < 2:     # one common start
 ctrls = synthesize_network(net, design, cache=store)
 loc = ctrls.distinct[0]
 for k in range(40):                     # both processes publish the same keys at the same moments
-    store.save(f"race{k:02d}" + "0" * 34, loc)
+    store.save(f"ace{k:02x}" + "0" * 35, loc)   # named like real keys (40 hex digits)
 print(ctrls.stats["cache"]["hits"], ctrls.stats["cache"]["misses"], *(l.controller.key for l in ctrls.distinct))
 """
 
@@ -202,7 +203,7 @@ def test_concurrent_writers_leave_a_valid_cache(tmp_path):
         got = synthesize_network(net, design, cache=store)
         assert got.stats["cache"]["hits"] == 2
         for k in range(40):
-            assert store.load(f"race{k:02d}" + "0" * 34, net, design, design.distinct_rows()[0]) is not None
+            assert store.load(f"ace{k:02x}" + "0" * 35, net, design, design.distinct_rows()[0]) is not None
     assert [loc.controller.key for loc in got.distinct] == lines[0][2:]
 
 
@@ -255,3 +256,41 @@ def test_default_dir_and_cli_info_clear(filled, tmp_path, monkeypatch, capsys):
     assert ResultCache(copy).info()["entries"] == 0 and not list(copy.glob("*/*"))
     rc, out = main("cache", "info", "--cache", str(copy / "ab" / "nothing"))
     assert rc == 0 and "0 entries" in out.out
+
+
+def test_a_file_blocking_an_entry_is_removed_and_the_entry_rewritten(filled, tmp_path):
+    """A plain file where an entry's directory belongs: warned and removed on load (it blocked every later
+    write of that key: "could not write the entry" on each run), then written again."""
+    net, design, store, first, *_ = filled
+    copy = ResultCache(tmp_path / "c")
+    shutil.copytree(store.root, copy.root)
+    i = design.distinct_rows()[0]
+    key = entry_key(net, design, i)
+    shutil.rmtree(copy.path(key))
+    copy.path(key).write_text("not an entry")
+    with pytest.warns(CacheWarning, match="not a directory; removed and recomputed"):
+        got = synthesize_network(net, design, cache=copy)
+    assert got.stats["cache"]["misses"] == 1 and copy.path(key).is_dir()
+    _same(first, got)
+
+
+def test_info_and_clear_touch_only_entries_and_report_what_stays(filled, tmp_path, monkeypatch):
+    net, design, store, *_ = filled
+    copy = ResultCache(tmp_path / "c")
+    shutil.copytree(store.root, copy.root)
+    n = copy.info()["entries"]
+    mine = copy.root / "zz" / "notakey"                  # not named like an entry: not dbsynth's
+    mine.mkdir(parents=True)
+    (mine / "entry.json").write_text("{}")
+    (copy.root / "notes.txt").write_text("mine")
+    assert copy.info()["entries"] == n
+    # an entry that cannot be removed (chattr +i, another user's files): named, not counted as removed
+    stuck = copy.entries()[0]
+    real = ResultCache._discard
+    monkeypatch.setattr(ResultCache, "_discard", lambda self, d: None if d == stuck else real(self, d))
+    with pytest.raises(CacheError, match=rf"removed {n - 1} of {n} entries, 1 could not be removed \({re.escape(str(stuck))}"):
+        copy.clear()
+    assert stuck.is_dir() and copy.info()["entries"] == 1
+    monkeypatch.setattr(ResultCache, "_discard", real)
+    assert copy.clear() == 1 and copy.info()["entries"] == 0
+    assert (mine / "entry.json").is_file() and (copy.root / "notes.txt").read_text() == "mine"
