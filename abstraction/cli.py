@@ -471,10 +471,7 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
     typer.echo(res.design.table())
     typer.echo(res.design.status)
     typer.echo(cl.status)
-    st = res.controllers.stats
-    c = st.get("cache")
-    typer.echo(f"synthesis: {st.get('tasks', 0)} task(s) on {st.get('executor', 'serial')}; "
-               + ("no cache" if c is None else f"cache {c['hits']} hit(s), {c['misses']} miss(es) ({c['dir']})"))
+    typer.echo(res.controllers.status)
     typer.echo(f"report: {final / 'report.md'}  ({res.times['total_s']:.1f} s)")
     if not cl.ok:
         raise typer.Exit(code=1)

@@ -105,6 +105,13 @@ class NetworkControllers:
             seen.setdefault(id(loc), loc)
         return list(seen.values())
 
+    @property
+    def status(self) -> str:
+        """Where the abstraction + synthesis tasks ran and what the result cache gave."""
+        st, c = self.stats, self.stats.get("cache")
+        return (f"synthesis: {st.get('tasks', 0)} task(s) on {st.get('executor', 'serial')}; "
+                + ("no cache" if c is None else f"cache {c['hits']} hit(s), {c['misses']} miss(es) ({c['dir']})"))
+
 
 def _coupling_hull(net: Network, design: Design, members) -> tuple[np.ndarray, np.ndarray]:
     """Box hull of the abstract coupling values ŵ: the neighbours' grid points on coupled components."""

@@ -189,7 +189,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
     if ctrls is not None:
         md += ["## Abstractions and controllers (one per distinct subsystem)", "",
                "| subsystem | relation | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
-               "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, ""]
+               "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, "",
+               ctrls.status + " (the times of a cache hit are those of the run that computed it)", ""]
     t_text = time.perf_counter()
     cl = res.closed_loop
     figs: list = []

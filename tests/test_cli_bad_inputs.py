@@ -151,6 +151,9 @@ def real_output(tmp_path_factory):
     assert rc == 0, err
     # stderr is no terminal: timestamped progress, and the retry is shown when it happens
     assert "] certify: 1/1" in err and "] retry: winning domain below 20% of the safe set" in err
+    # the report says where the tasks ran and what the cache gave (a fresh cache: all misses)
+    md = (root / "out" / "report.md").read_text()
+    assert f"synthesis: 2 task(s) on serial; cache 0 hit(s), 2 miss(es) ({root / 'cache'}" in md, md
     return root / "out"
 
 
