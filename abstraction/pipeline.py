@@ -285,7 +285,9 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)
         new_hi = max(lo, design.tau * options.tau_shrink)
         unit = network.time_unit
-        _note(log, progress, f"retry: winning domain below {options.min_domain_fraction:.0%} of the safe set for "
+        what = (f"below {options.min_domain_fraction:.0%} of the safe set" if options.min_domain_fraction > 0
+                else "empty")   # --min-domain 0 retries only an empty domain: "below 0%" would be wrong
+        _note(log, progress, f"retry: winning domain {what} for "
                              f"{', '.join(small)} at τ = {design.tau:.4g} {unit}; lowering τ's upper limit to "
                              f"{new_hi:.4g} {unit}")
         if new_hi <= lo * (1 + 1e-12) and design.tau <= lo * (1 + 1e-12):

@@ -37,7 +37,7 @@ from typing import Callable, Literal
 import casadi as ca
 import numpy as np
 
-from designer.bounds import BoundOptions, enclose, interval_eval
+from designer.bounds import BoundOptions, DomainError, enclose, interval_eval
 from designer.errors import UserError
 from designer.integrate import rk4
 from designer.model import ControlSystem
@@ -563,8 +563,19 @@ def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.nda
     fx = ca.Function("fz", [z], [system.f])
     for _ in range(200):
         Klo, Khi = lo0 - delta, hi0 + delta
-        flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
-                           options=BoundOptions(splits=2, refine_rounds=2))
+        try:
+            flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
+                               options=BoundOptions(splits=2, refine_rounds=2))
+        except DomainError as exc:
+            # K is X' widened by the distance a trajectory may travel in τ: say so, and what helps —
+            # advice to shrink X' alone would not (K grows with τ·sup|f| wherever X' is)
+            raise DomainError(
+                f"system {system.name!r}: f is not defined on the a-priori enclosure of the τ-flow, X' widened "
+                f"by δ = [{', '.join(f'{d:.3g}' for d in delta)}] (every state a trajectory from X' might reach "
+                f"within τ = {tau:.4g}; {str(exc).split(' — ')[0]}) — guard the expression where trajectories "
+                "cannot go (e.g. sqrt(fmax(h, 0)) for a level h ≥ 0), allow a smaller τ (TuningOptions.tau_range, "
+                "--tau lo:hi), or move X' away from where f is undefined",
+                operation=exc.operation, box=exc.box, proven=exc.proven) from None
         F = np.maximum(np.abs(flo), np.abs(fhi))
         if not np.all(np.isfinite(F)):
             break
