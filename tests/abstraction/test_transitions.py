@@ -156,3 +156,22 @@ def test_translation_invariance_detected():
     # validity must not depend on the slice's representative (index 0 on the relative axes): only
     # the x3 extremes may lose pairs
     assert ab.valid[3:-3].all()
+
+
+def test_model_undefined_on_the_widened_enclosure_names_that_box_and_the_fixes():
+    """ḣ = −sqrt(h) + u on X' = [0.5, 2]: the τ-flow's a-priori enclosure reaches h < 0 at a long τ — the
+    error names the widened box and the guard / smaller-τ fixes (shrinking X' alone would not help)."""
+    import casadi as ca
+
+    from abstraction import AbstractionOptions, Grid, abstract
+    from designer import ControlSystem, DomainError
+
+    h, u = ca.SX.sym("h"), ca.SX.sym("u")
+    tank = ControlSystem("tank", h, u, ca.SX(0, 1), -ca.sqrt(h) + u, ([0.5], [2.0]), ([0.0], [1.0]))
+    states, inputs = Grid.from_box([0.5], [2.0], 0.05), Grid.from_box([0.0], [1.0], 0.25)
+    with pytest.raises(DomainError, match=r"'tank': f is not defined on the a-priori enclosure of the τ-flow, X' "
+                                          r"widened by δ = .*sqrt\(fmax\(h, 0\)\).*smaller τ"):
+        abstract(tank, states, inputs, tau=2.0, options=AbstractionOptions(relation="growth"))
+    # at a short τ the enclosure stays where sqrt is defined
+    ab = abstract(tank, states, inputs, tau=0.05, options=AbstractionOptions(relation="growth"))
+    assert ab.valid.any()
