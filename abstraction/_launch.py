@@ -73,8 +73,14 @@ def _supervise(argv: list[str]) -> int:
     # the handlers first: a Ctrl-C while the child starts must not become this process's traceback
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, forward)
-    started.append(subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv],
-                                    env={**os.environ, _SUPERVISED: "1"}, preexec_fn=_die_with_parent))
+    try:
+        started.append(subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv],
+                                        env={**os.environ, _SUPERVISED: "1"}, preexec_fn=_die_with_parent))
+    except OSError as exc:   # e.g. the interpreter is not executable by this user
+        sys.stderr.write(f"error: cannot start the dbsynth process ({type(exc).__name__}: {exc.strerror or exc}: "
+                         f"{sys.executable}) — run dbsynth as a user who may execute that Python, or reinstall "
+                         "it in a virtual environment of your own\n")
+        return 2
     for signum in early:
         send(signum)
     rc = started[0].wait()

@@ -506,7 +506,8 @@ def design_cmd(model: Optional[str] = typer.Argument(None, help="as for `dbsynth
 def verify_cmd(out: Path = typer.Argument(..., help="directory written by `dbsynth run`"),
                rebuild: bool = typer.Option(False, "--rebuild", help="also rebuild the abstractions from the model, "
                                             "compare the controllers' keys and re-simulate the closed loop"),
-               runs: Optional[int] = typer.Option(None, help="closed-loop runs with --rebuild (default: as `run`)"),
+               runs: Optional[int] = typer.Option(None, help="closed-loop runs with --rebuild (default: as many as "
+                                                  "the run had)"),
                seed: int = typer.Option(1, help="random seed (with --rebuild, >= 0)")) -> None:
     """Check a saved output: file and array digests, model and design keys (< 1 s); --rebuild re-checks all."""
     _check_ranges(runs=(runs, 1), seed=(seed, 0))
@@ -600,7 +601,9 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     design = Design(tuple(net.names), float(d["tau"]), eps, om, eta, eb.eta, groups, cert,
                     {n: "" for n in net.names}, sizes, [], d["coupling"], {})
     loaded = synthesize_network(net, design, controllers=ctrls)
-    return simulate(loaded, seed=seed, **({} if runs is None else {"runs": runs}))
+    if runs is None:
+        runs = meta.get("runs")   # as many closed-loop runs as the recorded run had
+    return simulate(loaded, seed=seed, **({} if runs is None else {"runs": int(runs)}))
 
 
 cache_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect or empty the result cache.")

@@ -166,14 +166,61 @@ def _dfa_cached(nnf_text: str, atoms: tuple[str, ...]):
     accepting = np.zeros(Q, bool)
     accepting[[index[s] for s in dfa.accepting_states]] = True
     table[accepting] = np.arange(Q, dtype=np.int32)[accepting][:, None]  # a good prefix settles φ for good
+    table, initial, accepting = _canonical(table, int(index[dfa.initial_state]), accepting)
     table.setflags(write=False)
     accepting.setflags(write=False)
-    return table, int(index[dfa.initial_state]), accepting
+    return table, initial, accepting
+
+
+def _canonical(table: np.ndarray, initial: int, accepting: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    """The minimal DFA of the same language, states numbered in breadth-first order from the initial
+    state (letters ascending).  Why: flloat builds its automaton from sets of subformulas, so its state
+    numbering (and even the automaton, through the operand order of the NNF's printed form) changed with
+    Python's string-hash seed — and with it every key hashed from the table: ``verify --rebuild``
+    refused controllers of an unchanged model in 4 of 6 seeds.  The minimal DFA of a language is unique
+    up to renaming, and the BFS order fixes the renaming.  Moore's partition refinement on a table of a
+    few states: automaton-sized work."""
+    Q = table.shape[0]
+    reach = np.zeros(Q, bool)
+    reach[initial] = True
+    frontier = [initial]
+    while frontier:
+        nxt = np.unique(table[frontier])
+        new = nxt[~reach[nxt]]
+        reach[new] = True
+        frontier = new.tolist()
+    states = np.flatnonzero(reach)
+    cls = np.full(Q, -1, np.int64)
+    cls[states] = accepting[states].astype(np.int64)
+    while True:   # refine by (own class, the classes of the successors) until stable
+        sig = np.column_stack([cls[states], cls[table[states]]])
+        _, new_cls = np.unique(sig, axis=0, return_inverse=True)
+        new_cls = new_cls.ravel()
+        if new_cls.max() == cls[states].max() and len(np.unique(cls[states])) == new_cls.max() + 1:
+            break
+        cls[states] = new_cls
+    # breadth-first renumbering of the classes from the initial state's
+    order = {int(cls[initial]): 0}
+    queue = [int(cls[initial])]
+    rep = {int(cls[q]): int(q) for q in states[::-1]}   # a representative per class
+    for c in queue:
+        for t in table[rep[c]]:
+            ct = int(cls[t])
+            if ct not in order:
+                order[ct] = len(order)
+                queue.append(ct)
+    out = np.empty((len(order), table.shape[1]), np.int32)
+    acc = np.zeros(len(order), bool)
+    for c, i in order.items():
+        out[i] = [order[int(cls[t])] for t in table[rep[c]]]
+        acc[i] = bool(accepting[rep[c]])
+    return out, 0, acc
 
 
 def formula_dfa(f: CoSafeFormula) -> tuple[np.ndarray, int, np.ndarray]:
-    """The DFA of a co-safe formula: ``table (Q, 2^k)`` int32 (letter bit j = atom ``f.atoms[j]`` holds),
-    ``initial`` state, ``accepting (Q,)`` bool (absorbing).  A sink state completes the table."""
+    """The minimal DFA of a co-safe formula (:func:`_canonical`): ``table (Q, 2^k)`` int32 (letter bit j =
+    atom ``f.atoms[j]`` holds), ``initial`` state (0), ``accepting (Q,)`` bool (absorbing); letters the
+    formula's automaton left undefined lead to a rejecting sink."""
     return _dfa_cached(str(f.nnf), f.atoms)
 
 

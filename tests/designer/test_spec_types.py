@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from designer import LTL, BoxSet, Ellipsoid, Reach, ReachAvoid, ReachStay, Recurrence, Safety, SpecError, spec_notation
 from designer.errors import UserError
@@ -138,3 +140,55 @@ def test_room_and_regions_outside_xprime():
     with pytest.raises(SpecError, match="region b"):
         LTL("F (a & F b)", {"a": A, "b": Ellipsoid.ball([9, 9], 0.5)}).check_inside([0, 0], [4, 4], "s1_2")
     Recurrence([A, C], B).check_inside([0, 0], [4, 4], "s1_1")  # inside: no error
+
+
+def test_dfa_does_not_depend_on_the_string_hash_seed():
+    """flloat's automaton (and the NNF's printed operand order) followed Python's string-hash seed, and
+    every key hashed from the table with it: `verify --rebuild` refused an unchanged LTL model's
+    controllers in 4 of 6 seeds.  The canonical (minimal, BFS-numbered) DFA is the same in every process."""
+    import subprocess
+    import sys
+
+    code = ("import hashlib; from designer.ltl import formula_dfa, parse_cosafe\n"
+            "for f in ['F (p & F q)', '(!b U a) & F b', 'F a & F b & F c', '!c U (a & X (b | c))']:\n"
+            "    t, i, a = formula_dfa(parse_cosafe(f))\n"
+            "    print(hashlib.sha256(t.tobytes() + a.tobytes()).hexdigest(), i)")
+    outs = {subprocess.run([sys.executable, "-c", code], env={**__import__("os").environ, "PYTHONHASHSEED": str(s)},
+                           capture_output=True, text=True, check=True).stdout for s in range(6)}
+    assert len(outs) == 1, outs
+
+
+@st.composite
+def _random_dfas(draw):
+    Q = draw(st.integers(1, 7))
+    k = draw(st.integers(0, 2))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31)))
+    return (rng.integers(0, Q, (Q, 2**k)).astype(np.int32), int(rng.integers(Q)), rng.random(Q) < 0.4)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_random_dfas(), st.integers(0, 2**31))
+def test_canonical_dfa_is_minimal_equivalent_and_independent_of_numbering(dfa, seed):
+    """designer.ltl._canonical: the same language (every word up to length 5, by brute force), minimal
+    (canonical twice is the same, never more states than the reachable part), and the same table for
+    any renaming of the input's states."""
+    import itertools
+
+    from designer.ltl import _canonical
+
+    table, q0, acc = dfa
+    ct, c0, cacc = _canonical(table, q0, acc)
+    L = table.shape[1]
+    for n in range(6):
+        for word in itertools.product(range(L), repeat=n):
+            q, c = q0, c0
+            for s in word:
+                q, c = table[q, s], ct[c, s]
+            assert acc[q] == cacc[c], word
+    again = _canonical(ct, c0, cacc)
+    assert np.array_equal(again[0], ct) and again[1] == c0 == 0 and np.array_equal(again[2], cacc)
+    perm = np.random.default_rng(seed).permutation(table.shape[0])      # state q is called perm[q]
+    inv = np.argsort(perm)
+    renamed = perm[table[inv]].astype(np.int32)
+    other = _canonical(renamed, int(perm[q0]), acc[inv])
+    assert np.array_equal(other[0], ct) and np.array_equal(other[2], cacc)
