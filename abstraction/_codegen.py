@@ -139,9 +139,11 @@ class UnsupportedForCodegen(Exception):
 
 
 def cache_dir() -> Path:
-    """Where generated kernels live: ``$DBSYNTH_CACHE_DIR`` or ``~/.cache/dbsynth/kernels``."""
-    env = os.environ.get("DBSYNTH_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "dbsynth" / "kernels"
+    """Where generated kernels live: :func:`abstraction._native.cache_dir` (``$DBSYNTH_KERNEL_DIR``,
+    ``$DBSYNTH_CACHE_DIR`` or ``~/.cache/dbsynth/kernels``)."""
+    from ._native import cache_dir as kernel_dir
+
+    return kernel_dir()
 
 
 def _const(v: float) -> str:

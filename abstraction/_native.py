@@ -48,9 +48,11 @@ _STATE: dict = {}
 
 
 def cache_dir() -> Path:
-    """``$DBSYNTH_CACHE_DIR`` or ``~/.cache/dbsynth/kernels`` (shared with :mod:`abstraction._codegen`)."""
-    env = os.environ.get("DBSYNTH_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "dbsynth" / "kernels"
+    """Where compiled kernels live (shared with :mod:`abstraction._codegen`): ``$DBSYNTH_KERNEL_DIR``,
+    else ``$DBSYNTH_CACHE_DIR`` (which also holds the result cache: one variable isolates a test or a
+    user completely), else ``~/.cache/dbsynth/kernels``."""
+    env = os.environ.get("DBSYNTH_KERNEL_DIR") or os.environ.get("DBSYNTH_CACHE_DIR")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "dbsynth" / "kernels"
 
 
 def native_enabled() -> bool:

@@ -399,9 +399,9 @@ def test_verify_intact_output_is_fast(real_output):
     assert dt < 1.0
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
-def test_signal_mid_run_leaves_nothing(tmp_path, sig):
-    """The real console script, interrupted while it works: one line, 128+signal, no staging left."""
+def _staging_run(tmp_path: Path):
+    """The real console script running `dbsynth run --pairs 1 --out o` in ``tmp_path``, once it has begun
+    staging its output: (process, staging directory)."""
     exe = Path(sys.executable).with_name("dbsynth")
     env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path.parent / "cache")}
     proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
@@ -409,7 +409,15 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig):
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.02)
-    assert list(tmp_path.glob(".o.tmp-*")), "the run never started staging"
+    stage = list(tmp_path.glob(".o.tmp-*"))
+    assert stage, "the run never started staging"
+    return proc, stage[0]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_signal_mid_run_leaves_nothing(tmp_path, sig):
+    """The real console script, interrupted while it works: one line, 128+signal, no staging left."""
+    proc, _stage = _staging_run(tmp_path)
     time.sleep(0.3)
     proc.send_signal(sig)
     _out, err = proc.communicate(timeout=60)
@@ -425,16 +433,8 @@ def test_signal_mid_run_leaves_nothing(tmp_path, sig):
 def test_killed_child_is_one_line_and_leaves_no_staging_or_spool(tmp_path):
     """SIGKILL of the working process (the OOM killer, kill -9), not of the supervisor: the supervisor
     says so in one line, exits 137 and removes the staging directory and tmpfs spools the child left."""
-    exe = Path(sys.executable).with_name("dbsynth")
-    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path.parent / "cache")}
-    proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".o.tmp-*")) and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    stage = list(tmp_path.glob(".o.tmp-*"))
-    assert stage, "the run never started staging"
-    child = int(stage[0].name.split("-")[1])        # the staging directory carries the worker's pid
+    proc, stage = _staging_run(tmp_path)
+    child = int(stage.name.split("-")[1])           # the staging directory carries the worker's pid
     assert child != proc.pid
     spool = Path(f"/dev/shm/dbsynth-spool-{child}-test")   # as if a Dask map had been under way
     if Path("/dev/shm").is_dir():

@@ -253,3 +253,16 @@ def test_native_kernel_refuses_objects_that_can_raise_or_allocate():
     assert _native._resolvable(ll, "sin") and _native._resolvable(ll, "NRT_MemInfo_call_dtor")
     for name in ("numba_do_raise", "NRT_MemInfo_alloc_aligned", "numba_unpickle", "no_such_symbol_xyz"):
         assert not _native._resolvable(ll, name)
+
+
+def test_kernel_dir_variable_separates_kernels_from_the_result_cache(monkeypatch, tmp_path):
+    """$DBSYNTH_KERNEL_DIR (kernels only) takes precedence over $DBSYNTH_CACHE_DIR (kernels and results)."""
+    from abstraction import _codegen, _native
+    from abstraction.cache import default_cache_dir
+
+    monkeypatch.setenv("DBSYNTH_CACHE_DIR", str(tmp_path / "all"))
+    monkeypatch.delenv("DBSYNTH_KERNEL_DIR", raising=False)
+    assert _native.cache_dir() == _codegen.cache_dir() == tmp_path / "all"
+    monkeypatch.setenv("DBSYNTH_KERNEL_DIR", str(tmp_path / "k"))
+    assert _native.cache_dir() == _codegen.cache_dir() == tmp_path / "k"
+    assert default_cache_dir() == tmp_path / "all"      # the result cache does not move
