@@ -199,16 +199,19 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
         ctrl = solve_reach_avoid(ab, asp.target, asp.safe, allowed=allowed)
     else:
         ctrl = solve_problem(ab, game)
-    if ctrl.domain_size == 0:
-        raise EmptyDomain(name, ctrl.status)
     te = time.perf_counter()
-    return LocalSolution(
+    loc = LocalSolution(
         name, states, inputs, ab, allowed, spec, asp, ctrl, eps,
         {**st, "synthesis_s": te - tb, "pairs": ab.stats["pairs"], "domain": ctrl.domain_size,
          "states": states.size, "inputs": inputs.size, "transitions": ab.transition_count(),
          "invariant": int(ctrl.invariant.sum()) if game is None else
          int(ctrl.stats.get("invariant", ctrl.stats.get("stay", ctrl.domain_size))),
          "allowed_fraction": float(allowed.mean())})
+    if ctrl.domain_size == 0:
+        exc = EmptyDomain(name, ctrl.status)
+        exc.solution = loc   # so that the pipeline can say why (abstraction.pipeline.diagnose_domain)
+        raise exc
+    return loc
 
 
 def synthesize_network(network: Network, design: Design, *, progress: Progress | None = None,

@@ -256,7 +256,8 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             _note(log, progress, f"retry: {exc}; lowering target_fraction to {topt.target_fraction:.3g}")
             continue
         except EmptyDomain as exc:
-            small = [f"{exc.name} (empty)"]
+            loc = getattr(exc, "solution", None)
+            small = [f"{exc.name} (empty" + (f"; {diagnose_domain(loc)})" if loc is not None else ")")]
         else:
             small, more = [], []
             for loc in ctrls.distinct:

@@ -76,3 +76,18 @@ def test_real_system_test_tells_an_infeasible_spec_from_a_feasible_one():
     stable = ControlSystem("stable", x, u, ca.SX.sym("w", 0), -x + u, Box([0], [10]), Box([-1], [1]))
     found, tried = real_system_can_stay(stable, spec, None, 1.0, inputs)
     assert found == tried > 100                        # u = x-ish holds it: every sampled state can stay
+
+
+def test_an_empty_domain_is_diagnosed_too():
+    """ẋ = x + u, |u| ≤ 0.1 on X' = [−2, 2]: only |x| ≲ 0.1 can be held, so the target [1.4, 1.6] has an
+    empty winning domain at every τ.  The retries and the final error say why (was "(empty)" alone)."""
+    import casadi as ca
+
+    from designer import BoxSet, ControlSystem, Network, ReachAvoid
+    from designer.errors import UserError
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = ControlSystem("unstable", x, u, ca.SX(0, 1), x + u, ([-2.0], [2.0]), ([-0.1], [0.1]))
+    net = Network((s,), {"unstable": ()}, {"unstable": ReachAvoid(BoxSet([1.4], [1.6]), BoxSet([-2.0], [2.0]))})
+    with pytest.raises(UserError, match=r"unstable \(empty; only \d+% of the safe set's cells can stay inside it"):
+        run(net, options=RunOptions(runs=4, retries=1))
