@@ -93,6 +93,28 @@ def limit_threads(n: int):
         _THREAD_CAP.pop(0)
 
 
+_NOTICES: list = []   # callables told when a kernel is compiled (the pipeline's progress)
+
+
+@contextlib.contextmanager
+def compile_notices(tell):
+    """Inside the block, ``tell(message)`` is called before each kernel compilation — 5–30 s that a
+    first run (an empty cache, a new model) would otherwise spend silently on one progress line."""
+    _NOTICES.append(tell)
+    try:
+        yield
+    finally:
+        _NOTICES.remove(tell)
+
+
+def _notice(name: str) -> None:
+    for tell in list(_NOTICES):
+        try:
+            tell(f"compiling the {name} kernel (once per model and argument types; cached in {cache_dir()})")
+        except Exception:  # noqa: BLE001 - a progress display must not break a compilation
+            pass
+
+
 # --- llvmlite, once per process ----------------------------------------------------------------------
 def _llvm():
     """``(llvmlite.binding, target machine)``, with the stub symbols registered; None if unavailable."""
@@ -387,6 +409,7 @@ class NativeKernel:
                 d.mkdir(parents=True, exist_ok=True)
                 if (os.access(d, os.W_OK) and _llvm() is not None
                         and not self._path(sigs).with_suffix(".json").exists()):
+                    _notice(self.name)
                     _build(self._dispatcher, sigs, self._ret, self._path(sigs))
             except Exception:
                 pass
@@ -399,6 +422,7 @@ class NativeKernel:
             # a miss: compile and store it for the next process; this one (numba now loaded) uses the
             # dispatcher
             if _llvm() is not None:
+                _notice(self.name)
                 _build(self._dispatcher, sigs, self._ret, path)
             return None
         if meta.get("format") != _FORMAT or not meta.get("ok"):

@@ -339,7 +339,10 @@ def run(network: Network, *, options: RunOptions = RunOptions(), progress: Progr
     """The whole pipeline; ``stop_after='tune'`` returns the design only (no abstraction is built),
     ``'synthesize'`` (or ``verify=False``) skips the closed-loop simulation.  BLAS runs single-threaded
     inside (:func:`single_threaded_blas`)."""
-    with single_threaded_blas():
+    from ._native import compile_notices
+
+    with single_threaded_blas(), (compile_notices(lambda msg: progress(msg, 0, 0)) if progress
+                                  else contextlib.nullcontext()):
         return _run(network, options=options, progress=progress, verify=verify, stop_after=stop_after)
 
 

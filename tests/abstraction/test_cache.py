@@ -288,7 +288,8 @@ def test_info_and_clear_touch_only_entries_and_report_what_stays(filled, tmp_pat
     stuck = copy.entries()[0]
     real = ResultCache._discard
     monkeypatch.setattr(ResultCache, "_discard", lambda self, d: None if d == stuck else real(self, d))
-    with pytest.raises(CacheError, match=rf"removed {n - 1} of {n} entries, 1 could not be removed \({re.escape(str(stuck))}"):
+    want = rf"removed {n - 1} of {n} entries, 1 could not be removed \({re.escape(str(stuck))}"
+    with pytest.raises(CacheError, match=want):
         copy.clear()
     assert stuck.is_dir() and copy.info()["entries"] == 1
     monkeypatch.setattr(ResultCache, "_discard", real)

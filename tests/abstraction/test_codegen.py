@@ -140,6 +140,7 @@ _CHILD = textwrap.dedent("""
 
 def test_kernel_cache_is_hit_in_a_fresh_process(tmp_path):
     env = dict(os.environ, DBSYNTH_CACHE_DIR=str(tmp_path))
+    env.pop("DBSYNTH_KERNEL_DIR", None)       # it would take precedence over the fresh directory
     root = os.path.join(os.path.dirname(__file__), "..", "..")
     env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(root), env.get("PYTHONPATH", "")])
 
@@ -224,6 +225,7 @@ def test_kernels_load_without_numba_in_a_fresh_process(tmp_path):
     """First process: numba compiles the post, safety and reach kernels and stores their object code;
     second process: the same results (equal to the numpy engines) without importing numba."""
     env = dict(os.environ, DBSYNTH_CACHE_DIR=str(tmp_path))
+    env.pop("DBSYNTH_KERNEL_DIR", None)       # it would take precedence over the fresh directory
     root = os.path.join(os.path.dirname(__file__), "..", "..")
     env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(root), env.get("PYTHONPATH", "")])
 
@@ -266,3 +268,30 @@ def test_kernel_dir_variable_separates_kernels_from_the_result_cache(monkeypatch
     monkeypatch.setenv("DBSYNTH_KERNEL_DIR", str(tmp_path / "k"))
     assert _native.cache_dir() == _codegen.cache_dir() == tmp_path / "k"
     assert default_cache_dir() == tmp_path / "all"      # the result cache does not move
+
+
+def test_compiling_a_kernel_is_announced(monkeypatch, tmp_path):
+    """A kernel compiled on first use (an empty kernel directory) tells the pipeline's progress first:
+    a first run otherwise sat silently on one progress line for 5–30 s per model."""
+    import uuid
+
+    from abstraction._native import NativeKernel, compile_notices
+
+    monkeypatch.setenv("DBSYNTH_KERNEL_DIR", str(tmp_path))
+
+    def _twice_py(a, out):
+        for i in range(a.size):
+            out[i] = 2.0 * a[i]
+
+    def factory():
+        import numba
+
+        return numba.njit(cache=False, nogil=True, error_model="numpy")(_twice_py)
+
+    kern = NativeKernel(factory, f"test-{uuid.uuid4().hex}", "twice")
+    seen: list[str] = []
+    a, out = np.arange(4.0), np.zeros(4)
+    with compile_notices(seen.append):
+        kern(a, out)
+    assert np.array_equal(out, 2 * a)
+    assert seen and seen[0].startswith("compiling the twice kernel") and str(tmp_path) in seen[0]
