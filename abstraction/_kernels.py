@@ -61,23 +61,20 @@ def _source_slice_py(s, shape, dep_axes, slice_strides, multi):
 
 def _scan_slice_py(s, s_begin, shape, dep_axes, slice_strides, multi):
     """:func:`_source_slice_py` for a scan ``s = s_begin, s_begin + 1, …`` that calls it for every s:
-    the first call unravels, the others advance ``multi`` by one in C order (no integer division: the
-    four divisions per state of a 2-D unravel were a fifth of the safety alive pass)."""
+    the first call unravels (:func:`_source_slice_py`), the others advance ``multi`` by one in C order
+    (no integer division: the four divisions per state of a 2-D unravel were a fifth of the safety
+    alive pass)."""
     if s == s_begin:
-        r = s
-        for k in range(shape.size - 1, -1, -1):
-            multi[k] = r % shape[k]
-            r //= shape[k]
-    else:
-        k = shape.size - 1
-        while k > 0:
-            multi[k] += 1
-            if multi[k] < shape[k]:
-                break
-            multi[k] = 0
-            k -= 1
-        if k == 0:
-            multi[0] += 1
+        return _source_slice(s, shape, dep_axes, slice_strides, multi)
+    k = shape.size - 1
+    while k > 0:
+        multi[k] += 1
+        if multi[k] < shape[k]:
+            break
+        multi[k] = 0
+        k -= 1
+    if k == 0:
+        multi[0] += 1
     sl = 0
     for j in range(dep_axes.size):
         sl += multi[dep_axes[j]] * slice_strides[j]

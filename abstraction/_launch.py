@@ -117,24 +117,14 @@ def _out_dir(argv: list[str]) -> str:
 
 
 def _clean_after(pid: int, argv: list[str]) -> int:
-    """Remove what the dead child ``pid`` left: its staging directory next to ``--out`` (tagged with
-    its pid by :mod:`abstraction.outdir`) and its tmpfs spools.  Returns how many were removed."""
-    import glob
-    import shutil
+    """Remove what the dead child ``pid`` left: its staging directory next to ``--out`` (by
+    :func:`abstraction.outdir._clean_stale`, which removes those of every dead run) and its tmpfs
+    spools.  Returns how many were removed."""
+    from pathlib import Path
 
-    removed = 0
-    out = os.path.abspath(_out_dir(argv))
-    parent, name = os.path.dirname(out), os.path.basename(out)
-    for d in glob.glob(os.path.join(glob.escape(parent), f".{glob.escape(name)}.tmp-{pid}-*")):
-        try:
-            with open(os.path.join(d, ".dbsynth-staging")) as fh:
-                ours = fh.read().split()[:1] == [str(pid)]
-        except OSError:
-            ours = False
-        if ours:
-            shutil.rmtree(d, ignore_errors=True)
-            removed += 1
-    return removed + sweep_spools(pid)
+    from .outdir import _clean_stale  # imports numpy: only on this error path
+
+    return _clean_stale(Path(os.path.abspath(_out_dir(argv)))) + sweep_spools(pid)
 
 
 def _alive(pid: int) -> bool:

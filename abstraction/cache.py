@@ -380,8 +380,7 @@ class ResultCache:
             why = "permission denied" if not os.access(left[0].parent, os.W_OK) else "not removable"
             raise CacheError(f"cache {self.root}: removed {len(ents) - len(left)} of {len(ents)} entries, {len(left)} "
                              f"could not be removed ({left[0]}: {why}) — fix their permissions (chattr -i, chmod) "
-                             "and run "
-                             "`dbsynth cache clear` again")
+                             "and run `dbsynth cache clear` again")
         return len(ents)
 
 

@@ -146,26 +146,22 @@ def check_out_dir(out: Path, *, force: bool = False) -> Path:
     return out
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _clean_stale(out: Path) -> int:
+    """Remove staging directories of earlier runs that were killed outright (SIGKILL, power loss);
+    returns how many (the supervisor reports it when its child was killed)."""
+    from ._launch import _alive
 
-
-def _clean_stale(out: Path) -> None:
-    """Remove staging directories of earlier runs that were killed outright (SIGKILL, power loss)."""
+    removed = 0
     for d in out.parent.glob(f".{out.name}.tmp-*"):
         tag = d / _STAGING_TAG
         try:
             pid = int(tag.read_text().split()[0])
         except (OSError, ValueError, IndexError):
             continue  # not ours
-        if pid != os.getpid() and not _pid_alive(pid):
+        if pid != os.getpid() and not _alive(pid):
             shutil.rmtree(d, ignore_errors=True)
+            removed += 1
+    return removed
 
 
 def _write_manifest(stage: Path, extra: dict) -> None:
