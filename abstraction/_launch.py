@@ -88,9 +88,10 @@ def _supervise(argv: list[str]) -> int:
         sys.stderr.write("error: interrupted (SIGINT); nothing was written\n")
         sys.stderr.flush()
         return 128 + signal.SIGINT
-    if rc < 0:
+    if rc < 0 and -rc not in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         # killed by a signal it could not handle (SIGKILL: the OOM killer or kill -9; a crash): it left
-        # its staging directory and its tmpfs spool behind, and said nothing
+        # its staging directory and its tmpfs spool behind, and said nothing.  (The signals it handles
+        # — forwarded ones included — it reports and cleans up itself, and may still end by them.)
         removed = _clean_after(started[0].pid, argv)
         try:
             name = signal.Signals(-rc).name
@@ -103,7 +104,7 @@ def _supervise(argv: list[str]) -> int:
         sys.stderr.flush()
         return 128 - rc
     sweep_spools()
-    return rc
+    return 128 - rc if rc < 0 else rc
 
 
 def _out_dir(argv: list[str]) -> str:
