@@ -295,8 +295,11 @@ class ResultCache:
         arrays: dict[str, np.ndarray] = {}
         try:
             body = {f.name: _encode(getattr(loc, f.name), f.name, arrays, classes)
-                    for f in dataclasses.fields(loc) if f.name not in ("spec", "controller", "stats")}
-            body["stats"] = _encode({k: v for k, v in loc.stats.items() if k != "cache"}, "stats", arrays, classes)
+                    for f in dataclasses.fields(loc) if f.name not in ("spec", "controller", "stats", "check")}
+            # the static check (a Dask task's LocalSolution.check) is not an input-determined result of
+            # the key alone (it also depends on the check's own code): a hit is checked again
+            body["stats"] = _encode({k: v for k, v in loc.stats.items() if k not in ("cache", "check_s")}, "stats",
+                                    arrays, classes)
             ctrl = _encode(loc.controller, "controller", arrays, classes)
         except _Unencodable as exc:
             warnings.warn(f"dbsynth cache: {loc.name!r} not cached (cannot store {exc})", CacheWarning, stacklevel=2)

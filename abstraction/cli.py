@@ -239,11 +239,35 @@ def _guard(fn):
             typer.echo(f"error: {exc}; nothing was written", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
         except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in the log
+            cause = _interruption(exc)
+            if isinstance(cause, KeyboardInterrupt):
+                typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+                _SAID["interrupted"] = True
+                raise typer.Exit(code=130) from None
+            if cause is not None:
+                typer.echo(f"error: {cause}; nothing was written", err=True)
+                raise typer.Exit(code=128 + cause.signum) from None
             log = _write_log(exc)
             typer.echo(f"internal error: {type(exc).__name__}: {_first_line(exc)} (details in {log})", err=True)
             raise typer.Exit(code=1) from None
 
     return wrapper
+
+
+def _interruption(exc: BaseException) -> BaseException | None:
+    """The KeyboardInterrupt or :class:`abstraction.outdir.Interrupted` behind ``exc``, if any.  A
+    signal that lands while a compiled extension initialises comes out as that module's ImportError
+    (pybind11: "initialization failed", the interrupt as its ``__cause__``) — seen when Ctrl-C hit
+    scipy's HiGHS bindings during cvxpy's first import."""
+    from .outdir import Interrupted
+
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, (KeyboardInterrupt, Interrupted)):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def _write_log(exc: BaseException) -> str:
@@ -378,12 +402,20 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
             typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)  # one line, no source dump
         meta["seconds"] = time.perf_counter() - t0
         res.times["model_s"] = t_model  # building the Network and its content key (report.json times)
-        failed = write_outputs(res, stage, meta=meta)
+        failed = write_outputs(res, stage, meta=meta, processes=_figure_processes(opts.executor))
     for f, why, tb in failed:
         log = _write_log(RuntimeError(f"figure {f}: {why}\n{tb}"))
         typer.echo(f"warning: figure {f} could not be drawn ({why}); the report is complete otherwise "
                    f"(details in {log})", err=True)
     return res, out_abs
+
+
+def _figure_processes(executor) -> int:
+    """Figures drawn at once: one (in this process) when the run was asked to stay in one process
+    (``--workers 1``), else up to one per core (:func:`abstraction.report._draw`)."""
+    if executor is None or executor == "serial" or executor == 1:
+        return 1
+    return max(1, min(3, os.cpu_count() or 1))
 
 
 def _check_log_json(path: Path, out: Path) -> None:

@@ -81,6 +81,9 @@ class LocalSolution:
     controller: Controller
     epsilon: float
     stats: dict = field(default_factory=dict)
+    # the static check of its pairs when a Dask task ran it beside the synthesis (where the abstraction
+    # already is: shipping it back to a worker later would cost more than the check); never cached
+    check: object | None = field(default=None, repr=False)
 
     @property
     def relation(self) -> str:
@@ -173,12 +176,16 @@ def _build_local(network: Network, design: Design, i: int, memory_budget: int, p
 
 
 def _solve_local(network: Network, design: Design, i: int, memory_budget: int, controller: Controller | None = None,
-                 progress: Progress | None = None, k: int = 0, n: int = 1) -> LocalSolution:
+                 check_at: float | None = None, progress: Progress | None = None, k: int = 0,
+                 n: int = 1) -> LocalSolution:
     """One task: abstraction + reach-avoid controller of the distinct subsystem of row i.
 
     Top-level (picklable) so that a Dask worker can run it (:mod:`abstraction.executor`); the serial
     executor calls it in-process with the progress callback.  ``controller``: a loaded controller to
     check against the rebuilt abstraction instead of synthesizing (``dbsynth verify --rebuild``).
+    ``check_at``: also run the static check of the controlled pairs (``LocalSolution.check``) when the
+    winning domain covers at least this fraction of the safe set's cells — a smaller one makes the
+    pipeline retry, and the check would be wasted.
     """
     name = network.names[i]
     if progress:
@@ -211,12 +218,23 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
         exc = EmptyDomain(name, ctrl.status)
         exc.solution = loc   # so that the pipeline can say why (abstraction.pipeline.diagnose_domain)
         raise exc
+    if check_at is not None and domain_fraction(loc) >= check_at:
+        from .verification import check_solution
+
+        tc = time.perf_counter()
+        loc = replace(loc, check=check_solution(network, design, loc))
+        loc.stats["check_s"] = time.perf_counter() - tc
     return loc
+
+
+def domain_fraction(loc: LocalSolution) -> float:
+    """The winning domain's share of the safe set's cells (what ``RunOptions.min_domain_fraction`` bounds)."""
+    return loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
 
 
 def synthesize_network(network: Network, design: Design, *, progress: Progress | None = None,
                        memory_budget: int = 12 << 30, controllers: dict | None = None, executor=None,
-                       cache=None) -> NetworkControllers:
+                       cache=None, check_at: float | None = None) -> NetworkControllers:
     """One abstraction + reach-avoid controller per distinct subsystem.
 
     ``controllers``: optional ``{name: Controller}`` loaded from disk (``dbsynth verify``); each must
@@ -225,7 +243,10 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
     None/'serial', a worker count, 'auto', a scheduler address or a ``distributed.Client``); the
     controllers are the same whichever runs them.  ``cache``: a :class:`abstraction.cache.ResultCache`
     or a directory (None: no cache); a hit skips the subsystem's abstraction and synthesis.  ``stats``
-    counts ``cache`` hits/misses and names the executor.
+    counts ``cache`` hits/misses and names the executor.  ``check_at``: on a Dask executor, each task
+    also runs the static check of its subsystem when its winning domain covers at least this fraction
+    of its safe set (:func:`_solve_local`; the serial path leaves it to :func:`simulate`, which then
+    wastes no check on a design the pipeline retries).
     """
     from .executor import Job, choose_executor
 
@@ -250,12 +271,13 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
                 if progress:
                     progress(f"cached {name}", len(by_group) - 1, len(rows))
                 continue
-        jobs.append(Job(name, (i, memory_budget, None if controllers is None else controllers[name]),
+        jobs.append(Job(name, (i, memory_budget, None if controllers is None else controllers[name], check_at),
                         int(design.sizes[name].get("bytes", 0)), int(design.sizes[name].get("pairs", 0))))
     hits = len(by_group)
     ex = choose_executor(executor, jobs)
     if ex.in_process:
-        jobs = [Job(j.key, j.args + (progress, hits + k, len(rows)), j.memory, j.pairs) for k, j in enumerate(jobs)]
+        jobs = [Job(j.key, j.args[:3] + (None, progress, hits + k, len(rows)), j.memory, j.pairs)
+                for k, j in enumerate(jobs)]
     elif progress and jobs:
         progress(f"{len(jobs)} abstraction + synthesis tasks on {ex.label}", 0, 0)
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import atexit
 import hashlib
 import io
+import os
 import pickle
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -40,7 +41,7 @@ from typing import Any, Callable
 from designer.errors import UserError
 
 __all__ = ["ExecutorError", "Executor", "Job", "check_executor", "resolve_executor", "choose_executor", "auto_workers",
-           "close_executors"]
+           "close_executors", "task_mapper", "certify_executor"]
 
 
 class ExecutorError(UserError, ValueError):
@@ -144,7 +145,6 @@ class _Spilled:
 
     def load(self):
         import mmap
-        import os
 
         with open(self.path, "rb") as fh:
             mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_COPY)   # private: arrays stay writable
@@ -157,7 +157,6 @@ def _spill(result, spool: tuple[str, str]):
     """``result`` as a :class:`_Spilled` in the spool directory, or itself when small, unpicklable out
     of band, when this worker does not see the client's spool (another machine: the token file is
     absent or different) or when the tmpfs lacks room (then Dask's comm carries it as before)."""
-    import os
     import shutil
     import uuid
 
@@ -200,7 +199,6 @@ def _spool_dir() -> tuple[str, str] | None:
     """A fresh private directory on this machine's tmpfs (``/dev/shm``) holding a random token, and
     the token; None without a tmpfs.  Spools left by a client that died (its pid is in the name) are
     removed first: tmpfs files hold memory until deleted."""
-    import os
     import tempfile
 
     if not os.path.isdir("/dev/shm") or not os.access("/dev/shm", os.W_OK | os.X_OK):
@@ -246,6 +244,9 @@ class Executor:
     label = "serial"
     in_process = True
 
+    def workers(self) -> int:
+        return 1
+
     def map(self, fn: Callable, network, design, jobs: list[Job], on_result: Callable[[Job, Any], None]) -> dict:
         """Serial: in order, in this process; the first exception propagates unchanged."""
         for job in jobs:
@@ -262,11 +263,19 @@ class DaskExecutor(Executor):
     def __init__(self, client, label: str, *, owned: bool = False, cluster=None):
         self.client, self.label, self.owned, self.cluster = client, label, owned, cluster
 
+    def _worker_info(self) -> dict:
+        """The scheduler's record of every worker (newer distributed lists 5 unless asked for all)."""
+        info = (self.client.scheduler_info(n_workers=-1) if _accepts_n_workers(self.client)
+                else self.client.scheduler_info())
+        return info.get("workers", {})
+
+    def workers(self) -> int:
+        """Workers connected now."""
+        return len(self._worker_info())
+
     def _memory_capacity(self) -> int | None:
         """The smallest worker's MEMORY resource when every worker advertises one, else None."""
-        workers = self.client.scheduler_info(n_workers=-1).get("workers", {}) if _accepts_n_workers(
-            self.client) else self.client.scheduler_info().get("workers", {})
-        mem = [w.get("resources", {}).get("MEMORY") for w in workers.values()]
+        mem = [w.get("resources", {}).get("MEMORY") for w in self._worker_info().values()]
         if not mem or any(m is None for m in mem):
             return None
         return int(min(mem))
@@ -388,17 +397,44 @@ def _local_cluster(n: int) -> DaskExecutor:
         return ex
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
     from distributed.system import MEMORY_LIMIT
 
     share = int(MEMORY_LIMIT // n)
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           scheduler_kwargs={"dashboard": False},
-                           silence_logs=logging.ERROR, memory_limit=share, resources={"MEMORY": share})
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": _worker_environ()}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               scheduler_kwargs={"dashboard": False},
+                               silence_logs=logging.ERROR, memory_limit=share, resources={"MEMORY": share})
     client = Client(cluster, set_as_default=False)
     ex = _LOCAL[n] = DaskExecutor(client, f"LocalCluster({n} workers × 1 thread, {share / 2**30:.1f} GiB each)",
                                   owned=True, cluster=cluster)
     return ex
+
+
+_TRIM = "MALLOC_TRIM_THRESHOLD_"
+_USER_TRIM = os.environ.get(_TRIM)   # the user's own, read before any nanny of this process set one
+
+
+def _worker_environ() -> dict:
+    """The nanny's environment for our workers: Dask's, without ``MALLOC_TRIM_THRESHOLD_``.
+
+    Dask sets it (64 KiB) so that workers give freed memory back to the OS.  Setting any of glibc's
+    malloc thresholds also switches off the *dynamic* mmap threshold, so every array above 128 KiB is a
+    fresh ``mmap`` whose pages fault in again: numpy temporaries of the static check ran 1.45× slower
+    on a worker than in-process (0.48 against 0.33 s for one subsystem, the same with one worker
+    alone), synthesis tasks 1.2–1.3×.  Our tasks free their arrays when they return (the results go
+    back through the spool), so the trim buys nothing here.  A nanny copies its environment into this
+    process's ``os.environ`` before spawning (and an existing variable wins over its config), so the
+    value an earlier Dask cluster of this process left there is removed too — unless the user set
+    one, which is theirs to keep."""
+    import dask
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+    env.pop(_TRIM, None)
+    if _USER_TRIM is None:
+        os.environ.pop(_TRIM, None)
+    return env
 
 
 def close_executors() -> None:
@@ -414,6 +450,70 @@ def close_executors() -> None:
 atexit.register(close_executors)
 
 
+def task_mapper(executor: Executor, label: str, progress: Callable | None = None) -> Callable:
+    """``mapper(fn, shared, items)`` in :func:`designer.certify`'s sense (``[fn(*shared, *item) …]`` in
+    ``items`` order), each call one task of ``executor``; ``shared = (a, b)`` travels once, as the
+    (network, design) of a synthesis map does.  ``progress(label, done, total)`` after each result."""
+
+    def mapper(fn: Callable, shared: tuple, items: list[tuple]) -> list:
+        jobs = [Job(f"{label}{k}", tuple(item)) for k, item in enumerate(items)]
+        where = {job.key: k for k, job in enumerate(jobs)}
+        out: list = [None] * len(jobs)
+        done = [0]
+
+        def got(job: Job, result) -> None:
+            out[where[job.key]] = result
+            done[0] += 1
+            if progress is not None:
+                progress(label, done[0], len(jobs))
+
+        executor.map(fn, shared[0], shared[1], jobs, got)
+        return out
+
+    return mapper
+
+
+# Certification on workers.  A distinct subsystem's SDP, enclosures and rate bounds take 0.10–0.15 s
+# on one core of the 2-core machine (16 distinct oscillators: 1.2 s warm, 2.0–2.3 s in a fresh
+# process).  A worker's first certification task imports and warms up cvxpy/Clarabel and CasADi
+# (16 tasks on 2 fresh workers: 2.35 s against 0.8 s warm), and this process must still warm them up
+# for the small-gain test and tuning (+0.2 s and +0.8 s measured): ≈ 3 s that the split must win
+# back before it pays, on top of the cluster's start-up when none runs yet.
+AUTO_CERTIFY_S = 0.15
+CERTIFY_WARMUP_S = 3.0
+
+
+def certify_executor(spec, distinct: int, cores: int | None = None) -> Executor:
+    """Where :func:`designer.certify`'s ``distinct`` calls run: in this process unless splitting them
+    over the run's workers saves more than the workers' warm-up (``CERTIFY_WARMUP_S``; with
+    ``'auto'`` and no LocalCluster running yet, also its start-up ``AUTO_OVERHEAD_S``).  With 16
+    distinct subsystems on 2 cores that is never (1.2 s to gain); from ≈ 40 (explicit workers) or
+    ≈ 170 (``'auto'``) distinct subsystems on 2 cores, and far fewer on more cores, it is."""
+
+    if distinct < 2 or spec is None or spec == "serial" or spec == 1:
+        return Executor()
+
+    def pays(w: int, overhead: float) -> bool:
+        w = min(w, distinct)
+        return w >= 2 and distinct * AUTO_CERTIFY_S * (1 - 1 / w) > overhead
+
+    if spec == "auto":
+        running = _running_local()
+        if running is not None:
+            return running if pays(running.workers(), CERTIFY_WARMUP_S) else Executor()
+        w = cores or os.cpu_count() or 1
+        return resolve_executor(w) if pays(w, CERTIFY_WARMUP_S + AUTO_OVERHEAD_S) else Executor()
+    # a worker count, a scheduler or a Client: started / connected for the synthesis anyway
+    ex = resolve_executor(spec)
+    return ex if pays(ex.workers(), CERTIFY_WARMUP_S) else Executor()
+
+
+def _running_local() -> DaskExecutor | None:
+    """The LocalCluster this process started and still runs (the largest), if any."""
+    live = [ex for ex in _LOCAL.values() if ex.client.status == "running"]
+    return max(live, key=lambda ex: ex.workers(), default=None)
+
+
 # executor='auto' (the CLI's default): a LocalCluster only when it pays for itself.  Measured on the
 # 2-core machine: starting 2 workers and importing the abstraction stack on them takes ≈ 6 s, closing
 # ≈ 1.5 s; abstraction + synthesis run at ≈ 0.5–0.8 M (state, input) pairs/s per core.  So the
@@ -425,7 +525,6 @@ AUTO_OVERHEAD_S = 10.0
 
 def auto_workers(jobs: list[Job], cores: int | None = None) -> int:
     """Worker count for ``executor='auto'``: 1 (serial) unless N workers save more than the overhead."""
-    import os
 
     cores = cores or os.cpu_count() or 1
     w = min(cores, len(jobs))
@@ -440,6 +539,9 @@ def auto_workers(jobs: list[Job], cores: int | None = None) -> int:
 def choose_executor(spec, jobs: list[Job]) -> Executor:
     """:func:`resolve_executor`, with ``'auto'`` decided on the jobs' predicted work."""
     if spec == "auto":
+        running = _running_local()   # started for certification: its start-up is paid
+        if running is not None and jobs:
+            return running
         return resolve_executor(auto_workers(jobs))
     if not jobs and not (spec is None or spec == "serial" or spec == 1):
         return Executor()  # nothing to run (all cached): start no cluster

@@ -29,7 +29,7 @@ from designer.model import Network
 from designer.spec import ReachAvoid, SpecError
 from designer.tuning import Design, DesignInfeasible, DesignTooLarge, TuningOptions, tune
 
-from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, simulate, synthesize_network
+from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, domain_fraction, simulate, synthesize_network
 from .grid import SizeError
 from .memory import check_budget, plan_memory
 from .spec import EmptySpecError
@@ -224,16 +224,35 @@ def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptio
                              f"certificate the grids would not fit --memory-budget ({why.split(' — ')[0]})")
 
 
-def design_network(network: Network, *, options: RunOptions = RunOptions(),
-                   progress: Progress | None = None) -> tuple[Certification, Design, NetworkControllers, list[str]]:
-    """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small."""
-    check_specs(network)
-    log: list[str] = []
+def _certify(network: Network, options: RunOptions, progress: Progress | None) -> Certification:
+    """:func:`designer.certify` with the distinct subsystems' certifications as tasks of the run's
+    executor (:func:`abstraction.executor.certify_executor`: ``'auto'`` only when that pays)."""
+    from .executor import certify_executor, task_mapper
+
     if progress:
         progress("certify", 0, 1)
-    cert = certify(network, options=options.certify)
+    ex = certify_executor(options.executor, len(set(network.structural_keys)))
+    if ex.in_process:
+        cert = certify(network, options=options.certify)
+    else:
+        if progress:
+            progress(f"certification tasks on {ex.label}", 0, 0)
+        cert = certify(network, options=options.certify, mapper=task_mapper(ex, "certify", progress))
+    cert.stats["executor"] = ex.label
+    return cert
+
+
+def design_network(network: Network, *, options: RunOptions = RunOptions(), progress: Progress | None = None,
+                   check: bool = False) -> tuple[Certification, Design, NetworkControllers, list[str]]:
+    """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small.
+
+    ``check``: the closed loop's static check will follow — Dask tasks then run it beside the synthesis
+    (:func:`abstraction.closedloop.synthesize_network`'s ``check_at``)."""
+    check_specs(network)
+    log: list[str] = []
+    cert = _certify(network, options, progress)
     log.append(f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct) in "
-               f"{cert.stats['seconds']:.2f} s; {cert.smallgain.status}")
+               f"{cert.stats['seconds']:.2f} s on {cert.stats['executor']}; {cert.smallgain.status}")
     topt = options.tuning
     last_error: Exception | None = None
     empty_spec: EmptySpecError | None = None
@@ -248,7 +267,8 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
             raise SizeError(f"{exc}; stopped retrying (the previous design's problem: {last_error})") from None
         try:
             ctrls = synthesize_network(network, design, progress=progress, memory_budget=options.memory_budget,
-                                       executor=options.executor, cache=options.cache)
+                                       executor=options.executor, cache=options.cache,
+                                       check_at=options.min_domain_fraction if check else None)
         except EmptySpecError as exc:
             last_error = exc
             empty_spec = exc
@@ -261,7 +281,7 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(),
         else:
             small, more = [], []
             for loc in ctrls.distinct:
-                frac = loc.controller.domain_size / max(1, int(loc.abstract_spec.safe.sum()))
+                frac = domain_fraction(loc)
                 if frac < options.min_domain_fraction and len(small) >= _DIAGNOSED:
                     # the diagnosis samples the real system (RK4 over 256 starts × every input): 0.3 s per
                     # subsystem, 42 of 144 s with 300 distinct rooms; past the first few only name them
@@ -353,16 +373,15 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
     t0 = time.perf_counter()
     if stop_after == "tune":
         check_specs(network)
-        if progress:
-            progress("certify", 0, 1)
-        cert = certify(network, options=options.certify)
+        cert = _certify(network, options, progress)
         if progress:
             progress("tune", 0, 1)
         design = tune(cert, options=options.tuning)
         log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
                f"tuned: {design.status}"]
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
-    cert, design, ctrls, log = design_network(network, options=options, progress=progress)
+    cert, design, ctrls, log = design_network(network, options=options, progress=progress,
+                                              check=verify and stop_after == "verify")
     t1 = time.perf_counter()
     cl = None
     if verify and stop_after == "verify":

@@ -138,7 +138,7 @@ class _DesignSample:
         return getattr(self._design, name)
 
 
-def _figure(figs: list, failed: list, fn, path: Path, caption: str, **kw) -> None:
+def _figure(figs: list, failed: list, fn, path: Path, caption: str, kw: dict) -> None:
     """Draw one figure; a plotting failure is recorded (and reported), never fatal — the work is done."""
     from . import plotting  # matplotlib only here, never in the algorithm modules
 
@@ -153,11 +153,109 @@ def _figure(figs: list, failed: list, fn, path: Path, caption: str, **kw) -> Non
         path.unlink(missing_ok=True)
 
 
-def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, str, str]]:
+def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
+    """Draw the figure ``jobs`` (``_figure``'s arguments after ``figs, failed``); returns ``(figs,
+    failed)`` in job order whatever order they finish in.
+
+    With ``processes > 1`` (and ``os.fork``), each figure is drawn in a forked child, ``processes`` at
+    a time: matplotlib's layout and rendering hold the GIL (Fig. 5 of 16 subsystems: ≈ 2.3 s, the
+    three figures ≈ 3.6 s of a 25 s run), and a fork shares the results copy-on-write — pickling them
+    to a worker would copy every trace.  A child writes its PNG and a small pickle of its outcome to a
+    private temporary file; it ends with ``os._exit`` (no atexit handler of this process runs twice)
+    and dies with this process (``PR_SET_PDEATHSIG``).  A child that ends without an outcome is
+    reported as a figure that could not be drawn, like any plotting failure."""
+    import os
+
+    from . import plotting  # noqa: F401 - imported once here, not in every child
+
+    if processes <= 1 or len(jobs) < 2 or not hasattr(os, "fork"):
+        figs, failed = [], []
+        for job in jobs:
+            _figure(figs, failed, *job)
+        return figs, failed
+    import pickle
+    import signal
+    import tempfile
+
+    outcome: dict[int, tuple] = {}
+    running: dict[int, tuple[int, str]] = {}  # pid → (job index, outcome file)
+    # the longest first (Fig. 5 takes as long as the others together), so that the others fill the
+    # remaining processes meanwhile
+    todo = sorted(range(len(jobs)), key=lambda k: jobs[k][0] != "all_trajectories")
+    try:
+        while todo or running:
+            while todo and len(running) < processes:
+                k = todo.pop(0)
+                fd, tmp = tempfile.mkstemp(prefix="dbsynth-figure-", suffix=".pickle")
+                os.close(fd)
+                pid = os.fork()
+                if pid == 0:  # the child: draw, record, leave without running this process's exit code
+                    code = 1
+                    try:
+                        try:
+                            import ctypes
+
+                            ctypes.CDLL(None).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
+                        except Exception:  # noqa: BLE001 - not Linux: the parent still reaps it
+                            pass
+                        import warnings
+
+                        warnings.simplefilter("ignore")   # nothing on the parent's terminal
+                        figs, failed = [], []
+                        _figure(figs, failed, *jobs[k])
+                        with open(tmp, "wb") as fh:
+                            pickle.dump((figs, failed), fh)
+                        code = 0
+                    finally:
+                        os._exit(code)
+                running[pid] = (k, tmp)
+            pid, status = _reap(running)
+            k, tmp = running.pop(pid)
+            try:
+                with open(tmp, "rb") as fh:
+                    outcome[k] = pickle.load(fh)
+            except (OSError, EOFError, pickle.UnpicklingError):
+                path = jobs[k][1]
+                Path(path).unlink(missing_ok=True)
+                how = (f"was killed by {signal.Signals(os.WTERMSIG(status)).name}" if os.WIFSIGNALED(status)
+                       else f"exited with code {os.WEXITSTATUS(status)}")
+                outcome[k] = ([], [(path.name, f"its drawing process {how}", "")])
+            finally:
+                os.unlink(tmp)
+    finally:
+        for pid, (_, tmp) in running.items():  # interrupted: nothing of ours keeps running
+            try:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+            except OSError:
+                pass
+            Path(tmp).unlink(missing_ok=True)
+    figs, failed = [], []
+    for k in range(len(jobs)):
+        figs += outcome[k][0]
+        failed += outcome[k][1]
+    return figs, failed
+
+
+def _reap(running: dict) -> tuple[int, int]:
+    """The first of our children (``running``'s pids) to end, and its wait status.  Polled per pid, not
+    ``os.wait()``: that could reap a child this process started elsewhere (multiprocessing's)."""
+    import os
+    import time
+
+    while True:
+        for pid in running:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                return pid, status
+        time.sleep(0.01)
+
+
+def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) -> list[tuple[str, str, str]]:
     """Everything goes to ``out`` (the caller makes it atomic by writing into a fresh directory).
 
     Returns the figures that could not be drawn as ``(file, one-line reason, traceback)``; the report
-    lists them instead of the figure.
+    lists them instead of the figure.  ``processes``: figures drawn at once (:func:`_draw`).
     """
 
     import time
@@ -193,8 +291,7 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
                ctrls.status + " (the times of a cache hit are those of the run that computed it)", ""]
     t_text = time.perf_counter()
     cl = res.closed_loop
-    figs: list = []
-    failed: list = []
+    jobs: list[tuple] = []   # the figures, drawn together below
     summary = None
     if cl is not None:
         md += ["## Closed-loop verification", "", cl.status, ""]
@@ -208,17 +305,17 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
         if large:  # histograms and worst cases over every subsystem; the figures draw a sample
             lines, summary = summary_markdown(net, cl, res.design.tau, res.design.time_unit)
             md += lines
-            _figure(figs, failed, summary_figure, out / "summary.png",
-                    f"Per-subsystem reach times and margins ({len(net)} subsystems)", cl=cl, tau=res.design.tau,
-                    unit=res.design.time_unit)
+            jobs.append((summary_figure, out / "summary.png",
+                         f"Per-subsystem reach times and margins ({len(net)} subsystems)",
+                         dict(cl=cl, tau=res.design.tau, unit=res.design.time_unit)))
         drawn = sample_result(cl) if large else cl
         show = drawn.names[: min(len(drawn.names), 6)]
-        _figure(figs, failed, "closed_loop", out / "fig4_closed_loop.png",
-                "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and abstract (blue) "
-                "trajectories", result=drawn, names=show)
-        _figure(figs, failed, "all_trajectories", out / "fig5_all_trajectories.png",
-                f"Fig. 5: all recorded trajectories ({len(drawn.names)} subsystems"
-                + (f", a sample of the {len(net)}" if large else "") + ")", result=drawn)
+        jobs.append(("closed_loop", out / "fig4_closed_loop.png",
+                     "Fig. 4: controller domains (grey), obstacle, target, continuous (red) and abstract (blue) "
+                     "trajectories", dict(result=drawn, names=show)))
+        jobs.append(("all_trajectories", out / "fig5_all_trajectories.png",
+                     f"Fig. 5: all recorded trajectories ({len(drawn.names)} subsystems"
+                     + (f", a sample of the {len(net)}" if large else "") + ")", dict(result=drawn)))
     distinct = res.design.distinct_rows()
     if len(distinct) > _DESIGN_BARS:  # 3 bars and a rotated label per distinct subsystem: 11 s at 300
         shown = _DesignSample(res.design, _DESIGN_BARS)
@@ -226,7 +323,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict) -> list[tuple[str, s
                    "distinct subsystems) and the τ scan of predicted abstraction size")
     else:
         shown, caption = res.design, "Tuned parameters and the τ scan of predicted abstraction size"
-    _figure(figs, failed, "design_sizes", out / "design.png", caption, design=shown)
+    jobs.append(("design_sizes", out / "design.png", caption, dict(design=shown)))
+    figs, failed = _draw(jobs, processes)
     md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs]
     md += [f"- {f} could not be drawn ({why}) — a bug in dbsynth's plotting; the results above are unaffected"
            for f, why, _ in failed]

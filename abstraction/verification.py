@@ -68,6 +68,9 @@ from .specs import game_pairs
 __all__ = ["margin", "SubsystemCheck", "StaticCheck", "static_check", "start_clearance", "Falsification",
            "falsify"]
 
+CHUNK = 1 << 16               # pairs per vectorised pass of the static check (memory, not results)
+MAX_TUBE_SUBSTEPS = 4096      # the static check's finest tube sub-division
+
 _TOL = 1e-9          # index units: a grid point this close to a post's bound counts as on the lenient side
 _MAX_FAIL = 8        # readable failure lines kept
 
@@ -588,6 +591,23 @@ def _affine_sup(sysm, W_lo, W_hi) -> np.ndarray:
     return np.abs(mid) + np.abs(A) @ X.radius + np.abs(B) @ U.radius + np.abs(E) @ wr
 
 
+class _Controllers:
+    """The two fields of a NetworkControllers that :func:`_check_local` reads (a task has no other)."""
+
+    def __init__(self, network, design):
+        self.network, self.design = network, design
+
+
+def check_solution(network, design, loc, *, chunk: int = CHUNK,
+                   max_tube_substeps: int = MAX_TUBE_SUBSTEPS) -> SubsystemCheck:
+    """The static check of one distinct subsystem's solution on its own — what a Dask task runs right
+    after the synthesis, on the worker that holds the abstraction (the same as :func:`static_check`'s)."""
+    i = network.index(loc.name)
+    members = np.flatnonzero(design.groups == design.groups[i])
+    return _check_local(_Controllers(network, design), loc, members, chunk=chunk,
+                        max_tube_substeps=max_tube_substeps)
+
+
 def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> SubsystemCheck:
     net, design = ctrls.network, ctrls.design
     i = int(members[0])
@@ -795,17 +815,24 @@ _WHY = {"input": "the controller has no valid input there",
         "tube": "the inter-sample tube leaves the safe set"}
 
 
-def static_check(ctrls, *, chunk: int = 1 << 16, max_tube_substeps: int = 4096, progress=None) -> StaticCheck:
+def static_check(ctrls, *, chunk: int = CHUNK, max_tube_substeps: int = MAX_TUBE_SUBSTEPS,
+                 progress=None) -> StaticCheck:
     """Check every controlled (state, input) pair of every distinct subsystem (see the module docstring).
 
     ``ctrls``: a :class:`abstraction.closedloop.NetworkControllers`; ``progress(stage, k, n)`` is told
-    before each distinct subsystem.
+    before each distinct subsystem.  A subsystem whose Dask task already ran the check
+    (``LocalSolution.check``, :func:`check_solution` with the default ``max_tube_substeps``) is not
+    checked again unless another ``max_tube_substeps`` is asked for.
     """
     t0 = time.perf_counter()
     groups = ctrls.design.groups
     subs = []
     distinct = ctrls.distinct
     for k_, loc in enumerate(distinct):
+        done = getattr(loc, "check", None)
+        if done is not None and max_tube_substeps == MAX_TUBE_SUBSTEPS:   # what the task ran with
+            subs.append(done)
+            continue
         if progress is not None:
             progress(f"static check {loc.name} ({loc.controller.domain_size} states)", k_, len(distinct))
         rep = next(k for k, l in enumerate(ctrls.locals) if l is loc)

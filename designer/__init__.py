@@ -23,7 +23,14 @@ if TYPE_CHECKING:  # static analysers see the eager imports
         sample_range,
         sup_abs,
     )
-    from .certify import Certification, CertifyOptions, SubsystemCertificate, certify, jacobian_enclosure
+    from .certify import (
+        Certification,
+        CertifyOptions,
+        SubsystemCertificate,
+        certify,
+        certify_distinct,
+        jacobian_enclosure,
+    )
     from .conditions import EtaBound, eta_bound, intersample_factor, neighbour_norm
     from .errors import UserError
     from .examples import cascade
@@ -77,6 +84,7 @@ _WHERE = {
     'CertifyOptions': '.certify',
     'SubsystemCertificate': '.certify',
     'jacobian_enclosure': '.certify',
+    'certify_distinct': '.certify',
     'certify': '.certify',
     'EtaBound': '.conditions',
     'eta_bound': '.conditions',
@@ -127,7 +135,7 @@ _WHERE = {
 __all__ = [
     "Bound", "BoundOptions", "DomainError", "UnsupportedOperation", "enclose", "interval_eval", "sample_range",
     "sup_abs",
-    "Certification", "CertifyOptions", "SubsystemCertificate", "certify", "jacobian_enclosure",
+    "Certification", "CertifyOptions", "SubsystemCertificate", "certify", "certify_distinct", "jacobian_enclosure",
     "EtaBound", "eta_bound", "intersample_factor", "neighbour_norm", "cascade",
     "Certificate", "CertificateNotFound", "JacobianEnclosure", "LyapunovOptions", "certificate_from_P",
     "certify_quadratic", "certify_scalar", "Box", "ControlSystem", "ModelError", "Network", "SmallGain", "small_gain",

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import casadi as ca
 import numpy as np
@@ -63,7 +63,7 @@ from .lyapunov import (
 from .model import ControlSystem, Network, _fname
 from .smallgain import SmallGain, small_gain
 
-__all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "demote_to_growth",
+__all__ = ["CertifyOptions", "SubsystemCertificate", "Certification", "certify", "certify_distinct", "demote_to_growth",
            "jacobian_enclosure"]
 
 
@@ -251,35 +251,60 @@ def _rates(system: ControlSystem, W, options: BoundOptions) -> tuple[Bound, ...]
     return tuple(sup_abs(F, lo, hi, options=options))
 
 
-def certify(network: Network, *, options: CertifyOptions = CertifyOptions()) -> Certification:
-    """Certificates for every subsystem, χ/ψ bounds and the small-gain test (paper Sec. IV–V)."""
+def certify_distinct(system: ControlSystem, W, options: CertifyOptions) -> tuple:
+    """The work of one distinct subsystem: ``(enclosure, certificate or None, rates, best λ or None,
+    reason, χ)``.  Independent of every other subsystem (ψ and the small-gain test, which couple them,
+    come after), so :func:`certify` may run these calls anywhere (its ``mapper``)."""
+    if options.validate:  # identical subsystems (same key) are checked once
+        system.check_finite(W)
+    enc = jacobian_enclosure(system, W, options=options.bounds)
+    cert, best, reason = None, None, "growth: forced (CertifyOptions(relation='growth'))"
+    if system.name in options.P:  # a user-given P is a request for its certificate, whatever the relation
+        cert = certificate_from_P(system.name, np.asarray(options.P[system.name], float), enc, norm=options.norm,
+                                  max_vertices=options.lyapunov.max_vertices, stats={"method": "given P"})
+    elif options.relation != "growth":
+        try:
+            cert = certify_quadratic(system.name, enc, options=options.lyapunov, norm=options.norm)
+        except CertificateNotFound as exc:
+            if options.relation == "bisimulation":
+                raise
+            best = float(exc.best_lambda)
+            reason = "growth: no quadratic δ-ISS certificate, best λ = " + f"{best:.2g}".replace("-", "−")
+    rt = _rates(system, W, options.bounds)
+    chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
+    return enc, cert, rt, best, reason, chi
+
+
+def _certify_task(network: Network, options: CertifyOptions, name: str) -> tuple:
+    """``mapper``'s unit of work: :func:`certify_distinct` of the subsystem ``name``."""
+    return certify_distinct(network.systems[network.index(name)], network.W(name), options)
+
+
+def _serial_map(fn: Callable, shared: tuple, items: list[tuple]) -> list:
+    return [fn(*shared, *item) for item in items]
+
+
+def certify(network: Network, *, options: CertifyOptions = CertifyOptions(),
+            mapper: Callable | None = None) -> Certification:
+    """Certificates for every subsystem, χ/ψ bounds and the small-gain test (paper Sec. IV–V).
+
+    ``mapper(fn, shared, items)``: where the distinct subsystems' certifications run — it must return
+    ``[fn(*shared, *item) for item in items]`` in that order, and may make the calls in other processes
+    (``shared`` is the same for every call: ``(network, options)``, to be shipped once).  Default: in
+    this process, in order.  ``abstraction`` passes one that runs them as Dask tasks; any error a call
+    raises must propagate (the first in ``items`` order, as serially)."""
     t0 = time.perf_counter()
-    cache: dict[str, tuple] = {}
-    keys = []
+    keys, todo = [], {}  # todo: key → the first subsystem of that key (its representative)
     for s, skey in zip(network.systems, network.structural_keys):  # each distinct key hashed once
         key = skey + (f"|P:{hash(np.asarray(options.P[s.name]).tobytes())}" if s.name in options.P else "")
         keys.append(key)
-        if key in cache:
-            continue
-        W = network.W(s.name)
-        if options.validate:  # identical subsystems (same key) are checked once
-            s.check_finite(W)
-        enc = jacobian_enclosure(s, W, options=options.bounds)
-        cert, best, reason = None, None, "growth: forced (CertifyOptions(relation='growth'))"
-        if s.name in options.P:  # a user-given P is a request for its certificate, whatever the relation
-            cert = certificate_from_P(s.name, np.asarray(options.P[s.name], float), enc, norm=options.norm,
-                                      max_vertices=options.lyapunov.max_vertices, stats={"method": "given P"})
-        elif options.relation != "growth":
-            try:
-                cert = certify_quadratic(s.name, enc, options=options.lyapunov, norm=options.norm)
-            except CertificateNotFound as exc:
-                if options.relation == "bisimulation":
-                    raise
-                best = float(exc.best_lambda)
-                reason = "growth: no quadratic δ-ISS certificate, best λ = " + f"{best:.2g}".replace("-", "−")
-        rt = _rates(s, W, options.bounds)
-        chi = Bound(max(b.upper for b in rt), max(b.sampled for b in rt))
-        cache[key] = (enc, cert, rt, best, reason, chi)
+        todo.setdefault(key, s.name)
+    items = [(name,) for name in todo.values()]
+    run = mapper if mapper is not None and len(items) > 1 else _serial_map
+    results = list(run(_certify_task, (network, options), items))
+    if len(results) != len(items):
+        raise RuntimeError(f"certify: mapper returned {len(results)} results for {len(items)} subsystems")
+    cache: dict[str, tuple] = dict(zip(todo, results))
     t_cert = time.perf_counter() - t0
     # ψ needs the neighbours' rates on the coupled components
     rates = {s.name: cache[k][2] for s, k in zip(network.systems, keys)}

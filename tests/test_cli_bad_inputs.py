@@ -456,3 +456,31 @@ def test_bad_blas_threads_variable_is_one_line(tmp_path, monkeypatch):
     assert rc == 2 and err.strip().splitlines()[-1].startswith("error: DBSYNTH_BLAS_THREADS='two': expected an "
                                                                "integer"), err
     assert "Traceback" not in err and not (tmp_path / "o").exists()
+
+
+def test_interrupt_inside_an_extension_import_is_an_interrupt(capsys):
+    """Ctrl-C while a compiled module initialises surfaces as ImportError("initialization failed")
+    with the KeyboardInterrupt as its cause (pybind11): exit 130 and the interrupt's line, not an
+    'internal error' (seen when SIGINT hit scipy's HiGHS bindings during cvxpy's first import)."""
+    import typer
+
+    from abstraction.cli import _guard
+    from abstraction.outdir import Interrupted
+
+    def boom(cause):
+        def f():
+            try:
+                raise cause
+            except BaseException as exc:
+                raise ImportError("initialization failed") from exc
+        return f
+
+    with pytest.raises(typer.Exit) as e:
+        _guard(boom(KeyboardInterrupt()))()
+    assert e.value.exit_code == 130 and "interrupted (SIGINT)" in capsys.readouterr().err
+    with pytest.raises(typer.Exit) as e:
+        _guard(boom(Interrupted(signal.SIGTERM)))()
+    assert e.value.exit_code == 128 + signal.SIGTERM and "interrupted by SIGTERM" in capsys.readouterr().err
+    with pytest.raises(typer.Exit) as e:
+        _guard(boom(ValueError("x")))()
+    assert e.value.exit_code == 1 and "internal error: ImportError" in capsys.readouterr().err

@@ -341,3 +341,119 @@ def test_scheduler_without_workers_is_one_user_error_and_leaves_no_spool(serial,
     finally:
         close_executors()
         _stop(procs)
+
+
+# ---------------------------------------------------------------------------------------------------
+# certification and the static check as tasks
+def test_certification_on_workers_is_the_serial_one(local_client):
+    """designer.certify with its distinct subsystems' SDPs as Dask tasks: the same certificates, bounds
+    and small-gain verdict, bit for bit (the SDPs, enclosures and rates are deterministic)."""
+    from abstraction.executor import task_mapper
+    from designer.certify import certify
+
+    net, _ = designed(3)
+    seen = []
+    ref = certify(net)
+    got = certify(net, mapper=task_mapper(resolve_executor(local_client), "certify",
+                                          lambda s, k, n: seen.append((k, n))))
+    assert [s.name for s in got.subsystems] == list(net.names) and got.stats["distinct"] == 3
+    for a, b in zip(ref.subsystems, got.subsystems):
+        assert np.array_equal(a.certificate.P, b.certificate.P) and a.certificate.lam == b.certificate.lam
+        assert (a.chi, a.psi, a.psi_cw, a.rates, a.reason) == (b.chi, b.psi, b.psi_cw, b.rates, b.reason)
+        assert np.array_equal(a.enclosure.Jx_lo, b.enclosure.Jx_lo)
+    assert got.smallgain.status == ref.smallgain.status and sorted(seen) == [(1, 3), (2, 3), (3, 3)]
+
+
+def test_certificate_not_found_on_a_worker_is_the_serial_error(local_client):
+    """relation='bisimulation' on a network whose 2nd and 3rd subsystems have no δ-ISS certificate: the
+    error of the first of them in row order, as serially, whichever task finishes first."""
+    import casadi as ca
+
+    from abstraction.executor import task_mapper
+    from designer import Box, ControlSystem, Network
+    from designer.certify import CertifyOptions, certify
+    from designer.lyapunov import CertificateNotFound
+
+    systems = []
+    for k, a in enumerate((-1.0, 0.5, 0.8)):         # 0.5, 0.8: unstable scalar plants, bounded input
+        x, u = ca.SX.sym(f"x{k}"), ca.SX.sym(f"u{k}")
+        systems.append(ControlSystem(f"p{k}", x, u, ca.SX.sym(f"w{k}", 0), a * x + u, Box([-1.0], [1.0]),
+                                     Box([-1.0], [1.0])))
+    net = Network(tuple(systems), {s.name: () for s in systems}, {})
+    opts = CertifyOptions(relation="bisimulation")
+    with pytest.raises(CertificateNotFound) as want:
+        certify(net, options=opts)
+    with pytest.raises(CertificateNotFound) as got:
+        certify(net, options=opts, mapper=task_mapper(resolve_executor(local_client), "certify"))
+    assert str(got.value) == str(want.value) and "p1" in str(got.value)
+
+
+def test_mapper_result_count_is_checked():
+    from designer.certify import certify
+
+    net, _ = designed(3)
+    with pytest.raises(RuntimeError, match="mapper returned 2 results for 3"):
+        certify(net, mapper=lambda fn, shared, items: [fn(*shared, *it) for it in items[:2]])
+
+
+def test_certification_split_only_when_it_pays(local_client, monkeypatch):
+    """certify_executor: in this process unless distinct × AUTO_CERTIFY_S × (1 − 1/w) beats the workers'
+    warm-up (and, for 'auto' without a running cluster, the cluster's start-up)."""
+    from abstraction import executor as ex
+
+    dask_ex = resolve_executor(local_client)          # 2 workers
+    assert ex.certify_executor(local_client, 16).in_process                 # 1.2 s to gain < 3 s warm-up
+    need = int(ex.CERTIFY_WARMUP_S / (ex.AUTO_CERTIFY_S * 0.5)) + 1        # 41 on 2 workers
+    assert ex.certify_executor(local_client, need).client is local_client
+    assert ex.certify_executor(local_client, need - 1).in_process
+    for spec in (None, "serial", 1):
+        assert ex.certify_executor(spec, 10**6).in_process
+    monkeypatch.setattr(ex, "_running_local", lambda: None)
+    started = []
+    monkeypatch.setattr(ex, "resolve_executor", lambda spec, **kw: started.append(spec) or dask_ex)
+    auto_need = int((ex.CERTIFY_WARMUP_S + ex.AUTO_OVERHEAD_S) / (ex.AUTO_CERTIFY_S * 0.5)) + 1
+    assert ex.certify_executor("auto", auto_need - 1, cores=2).in_process and not started
+    assert ex.certify_executor("auto", auto_need, cores=2) is dask_ex and started == [2]
+    assert ex.certify_executor("auto", 10**6, cores=1).in_process
+
+
+def test_static_check_beside_the_synthesis_is_the_clients(serial, local_client):
+    """check_at: each task also runs its subsystem's static check; static_check then reuses it, and it
+    equals the check run here on the serial controllers (pairs, failures, clearances, relation ratio)."""
+    from abstraction.verification import static_check
+
+    net, design, ref = serial
+    got = synthesize_network(net, design, executor=local_client, check_at=0.0)
+    assert all(loc.check is not None and loc.stats["check_s"] > 0 for loc in got.distinct)
+    want = static_check(ref)
+    mine = static_check(got)
+    assert mine.ok and want.ok and mine.pairs_checked == want.pairs_checked > 0
+    for a, b in zip(want.subsystems, mine.subsystems):
+        assert b is next(loc.check for loc in got.distinct if loc.name == b.name)   # reused, not redone
+        assert a.to_dict() == b.to_dict() and np.array_equal(a.clearance, b.clearance)
+    # a domain below check_at: no check in the task (the pipeline would retry that design)
+    none = synthesize_network(net, design, executor=local_client, check_at=1.0)
+    assert all(loc.check is None for loc in none.distinct)
+    # another max_tube_substeps than the tasks used: checked again here
+    again = static_check(got, max_tube_substeps=64)
+    assert all(sc is not loc.check for sc, loc in zip(again.subsystems, got.distinct))
+
+
+def test_workers_keep_the_dynamic_malloc_threshold():
+    """Our LocalCluster's nanny does not set MALLOC_TRIM_THRESHOLD_ (it froze glibc's mmap threshold:
+    numpy temporaries were fresh mmaps, the static check 1.45× slower on a worker), the rest of
+    Dask's worker environment (one BLAS/OpenMP thread) stays."""
+    import dask
+
+    from abstraction.executor import _local_cluster, _worker_environ, close_executors
+
+    env = _worker_environ()
+    assert "MALLOC_TRIM_THRESHOLD_" not in env and str(env.get("OMP_NUM_THREADS")) == "1"
+    assert "MALLOC_TRIM_THRESHOLD_" in dask.config.get("distributed.nanny.pre-spawn-environ")   # Dask's own
+    try:
+        got = _local_cluster(1).client.run(os.getenv, "MALLOC_TRIM_THRESHOLD_")
+        assert list(got.values()) == [None]
+        got = _local_cluster(1).client.run(os.getenv, "OMP_NUM_THREADS")
+        assert list(got.values()) == ["1"]
+    finally:
+        close_executors()

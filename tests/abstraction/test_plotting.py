@@ -6,6 +6,8 @@ use real abstractions and reach-avoid controllers on coarse grids, with trajecto
 controller on the abstraction, in a result object carrying only the fields the plots read.
 """
 
+import os
+import signal
 from types import SimpleNamespace
 
 import casadi as ca
@@ -67,6 +69,54 @@ def test_one_dimensional_report_is_written(rooms, tmp_path):
     write_outputs(rooms, tmp_path, meta={"model": "rooms"})
     for f in ("fig4_closed_loop.png", "fig5_all_trajectories.png", "design.png"):
         assert (tmp_path / f).stat().st_size > 2000, f
+
+
+def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
+    """processes=3: each figure drawn in a forked child — the same report and the same PNG bytes as in
+    this process, no temporary outcome file and no child left behind."""
+    import glob
+    import tempfile
+
+    from abstraction.report import write_outputs
+
+    for k in (1, 3):
+        (tmp_path / str(k)).mkdir()
+        assert write_outputs(rooms, tmp_path / str(k), meta={"model": "rooms"}, processes=k) == []
+    for f in ("fig4_closed_loop.png", "fig5_all_trajectories.png", "design.png"):
+        assert (tmp_path / "3" / f).read_bytes() == (tmp_path / "1" / f).read_bytes(), f
+    figures = [ln for ln in (tmp_path / "1" / "report.md").read_text().splitlines() if ln.startswith("![")]
+    assert len(figures) == 3
+    assert figures == [ln for ln in (tmp_path / "3" / "report.md").read_text().splitlines() if ln.startswith("![")]
+    assert not glob.glob(f"{tempfile.gettempdir()}/dbsynth-figure-*")
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)   # every child reaped
+
+
+def test_a_figure_failing_in_its_process_is_reported_not_fatal(tmp_path):
+    """A plotting exception in a child comes back as a failed figure with its line; a child that dies
+    (SIGKILL) without an outcome is a failed figure too; the others are drawn, in job order."""
+    from abstraction.report import _draw
+
+    def good(*, path, n):
+        fig, ax = plt.subplots()
+        ax.plot(range(n))
+        fig.savefig(path)
+
+    def bad(*, path):
+        raise ValueError("no such axis")
+
+    def dies(*, path):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    jobs = [(good, tmp_path / "a.png", "A", dict(n=3)), (bad, tmp_path / "b.png", "B", {}),
+            (dies, tmp_path / "c.png", "C", {}), (good, tmp_path / "d.png", "D", dict(n=5))]
+    figs, failed = _draw(jobs, 2)
+    assert figs == [("a.png", "A"), ("d.png", "D")]
+    assert [(f, why.split(":")[0]) for f, why, _ in failed] == [("b.png", "ValueError"),
+                                                                ("c.png", "its drawing process was killed by SIGKILL")]
+    assert "no such axis" in failed[0][1] and "Traceback" in failed[0][2]
+    assert (tmp_path / "a.png").stat().st_size > 0 and not (tmp_path / "b.png").exists()
+    assert not (tmp_path / "c.png").exists()
 
 
 def test_one_dimensional_timelines(rooms, tmp_path):
