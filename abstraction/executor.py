@@ -474,28 +474,30 @@ def task_mapper(executor: Executor, label: str, progress: Callable | None = None
 
 
 # Certification on workers.  A distinct subsystem's SDP, enclosures and rate bounds take 0.10–0.15 s
-# on one core of the 2-core machine (16 distinct oscillators: 1.2 s warm, 2.0–2.3 s in a fresh
-# process).  A worker's first certification task imports and warms up cvxpy/Clarabel and CasADi
-# (16 tasks on 2 fresh workers: 2.35 s against 0.8 s warm), and this process must still warm them up
-# for the small-gain test and tuning (+0.2 s and +0.8 s measured): ≈ 3 s that the split must win
-# back before it pays, on top of the cluster's start-up when none runs yet.
-AUTO_CERTIFY_S = 0.15
+# on one core of the 2-core machine for n ≥ 2 (16 distinct 2-D oscillators: 1.2 s warm, 2.0–2.3 s in
+# a fresh process), ≈ 6 ms for n = 1 (the scalar certificate has a closed form: 10³ distinct rooms
+# certified in 5.9 s).  A worker's first certification task imports and warms up cvxpy/Clarabel and
+# CasADi (16 tasks on 2 fresh workers: 2.35 s against 0.8 s warm), and this process must still warm
+# them up for the small-gain test and tuning (+0.2 s and +0.8 s measured): ≈ 3 s that the split must
+# win back before it pays, on top of the cluster's start-up when none runs yet.
+CERTIFY_S = {1: 0.006}          # seconds per distinct subsystem of state dimension n (default below)
+CERTIFY_S_DEFAULT = 0.15
 CERTIFY_WARMUP_S = 3.0
 
 
-def certify_executor(spec, distinct: int, cores: int | None = None) -> Executor:
-    """Where :func:`designer.certify`'s ``distinct`` calls run: in this process unless splitting them
-    over the run's workers saves more than the workers' warm-up (``CERTIFY_WARMUP_S``; with
-    ``'auto'`` and no LocalCluster running yet, also its start-up ``AUTO_OVERHEAD_S``).  With 16
-    distinct subsystems on 2 cores that is never (1.2 s to gain); from ≈ 40 (explicit workers) or
-    ≈ 170 (``'auto'``) distinct subsystems on 2 cores, and far fewer on more cores, it is."""
-
-    if distinct < 2 or spec is None or spec == "serial" or spec == 1:
+def certify_executor(spec, dims: list[int], cores: int | None = None) -> Executor:
+    """Where :func:`designer.certify`'s calls run, one per distinct subsystem (``dims``: their state
+    dimensions): in this process unless splitting them over the run's workers saves more than the
+    workers' warm-up (``CERTIFY_WARMUP_S``; with ``'auto'`` and no LocalCluster running yet, also its
+    start-up ``AUTO_OVERHEAD_S``).  On 2 cores: never for 16 distinct 2-D subsystems (1.2 s to gain),
+    from ≈ 40 of them with explicit workers and ≈ 170 with ``'auto'``; far fewer on more cores."""
+    work = sum(CERTIFY_S.get(int(n), CERTIFY_S_DEFAULT) for n in dims)
+    if len(dims) < 2 or spec is None or spec == "serial" or spec == 1:
         return Executor()
 
     def pays(w: int, overhead: float) -> bool:
-        w = min(w, distinct)
-        return w >= 2 and distinct * AUTO_CERTIFY_S * (1 - 1 / w) > overhead
+        w = min(w, len(dims))
+        return w >= 2 and work * (1 - 1 / w) > overhead * (1 + 1e-9)   # not on a rounding error
 
     if spec == "auto":
         running = _running_local()

@@ -231,7 +231,10 @@ def _certify(network: Network, options: RunOptions, progress: Progress | None) -
 
     if progress:
         progress("certify", 0, 1)
-    ex = certify_executor(options.executor, len(set(network.structural_keys)))
+    first = {}   # one subsystem per distinct structural key
+    for s, key in zip(network.systems, network.structural_keys):
+        first.setdefault(key, s)
+    ex = certify_executor(options.executor, [s.n for s in first.values()])
     if ex.in_process:
         cert = certify(network, options=options.certify)
     else:

@@ -397,24 +397,36 @@ def test_mapper_result_count_is_checked():
 
 
 def test_certification_split_only_when_it_pays(local_client, monkeypatch):
-    """certify_executor: in this process unless distinct × AUTO_CERTIFY_S × (1 − 1/w) beats the workers'
-    warm-up (and, for 'auto' without a running cluster, the cluster's start-up)."""
+    """certify_executor: in this process unless the predicted work × (1 − 1/w) beats the workers'
+    warm-up (and, for 'auto' without a running cluster, the cluster's start-up); 1-D subsystems (a
+    closed form) count far less than an SDP."""
     from abstraction import executor as ex
 
-    dask_ex = resolve_executor(local_client)          # 2 workers
-    assert ex.certify_executor(local_client, 16).in_process                 # 1.2 s to gain < 3 s warm-up
-    need = int(ex.CERTIFY_WARMUP_S / (ex.AUTO_CERTIFY_S * 0.5)) + 1        # 41 on 2 workers
-    assert ex.certify_executor(local_client, need).client is local_client
-    assert ex.certify_executor(local_client, need - 1).in_process
+    per = ex.CERTIFY_S_DEFAULT
+
+    def smallest(overhead):   # the fewest 2-D subsystems whose split on 2 workers pays (the rule, by count)
+        k = 2
+        while k * per * (1 - 1 / 2) <= overhead * (1 + 1e-9):
+            k += 1
+        return k
+
+    assert ex.certify_executor(local_client, [2] * 16).in_process          # 1.2 s to gain < 3 s warm-up
+    need = smallest(ex.CERTIFY_WARMUP_S)                                   # 41 on 2 workers
+    assert ex.certify_executor(local_client, [2] * need).client is local_client
+    assert ex.certify_executor(local_client, [2] * (need - 1)).in_process
+    assert ex.certify_executor(local_client, [1] * need).in_process        # 41 rooms: 0.25 s of work
+    assert ex.certify_executor(local_client, [1] * 1000).in_process        # 6 s: 3 s to gain
     for spec in (None, "serial", 1):
-        assert ex.certify_executor(spec, 10**6).in_process
+        assert ex.certify_executor(spec, [3] * 10**4).in_process
     monkeypatch.setattr(ex, "_running_local", lambda: None)
     started = []
+    dask_ex = resolve_executor(local_client)
     monkeypatch.setattr(ex, "resolve_executor", lambda spec, **kw: started.append(spec) or dask_ex)
-    auto_need = int((ex.CERTIFY_WARMUP_S + ex.AUTO_OVERHEAD_S) / (ex.AUTO_CERTIFY_S * 0.5)) + 1
-    assert ex.certify_executor("auto", auto_need - 1, cores=2).in_process and not started
-    assert ex.certify_executor("auto", auto_need, cores=2) is dask_ex and started == [2]
-    assert ex.certify_executor("auto", 10**6, cores=1).in_process
+    auto_need = smallest(ex.CERTIFY_WARMUP_S + ex.AUTO_OVERHEAD_S)
+    assert 30 < need < 60 and 150 < auto_need < 200
+    assert ex.certify_executor("auto", [2] * (auto_need - 1), cores=2).in_process and not started
+    assert ex.certify_executor("auto", [2] * auto_need, cores=2) is dask_ex and started == [2]
+    assert ex.certify_executor("auto", [2] * 10**4, cores=1).in_process
 
 
 def test_static_check_beside_the_synthesis_is_the_clients(serial, local_client):

@@ -79,6 +79,9 @@ def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
 
     from abstraction.report import write_outputs
 
+    import psutil
+
+    before = {p.pid for p in psutil.Process().children()}
     for k in (1, 3):
         (tmp_path / str(k)).mkdir()
         assert write_outputs(rooms, tmp_path / str(k), meta={"model": "rooms"}, processes=k) == []
@@ -88,8 +91,7 @@ def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
     assert len(figures) == 3
     assert figures == [ln for ln in (tmp_path / "3" / "report.md").read_text().splitlines() if ln.startswith("![")]
     assert not glob.glob(f"{tempfile.gettempdir()}/dbsynth-figure-*")
-    with pytest.raises(ChildProcessError):
-        os.waitpid(-1, os.WNOHANG)   # every child reaped
+    assert {p.pid for p in psutil.Process().children()} <= before   # every child reaped
 
 
 def test_a_figure_failing_in_its_process_is_reported_not_fatal(tmp_path):
