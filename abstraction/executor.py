@@ -41,7 +41,7 @@ from typing import Any, Callable
 from designer.errors import UserError
 
 __all__ = ["ExecutorError", "Executor", "Job", "check_executor", "resolve_executor", "choose_executor", "auto_workers",
-           "close_executors", "task_mapper", "certify_executor"]
+           "close_executors", "task_mapper", "certify_executor", "prestart"]
 
 
 class ExecutorError(UserError, ValueError):
@@ -390,8 +390,42 @@ _LOCAL: dict[int, DaskExecutor] = {}
 _REMOTE: dict[str, DaskExecutor] = {}  # address → client (connected once per process)
 
 
-def _local_cluster(n: int) -> DaskExecutor:
+_STARTING: dict[int, Any] = {}   # worker count → the thread starting that LocalCluster (prestart)
+
+
+def prestart(spec) -> None:
+    """Start the LocalCluster of an explicit worker count (``spec``: an int ≥ 2) in a background thread,
+    so that the cluster's start-up and its workers' imports (niced, :mod:`abstraction._worker_warm`)
+    overlap this process's certification and tuning, which run on one core.  The first
+    :func:`resolve_executor` of that count waits for it; anything else is a no-op."""
+    import threading
+
+    if not (isinstance(spec, int) and not isinstance(spec, bool) and spec >= 2):
+        return
+    if spec in _STARTING or (spec in _LOCAL and _LOCAL[spec].client.status == "running"):
+        return
+
+    def start() -> None:
+        try:
+            _local_cluster(spec, _joining=False)
+        except BaseException:  # noqa: BLE001 - the caller's own start (not in the background) reports it
+            pass
+
+    t = threading.Thread(target=start, name=f"dbsynth-start-{spec}-workers", daemon=True)
+    _STARTING[spec] = t
+    t.start()
+
+
+def _join_start(n: int) -> None:
+    t = _STARTING.pop(n, None)
+    if t is not None:
+        t.join()
+
+
+def _local_cluster(n: int, *, _joining: bool = True) -> DaskExecutor:
     """A LocalCluster of ``n`` single-threaded worker processes, each advertising its memory share."""
+    if _joining:
+        _join_start(n)
     ex = _LOCAL.get(n)
     if ex is not None and ex.client.status == "running":
         return ex
@@ -404,7 +438,7 @@ def _local_cluster(n: int) -> DaskExecutor:
     share = int(MEMORY_LIMIT // n)
     with dask.config.set({"distributed.nanny.pre-spawn-environ": _worker_environ()}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               scheduler_kwargs={"dashboard": False},
+                               scheduler_kwargs={"dashboard": False}, preload=["abstraction._worker_warm"],
                                silence_logs=logging.ERROR, memory_limit=share, resources={"MEMORY": share})
     client = Client(cluster, set_as_default=False)
     ex = _LOCAL[n] = DaskExecutor(client, f"LocalCluster({n} workers × 1 thread, {share / 2**30:.1f} GiB each)",
@@ -438,7 +472,10 @@ def _worker_environ() -> dict:
 
 
 def close_executors() -> None:
-    """Stop the LocalClusters this process started and its clients of external schedulers (also at exit)."""
+    """Stop the LocalClusters this process started and its clients of external schedulers (also at exit);
+    a cluster still starting in the background is waited for first, then stopped."""
+    for n in list(_STARTING):
+        _join_start(n)
     while _LOCAL or _REMOTE:
         _, ex = (_LOCAL or _REMOTE).popitem()
         try:

@@ -7,8 +7,10 @@ subsystems share a certificate or an abstraction.  ``network(K)`` is also a dbsy
     dbsynth run benchmarks/heterogeneous.py:network --pairs 16
 
 ``python benchmarks/heterogeneous.py [K]`` times the synthesis stage (certify and tune run once and
-are shared) and the whole ``dbsynth run`` pipeline with ``--workers 1`` (serial, in-process) and
-``--workers 2`` (a LocalCluster of two single-threaded worker processes), then a cached re-run.
+are shared) with ``--workers 1`` (serial, in-process) and ``--workers 2`` (a LocalCluster of two
+single-threaded worker processes), then a cached re-run.  ``--whole`` times the whole ``dbsynth run``
+instead (fresh processes, interleaved pairs; η capped as above, or the spec's own grids with
+``--spec-grids``).
 """
 
 from __future__ import annotations
@@ -108,19 +110,43 @@ def main(K: int = 16) -> None:
         st = again.stats["cache"]
         print(f"cache: first (all misses, writes) {first:.2f} s, re-run {second:.2f} s = {second / first:.1%} of "
               f"the first ({st['hits']} hits, {st['misses']} misses, {cache.info()['bytes'] / 2**20:.0f} MiB)")
-    if os.environ.get("DBSYNTH_BENCH_CLI"):  # whole pipeline through the CLI (certify, tune, simulate too)
-        import subprocess
 
-        here = os.path.abspath(__file__)
-        exe = os.path.join(os.path.dirname(sys.executable), "dbsynth")
+
+def whole_runs(K: int = 16, pairs: int = REPEAT, *, eta_max: float | None = ETA_MAX) -> None:
+    """The whole ``dbsynth run`` (certify, tune, synthesize, simulate, static check, figures) with
+    ``--workers 1`` and ``--workers 2``, each in a fresh process, in ``pairs`` interleaved pairs; the
+    ratio of each pair (this VM's speed drifts by up to 2× between minutes: a pair runs within one
+    minute) and their median.  ``eta_max=None``: the spec's own grids (three tuning rounds)."""
+    import json
+    import subprocess
+
+    here = os.path.abspath(__file__)
+    exe = os.path.join(os.path.dirname(sys.executable), "dbsynth")
+    ratios, stages = [], {1: [], 2: []}
+    for p in range(pairs):
+        wall = {}
         for workers in (1, 2):
             with tempfile.TemporaryDirectory() as d:
                 t0 = time.perf_counter()
                 subprocess.run([exe, "run", f"{here}:network", "--pairs", str(K), "--out", f"{d}/o", "--no-cache",
-                                "--workers", str(workers), "--max-inputs", "41", "--tau", "0.02:0.3"],
-                               check=True, capture_output=True)
-                print(f"dbsynth run --workers {workers}: {time.perf_counter() - t0:.1f} s wall")
-
+                                "--workers", str(workers), "--max-inputs", "41", "--tau", "0.02:0.3",
+                                *(["--eta-max", str(eta_max)] if eta_max else [])], check=True, capture_output=True)
+                wall[workers] = time.perf_counter() - t0
+                stages[workers].append(json.loads(open(f"{d}/o/report.json").read())["times"])
+        ratios.append(wall[2] / wall[1])
+        print(f"pair {p + 1}: dbsynth run --workers 1 {wall[1]:.1f} s, --workers 2 {wall[2]:.1f} s wall: "
+              f"{ratios[-1]:.2f}")
+    print(f"whole run (eta_max {eta_max}): --workers 2 / --workers 1 = {statistics.median(ratios):.2f} (median of "
+          f"{pairs} pairs, range {min(ratios):.2f}–{max(ratios):.2f}; target ≤ 0.6)")
+    for workers in (1, 2):
+        keys = [k for k in stages[workers][0] if k.endswith("_s") and k not in ("model_s",)]
+        print(f"  --workers {workers} stage medians: " + ", ".join(
+            f"{k[:-2]} {statistics.median(t[k] for t in stages[workers]):.2f}" for k in keys))
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 16)
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    K = int(args[0]) if args else 16
+    if "--whole" in sys.argv:      # the whole pipeline through the CLI, --workers 1 against 2
+        whole_runs(K, eta_max=None if "--spec-grids" in sys.argv else ETA_MAX)
+    else:
+        main(K)

@@ -469,3 +469,54 @@ def test_workers_keep_the_dynamic_malloc_threshold():
         assert list(got.values()) == ["1"]
     finally:
         close_executors()
+
+
+def _worker_state():
+    import sys
+
+    return os.nice(0), "abstraction.verification" in sys.modules
+
+
+def test_prestarted_cluster_is_the_one_used_and_its_workers_are_warm_and_niced():
+    """prestart(2) starts the LocalCluster in the background; resolve_executor(2) waits for that one
+    (no second cluster); its workers run niced (WORKER_NICE) with the task stack imported; anything
+    but a worker count ≥ 2 starts nothing; close_executors waits for a start in flight and leaves no
+    process behind."""
+    import psutil
+
+    from abstraction import executor as ex
+    from abstraction._worker_warm import WORKER_NICE
+
+    def ours():   # worker and nanny processes (multiprocessing's resource tracker lives on, by design)
+        pids = set()
+        for p in psutil.Process().children(recursive=True):
+            try:
+                if not any("resource_tracker" in a for a in p.cmdline()):
+                    pids.add(p.pid)
+            except psutil.Error:   # ended meanwhile
+                pass
+        return pids
+
+    before = ours()
+    for spec in (None, "serial", 1, "auto", "tcp://127.0.0.1:1", True):
+        ex.prestart(spec)
+    assert not ex._STARTING
+    base = os.nice(0)
+    try:
+        ex.prestart(2)
+        assert 2 in ex._STARTING
+        got = resolve_executor(2)
+        assert not ex._STARTING and ex._LOCAL[2] is got and got.workers() == 2
+        ex.prestart(2)                                   # running already: nothing new
+        assert not ex._STARTING
+        state = got.client.run(_worker_state)
+        assert [tuple(v) for v in state.values()] == [(base + WORKER_NICE, True)] * 2
+    finally:
+        ex.close_executors()
+    ex.prestart(2)
+    ex.close_executors()                                 # while it is starting
+    assert not ex._STARTING and not ex._LOCAL
+    deadline = time.monotonic() + 30
+    while ours() - before and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not ours() - before
