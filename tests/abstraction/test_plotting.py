@@ -77,9 +77,9 @@ def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
     import glob
     import tempfile
 
-    from abstraction.report import write_outputs
-
     import psutil
+
+    from abstraction.report import write_outputs
 
     before = {p.pid for p in psutil.Process().children()}
     for k in (1, 3):
