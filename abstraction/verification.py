@@ -127,6 +127,29 @@ def box_form(s: Set):
     return lo, hi, holes
 
 
+def box_margin(form, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """:func:`margin` of the boxes ``x ± r (k, n)`` for a region in :func:`box_form` ``form``, bit for
+    bit, with one ``x − r`` for all parts instead of the recursion's one per part: the box part is
+    ``(x − r) − lo`` and ``(hi − x) − r`` (lo/hi merged by max/min, which commute with the rounded,
+    monotone subtraction), each hole ``max((lo_k − x) − r, (x − r) − hi_k)`` row-wise, as in :func:`_gap`.
+    The static check's tube test spent 1.9 of 5.3 s in :func:`margin` (16 subsystems, 1.2·10⁶ pairs ×
+    16 sub-samples)."""
+    lo, hi, holes = form
+    xr = x - r
+    d = xr - lo
+    e = hi - x
+    np.subtract(e, r, out=e)
+    np.minimum(d, e, out=d)
+    out = _rowmin(d)
+    for hlo, hhi in holes:
+        np.subtract(hlo, x, out=d)
+        np.subtract(d, r, out=d)
+        np.subtract(xr, hhi, out=e)
+        np.maximum(d, e, out=d)
+        np.minimum(out, _rowmax(d), out=out)
+    return out
+
+
 def _rowmin(d: np.ndarray) -> np.ndarray:
     """Row-wise min of a (k, n) array with small n (column by column: numpy's axis=1 reduction is slow
     for short rows, and these run on every dense-time state of a simulation)."""
@@ -531,6 +554,7 @@ class _AffineTube:
     def check(self, region: Set, X: np.ndarray, ui: np.ndarray, K: int, chunk: int = 1 << 19):
         """``ok (P,)`` and certified clearance ``(P,)`` of the tubes of pairs (X, U[ui]) at K sub-samples."""
         Phi, R, Eh, L_rest, uterm, h = self.constants(K)
+        form = box_form(region)
         PhiM = Phi.transpose(2, 0, 1).reshape(self.n, -1)                  # x @ PhiM = (Φ(t_j)x)_j, one BLAS call
         P = X.shape[0]
         ok = np.zeros(P, bool)
@@ -541,10 +565,21 @@ class _AffineTube:
             v0 = x @ self.A.T + self.U[u] @ self.B.T + self.E @ self.wc + self.c0
             C = (x @ PhiM).reshape(-1, K + 1, self.n) + uterm[u]            # (P, K+1, n) centres
             L = np.abs((v0 @ PhiM).reshape(-1, K + 1, self.n)[:, :-1]) @ Eh.T + L_rest[None]
-            lo = np.minimum(C[:, :-1] - R[:-1], C[:, 1:] - R[1:]) - 0.5 * h * L
-            hi = np.maximum(C[:, :-1] + R[:-1], C[:, 1:] + R[1:]) + 0.5 * h * L
-            mid, half = ((lo + hi) / 2).reshape(-1, self.n), ((hi - lo) / 2).reshape(-1, self.n)
-            mg = margin(region, mid, half)
+            # the same operations in the same order as min(C_j − R_j, C_j+1 − R_j+1) − ½hL etc., with
+            # four (P, K, n) temporaries reused in place instead of a dozen fresh ones
+            L *= 0.5 * h
+            lo = C[:, :-1] - R[:-1]
+            np.minimum(lo, np.subtract(C[:, 1:], R[1:], out=(tmp := np.empty_like(lo))), out=lo)
+            lo -= L
+            hi = C[:, :-1] + R[:-1]
+            np.maximum(hi, np.add(C[:, 1:], R[1:], out=tmp), out=hi)
+            hi += L
+            mid = np.add(lo, hi, out=tmp)
+            mid /= 2
+            half = np.subtract(hi, lo, out=L)
+            half /= 2
+            mid, half = mid.reshape(-1, self.n), half.reshape(-1, self.n)
+            mg = margin(region, mid, half) if form is None else box_margin(form, mid, half)
             inside = mg > 0                      # margin > 0 ⇒ inside; ask the set itself only at the edge
             edge = np.flatnonzero(~inside)
             if edge.size:

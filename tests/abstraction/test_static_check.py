@@ -120,6 +120,68 @@ def test_margin_is_the_exact_clearance(rng):
     assert np.all(m <= exact + 1e-12) and np.all(m >= exact - 1e-9)
 
 
+def test_box_margin_is_margin_bit_for_bit(rng):
+    """box_margin (the tube test's one-pass form) against the recursive margin, on boxes, complements
+    of boxes, nested intersections, merged boxes and 1–3 dimensions, points inside, outside and on
+    the faces (ties are where a different rounding would show)."""
+    from abstraction.verification import box_form, box_margin
+
+    for n in (1, 2, 3):
+        outer = BoxSet(-np.ones(n) * 2, np.ones(n) * 2)
+        inner = BoxSet(-np.ones(n) * 1.5, np.ones(n) * 1.75)
+        h1 = BoxSet(np.zeros(n), np.full(n, 0.5))
+        h2 = BoxSet(np.full(n, -1.0), np.full(n, -0.25))
+        for s in (outer, ~h1, outer & ~h1, Intersection((outer, Intersection((inner, ~h1)), ~h2)), inner & outer):
+            form = box_form(s)
+            assert form is not None
+            x = rng.uniform(-2.5, 2.5, (3000, n))
+            x[:500] = rng.choice([-2.0, -1.5, -1.0, -0.25, 0.0, 0.5, 1.75, 2.0], (500, n))   # on the faces
+            r = rng.uniform(0, 0.4, (3000, n))
+            r[:200] = 0.0
+            assert np.array_equal(box_margin(form, x, r), margin(s, x, r)), (n, s)
+
+
+def _tube_reference(tube, region, X, ui, K):
+    """The tube test in its plain form (fresh temporaries, the recursive margin): what
+    ``_AffineTube.check`` must reproduce bit for bit."""
+    Phi, R, Eh, L_rest, uterm, h = tube.constants(K)
+    PhiM = Phi.transpose(2, 0, 1).reshape(tube.n, -1)
+    v0 = X @ tube.A.T + tube.U[ui] @ tube.B.T + tube.E @ tube.wc + tube.c0
+    C = (X @ PhiM).reshape(-1, K + 1, tube.n) + uterm[ui]
+    L = np.abs((v0 @ PhiM).reshape(-1, K + 1, tube.n)[:, :-1]) @ Eh.T + L_rest[None]
+    lo = np.minimum(C[:, :-1] - R[:-1], C[:, 1:] - R[1:]) - 0.5 * h * L
+    hi = np.maximum(C[:, :-1] + R[:-1], C[:, 1:] + R[1:]) + 0.5 * h * L
+    mid, half = ((lo + hi) / 2).reshape(-1, tube.n), ((hi - lo) / 2).reshape(-1, tube.n)
+    mg = margin(region, mid, half)
+    inside = mg > 0
+    edge = np.flatnonzero(~inside)
+    inside[edge] = region.contains_ball(mid[edge], half[edge])
+    return inside.reshape(-1, K).all(axis=1), mg.reshape(-1, K).min(axis=1)
+
+
+def test_tube_check_is_the_reference_bit_for_bit(ctrls, rng):
+    """_AffineTube.check (in-place temporaries, box_margin, chunks) against the plain formulas, on every
+    distinct subsystem of the small pair, at 4 and 16 sub-samples, with chunks smaller than the pairs."""
+    from abstraction.verification import _AffineTube, _coupling_boxes, _safe_region
+
+    net, design = ctrls.network, ctrls.design
+    for loc in ctrls.distinct:
+        i = net.index(loc.name)
+        sysm = net.systems[i]
+        cert = design.certification[loc.name].certificate
+        members = np.flatnonzero(design.groups == design.groups[i])
+        Wl, Wu, _, _ = _coupling_boxes(net, design, members, loc.name)
+        tube = _AffineTube(sysm, loc.inputs.points(), float(design.tau), cert, float(loc.epsilon), Wl, Wu)
+        region = _safe_region(loc.spec, sysm.X)
+        X = loc.grid.points(rng.integers(0, loc.grid.size, 5000))
+        ui = rng.integers(0, loc.inputs.size, 5000)
+        for K in (4, 16):
+            ok, clear = tube.check(region, X, ui, K, chunk=1 << 12)
+            ok_ref, clear_ref = _tube_reference(tube, region, X, ui, K)
+            assert np.array_equal(ok, ok_ref) and np.array_equal(clear, clear_ref), (loc.name, K)
+            assert ok.any() and (~ok).any()   # both verdicts exercised
+
+
 def test_abs_integral_bound_is_rigorous_and_tight():
     A = np.array([[-1.0, 1.0], [-1.0, -1.0]])
     E = np.array([[0.0], [0.3]])
