@@ -112,8 +112,11 @@ class NetworkControllers:
     def status(self) -> str:
         """Where the abstraction + synthesis tasks ran and what the result cache gave."""
         st, c = self.stats, self.stats.get("cache")
-        return (f"synthesis: {st.get('tasks', 0)} task(s) on {st.get('executor', 'serial')}; "
-                + ("no cache" if c is None else f"cache {c['hits']} hit(s), {c['misses']} miss(es) ({c['dir']})"))
+        lost = st.get("workers_lost") or 0
+        return (f"synthesis: {st.get('tasks', 0)} task(s) on {st.get('executor', 'serial')}"
+                + (f" ({lost} worker{'s' if lost != 1 else ''} lost mid-run, tasks rescheduled)" if lost else "")
+                + "; " + ("no cache" if c is None else
+                          f"cache {c['hits']} hit(s), {c['misses']} miss(es) ({c['dir']})"))
 
 
 def _coupling_hull(net: Network, design: Design, members) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +296,8 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
         if progress and not ex.in_process:
             progress(f"synthesis {loc.name} ({loc.stats['pairs']:.3g} pairs)", len(by_group) - 1, len(rows))
 
-    run_stats = ex.map(_solve_local, network, design, jobs, finished)
+    run_stats = ex.map(_solve_local, network, design, jobs, finished,
+                       notify=None if progress is None else (lambda line: progress(line, 0, 0)))
     locs = tuple(by_group[int(g)] for g in design.groups)
     return NetworkControllers(network, design, locs, {
         "seconds": time.perf_counter() - t0, **run_stats,

@@ -35,6 +35,7 @@ import hashlib
 import io
 import os
 import pickle
+import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -247,14 +248,17 @@ class Executor:
     def workers(self) -> int:
         return 1
 
-    def map(self, fn: Callable, network, design, jobs: list[Job], on_result: Callable[[Job, Any], None]) -> dict:
-        """Serial: in order, in this process; the first exception propagates unchanged."""
+    def map(self, fn: Callable, network, design, jobs: list[Job], on_result: Callable[[Job, Any], None],
+            notify: Callable[[str], None] | None = None) -> dict:
+        """Serial: in order, in this process; the first exception propagates unchanged.  ``notify``: one
+        line on an event worth telling the user (a lost worker, for Dask)."""
         for job in jobs:
             on_result(job, fn(network, design, *job.args))
         return {"executor": self.label, "tasks": len(jobs)}
 
 
 NO_WORKERS_WAIT_S = 10.0   # how long a map waits for a scheduler's first worker
+LOST_WORKER_POLL_S = 1.0   # how often a map asks the scheduler whether a worker has left
 
 
 class DaskExecutor(Executor):
@@ -293,7 +297,10 @@ class DaskExecutor(Executor):
             raise ExecutorError(f"scheduler {address} has no workers (none joined within {timeout:g} s) — start "
                                 f"some with `dask worker {address} --nthreads 1`, or run with --workers N") from None
 
-    def map(self, fn, network, design, jobs, on_result) -> dict:
+    def map(self, fn, network, design, jobs, on_result, notify: Callable[[str], None] | None = None) -> dict:
+        """As :meth:`Executor.map`; ``notify(line)`` is told, once per worker, when a worker that was
+        there at the start has left (killed, out of memory, its machine gone) — Dask reschedules its
+        tasks silently, and a run that slows down for that reason should say so."""
         from concurrent.futures import CancelledError
 
         from distributed import as_completed
@@ -302,6 +309,20 @@ class DaskExecutor(Executor):
             return {"executor": self.label, "tasks": 0}
         self._require_workers()
         cap = self._memory_capacity()
+        start_workers = set(self._worker_info())
+        lost: set[str] = set()
+        next_look = [time.monotonic() + LOST_WORKER_POLL_S]
+
+        def look(final: bool = False) -> None:   # at most every LOST_WORKER_POLL_S, and at the end
+            if not final and time.monotonic() < next_look[0]:
+                return
+            next_look[0] = time.monotonic() + LOST_WORKER_POLL_S
+            now = set(self._worker_info())
+            for w in sorted(start_workers - now - lost):
+                lost.add(w)
+                if notify is not None:
+                    notify(f"worker {w} lost mid-run; Dask reschedules its tasks ({len(now)} worker"
+                           f"{'s' if len(now) != 1 else ''} left)")
         blob = dumps_shared((network, design))
         order = {job.key: k for k, job in enumerate(jobs)}
         futures = {}
@@ -347,6 +368,7 @@ class DaskExecutor(Executor):
                     pending.add(submit(job))
                     continue
                 fut.release()
+                look()
                 if isinstance(result, _Spilled):
                     result = result.load()
                     spilled += 1
@@ -366,7 +388,8 @@ class DaskExecutor(Executor):
                 shutil.rmtree(spool[0], ignore_errors=True)   # the token, results of cancelled tasks
         if first_fail is not None:
             raise first_fail[1]
-        return {"executor": self.label, "tasks": len(jobs), "spilled": spilled,
+        look(final=True)
+        return {"executor": self.label, "tasks": len(jobs), "spilled": spilled, "workers_lost": len(lost),
                 "memory_resource": "MEMORY" if cap is not None else "none (workers advertise no MEMORY resource)"}
 
     def close(self) -> None:

@@ -192,8 +192,19 @@ def _kill_one_worker_mid_run(procs, address, net, design):
             victim.wait(timeout=20)
             killed.set()
 
-    got = synthesize_network(net, design, executor=address, progress=progress)
+    lines = []
+
+    def progress_and_lines(stage, k, n):
+        if not n:
+            lines.append(stage)
+        progress(stage, k, n)
+
+    got = synthesize_network(net, design, executor=address, progress=progress_and_lines)
     assert killed.is_set() and victim.returncode == -signal.SIGKILL
+    # said once, with what is left; counted in the stats and the status line
+    said = [ln for ln in lines if "lost mid-run" in ln]
+    assert len(said) == 1 and said[0].startswith("worker tcp://") and "Dask reschedules its tasks" in said[0], lines
+    assert got.stats["workers_lost"] == 1 and "1 worker lost mid-run, tasks rescheduled" in got.status
     return got
 
 
