@@ -42,7 +42,7 @@ from typing import Any, Callable
 from designer.errors import UserError
 
 __all__ = ["ExecutorError", "Executor", "Job", "check_executor", "resolve_executor", "choose_executor", "auto_workers",
-           "close_executors", "task_mapper", "certify_executor", "prestart"]
+           "close_executors", "close_local", "task_mapper", "certify_executor", "prestart"]
 
 
 class ExecutorError(UserError, ValueError):
@@ -492,6 +492,18 @@ def _worker_environ() -> dict:
     if _USER_TRIM is None:
         os.environ.pop(_TRIM, None)
     return env
+
+
+def close_local(n: int) -> None:
+    """Stop the LocalCluster of ``n`` workers this process started (waiting for a background start),
+    if any; 0.13–0.18 s on the 2-core machine."""
+    _join_start(n)
+    ex = _LOCAL.pop(n, None)
+    if ex is not None:
+        try:
+            ex.close()
+        except Exception:  # noqa: BLE001 - shutting down: nothing left to save
+            pass
 
 
 def close_executors() -> None:

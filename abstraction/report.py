@@ -351,7 +351,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
 def stage_times(res: RunResult) -> dict[str, float]:
     """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
     test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
-    inside it.  A stage that did not run is left out."""
+    inside it (``static_check_tasks_s``: the seconds of the checks Dask tasks ran beside the synthesis,
+    summed over tasks — part of ``synthesis_s``'s wall time).  A stage that did not run is left out."""
     t: dict[str, float] = {}
     cs = res.certification.stats
     t["certify_s"] = float(cs.get("seconds", 0.0)) - float(cs.get("smallgain_seconds", 0.0))
@@ -366,4 +367,8 @@ def stage_times(res: RunResult) -> dict[str, float]:
         static = cl.stats.get("static_s") or 0.0
         t["simulation_s"] = float(cl.stats["seconds"]) - float(static)
         t["static_check_s"] = float(static)
+    if res.controllers is not None:   # checks that Dask tasks ran beside the synthesis (task seconds, summed)
+        ran = [loc.stats["check_s"] for loc in res.controllers.distinct if "check_s" in loc.stats]
+        if ran:
+            t["static_check_tasks_s"] = float(sum(ran))
     return t

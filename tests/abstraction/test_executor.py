@@ -531,3 +531,43 @@ def test_prestarted_cluster_is_the_one_used_and_its_workers_are_warm_and_niced()
     while ours() - before and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not ours() - before
+
+
+def test_whole_cli_run_on_two_workers_is_the_serial_run(tmp_path):
+    """`dbsynth run --workers 2` end to end (background cluster start, synthesis and static check as
+    tasks, figures in forked processes, the cluster closed before the closed loop) against
+    `--workers 1`: the same controllers (content keys of every saved .npz), the same static check and
+    closed-loop verdicts, every figure drawn, and nothing of the cluster left running."""
+    import json
+
+    import psutil
+    from _hetero import BENCH
+    from models import run_cli
+
+    from abstraction import executor as ex
+
+    reps = {}
+    for w in (1, 2):
+        out = tmp_path / f"w{w}"
+        rc, _, err = run_cli(["run", f"{BENCH}:network", "--pairs", "3", "--out", str(out), "--no-cache",
+                              "--workers", str(w), "--max-inputs", "41", "--tau", "0.05:0.3", "--runs", "30"])
+        assert rc == 0, err[-2000:]
+        reps[w] = json.loads((out / "report.json").read_text())
+        assert all((out / f).stat().st_size > 2000 for f in ("fig4_closed_loop.png", "fig5_all_trajectories.png",
+                                                            "design.png"))
+    one, two = reps[1], reps[2]
+    assert one["meta"]["synthesis"]["executor"] == "serial"
+    assert two["meta"]["synthesis"]["executor"].startswith("LocalCluster(2 workers")
+    keys = {w: {n: json.loads(str(np.load(tmp_path / f"w{w}" / "controllers" / f"{n}.npz")["meta"]))["key"]
+                for n in reps[w]["abstractions"]} for w in (1, 2)}
+    assert keys[1] == keys[2] and len(keys[1]) == 3
+    for k in ("ok", "pairs_checked", "pairs_ok", "min_tube_clearance", "relation_ratio"):
+        assert one["closed_loop"]["static"][k] == two["closed_loop"]["static"][k], k
+    assert one["closed_loop"]["static"]["ok"] and two["times"]["static_check_s"] < 0.05   # ran in the tasks
+    assert two["times"]["static_check_tasks_s"] > 0 and "static_check_tasks_s" not in one["times"]
+    for k in ("relation_violations", "safety_violations", "unreached", "min_margin"):
+        assert one["closed_loop"][k] == two["closed_loop"][k], k
+    assert not ex._LOCAL and not ex._STARTING
+    left = [p for p in psutil.Process().children(recursive=True) if "distributed" in " ".join(p.cmdline())
+            or "spawn_main" in " ".join(p.cmdline())]
+    assert not left, [p.cmdline() for p in left]
