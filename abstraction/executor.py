@@ -9,6 +9,15 @@
 * an address string (``'tcp://host:8786'``): an existing scheduler (``dask scheduler`` / ``dask worker``);
 * a ``distributed.Client``: used as it is (never closed here).
 
+What runs as tasks: each distinct subsystem's abstraction + synthesis (:func:`abstraction.closedloop.
+synthesize_network`), with its static check beside it when the closed loop follows (the worker holds
+the abstraction: shipping it back later would cost more than the check); the distinct subsystems'
+certifications when that pays (:func:`certify_executor`, through :func:`task_mapper` as
+:func:`designer.certify`'s ``mapper``).  An explicit worker count starts its LocalCluster in the
+background as the run begins (:func:`prestart`; workers niced and preloaded by
+:mod:`abstraction._worker_warm`), and the pipeline closes it once the design is done
+(:func:`close_local`).  A worker that leaves mid-map is said once (``notify``) and counted.
+
 One task per job.  What every task needs (the network and the design) is pickled once — CasADi SX
 under ``casadi.global_pickle_context``, each ``ControlSystem`` rebuilt from its expressions on the
 worker (its compiled kernels are not picklable and are cheap to rebuild) — and scattered once; each
