@@ -534,7 +534,8 @@ atexit.register(close_executors)
 def task_mapper(executor: Executor, label: str, progress: Callable | None = None) -> Callable:
     """``mapper(fn, shared, items)`` in :func:`designer.certify`'s sense (``[fn(*shared, *item) …]`` in
     ``items`` order), each call one task of ``executor``; ``shared = (a, b)`` travels once, as the
-    (network, design) of a synthesis map does.  ``progress(label, done, total)`` after each result."""
+    (network, design) of a synthesis map does.  ``progress(label, k, total)`` after each result (k from
+    0, the pipeline's convention: shown as k + 1 of total)."""
 
     def mapper(fn: Callable, shared: tuple, items: list[tuple]) -> list:
         jobs = [Job(f"{label}{k}", tuple(item)) for k, item in enumerate(items)]
@@ -545,8 +546,8 @@ def task_mapper(executor: Executor, label: str, progress: Callable | None = None
         def got(job: Job, result) -> None:
             out[where[job.key]] = result
             done[0] += 1
-            if progress is not None:
-                progress(label, done[0], len(jobs))
+            if progress is not None:   # the progress convention: (stage, k, n) with k counted from 0
+                progress(label, done[0] - 1, len(jobs))
 
         executor.map(fn, shared[0], shared[1], jobs, got)
         return out

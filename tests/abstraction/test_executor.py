@@ -372,7 +372,7 @@ def test_certification_on_workers_is_the_serial_one(local_client):
         assert np.array_equal(a.certificate.P, b.certificate.P) and a.certificate.lam == b.certificate.lam
         assert (a.chi, a.psi, a.psi_cw, a.rates, a.reason) == (b.chi, b.psi, b.psi_cw, b.rates, b.reason)
         assert np.array_equal(a.enclosure.Jx_lo, b.enclosure.Jx_lo)
-    assert got.smallgain.status == ref.smallgain.status and sorted(seen) == [(1, 3), (2, 3), (3, 3)]
+    assert got.smallgain.status == ref.smallgain.status and sorted(seen) == [(0, 3), (1, 3), (2, 3)]
 
 
 def test_certificate_not_found_on_a_worker_is_the_serial_error(local_client):
