@@ -42,6 +42,19 @@ def _needs_supervisor(argv: list[str]) -> bool:
             and not any(a in ("--help", "-h") for a in argv))
 
 
+# multiprocessing's resource tracker (a process of its own, started by the child for Dask's LocalCluster)
+# warns "There appear to be N leaked semaphore objects" when the child is killed outright — after the
+# supervisor's own line, on the user's terminal, about objects it then removes.  The filter travels
+# in the environment (the tracker is a fresh interpreter) and matches that message only.
+_TRACKER_FILTER = "ignore:resource_tracker:UserWarning"
+
+
+def _child_env() -> dict:
+    env = {**os.environ, _SUPERVISED: "1"}
+    env["PYTHONWARNINGS"] = ",".join(w for w in (env.get("PYTHONWARNINGS"), _TRACKER_FILTER) if w)
+    return env
+
+
 def _supervise(argv: list[str]) -> int:
     """Run ``dbsynth ARGV`` in a child process (module docstring) and return its exit status."""
     import signal
@@ -75,7 +88,7 @@ def _supervise(argv: list[str]) -> int:
         signal.signal(sig, forward)
     try:
         started.append(subprocess.Popen([sys.executable, "-m", "abstraction.cli", *argv],
-                                        env={**os.environ, _SUPERVISED: "1"}, preexec_fn=_die_with_parent))
+                                        env=_child_env(), preexec_fn=_die_with_parent))
     except OSError as exc:   # e.g. the interpreter is not executable by this user
         sys.stderr.write(f"error: cannot start the dbsynth process ({type(exc).__name__}: {exc.strerror or exc}: "
                          f"{sys.executable}) — run dbsynth as a user who may execute that Python, or reinstall "

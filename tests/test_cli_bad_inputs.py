@@ -484,3 +484,22 @@ def test_interrupt_inside_an_extension_import_is_an_interrupt(capsys):
     with pytest.raises(typer.Exit) as e:
         _guard(boom(ValueError("x")))()
     assert e.value.exit_code == 1 and "internal error: ImportError" in capsys.readouterr().err
+
+
+def test_resource_tracker_warning_of_a_killed_child_is_silenced(monkeypatch):
+    """A child killed outright leaves multiprocessing's resource tracker to warn about "leaked semaphore
+    objects" on the user's terminal (after the supervisor's own line).  The child's environment
+    filters that one message (the user's own PYTHONWARNINGS kept): the same script warns without it."""
+    from abstraction._launch import _TRACKER_FILTER, _child_env
+
+    script = ("import multiprocessing as mp, os, signal; ctx = mp.get_context('spawn'); s = ctx.Semaphore(); "
+              "os.kill(os.getpid(), signal.SIGKILL)")
+    monkeypatch.setenv("PYTHONWARNINGS", "default::DeprecationWarning")
+    env = _child_env()
+    assert env["PYTHONWARNINGS"] == f"default::DeprecationWarning,{_TRACKER_FILTER}"
+    runs = {}
+    for label, e in (("plain", {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}), ("child", env)):
+        p = subprocess.run([sys.executable, "-c", script], env=e, capture_output=True, text=True, timeout=60)
+        assert p.returncode == -signal.SIGKILL
+        runs[label] = p.stderr   # the tracker holds the same stderr pipe: run() reads until it exits
+    assert "leaked semaphore" in runs["plain"] and "leaked semaphore" not in runs["child"], runs
