@@ -236,7 +236,7 @@ def _guard(fn):
             _SAID["interrupted"] = True
             raise typer.Exit(code=130) from None
         except Interrupted as exc:
-            typer.echo(f"error: {exc}; nothing was written", err=True)
+            typer.echo(f"error: {_interrupted_line(exc)}; nothing was written", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
         except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in the log
             cause = _interruption(exc)
@@ -245,13 +245,26 @@ def _guard(fn):
                 _SAID["interrupted"] = True
                 raise typer.Exit(code=130) from None
             if cause is not None:
-                typer.echo(f"error: {cause}; nothing was written", err=True)
+                typer.echo(f"error: {_interrupted_line(cause)}; nothing was written", err=True)
                 raise typer.Exit(code=128 + cause.signum) from None
             log = _write_log(exc)
             typer.echo(f"internal error: {type(exc).__name__}: {_first_line(exc)} (details in {log})", err=True)
             raise typer.Exit(code=1) from None
 
     return wrapper
+
+
+_PARENT = os.getppid()   # the supervisor, for a supervised command (abstraction._launch)
+
+
+def _interrupted_line(exc) -> str:
+    """"interrupted by SIGTERM", and why when this process's supervisor is gone: the kernel's
+    PR_SET_PDEATHSIG sends SIGTERM when the supervisor dies (e.g. kill -9 of the `dbsynth` process),
+    which is not a SIGTERM the user sent to this one."""
+    line = str(exc)
+    if os.environ.get(_SUPERVISED) == "1" and os.getppid() != _PARENT:
+        line += " (the dbsynth supervisor process ended: killed?)"
+    return line
 
 
 def _interruption(exc: BaseException) -> BaseException | None:
@@ -484,7 +497,8 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
                                                     "(e.g. tcp://10.0.0.5:8786) to run the tasks on"),
             cache: Optional[Path] = typer.Option(None, "--cache", help="result cache directory (default "
                                                  "$DBSYNTH_CACHE_DIR or ~/.cache/dbsynth/results)"),
-            no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the result cache"),
+            no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the result cache "
+                                          "(compiled kernels are still cached: $DBSYNTH_KERNEL_DIR)"),
             ) -> None:
     """Certify, tune, abstract, synthesize, simulate and verify; write the report."""
     import numpy as np

@@ -161,14 +161,15 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
     a time: matplotlib's layout and rendering hold the GIL (Fig. 5 of 16 subsystems: ≈ 2.3 s, the
     three figures ≈ 3.6 s of a 25 s run), and a fork shares the results copy-on-write — pickling them
     to a worker would copy every trace.  A child writes its PNG and a small pickle of its outcome to a
-    private temporary file; it ends with ``os._exit`` (no atexit handler of this process runs twice)
+    private file; it ends with ``os._exit`` (no atexit handler of this process runs twice)
     and dies with this process (``PR_SET_PDEATHSIG``).  A child that ends without an outcome is
-    reported as a figure that could not be drawn, like any plotting failure."""
+    reported as a figure that could not be drawn, like any plotting failure.  The outcome files live in
+    the figures' own directory (the run's staging directory) and are removed as they are read."""
     import os
 
     from . import plotting  # noqa: F401 - imported once here, not in every child
 
-    if processes <= 1 or len(jobs) < 2 or not hasattr(os, "fork"):
+    if processes <= 1 or len(jobs) < 2 or not hasattr(os, "fork"):   # in this process, in order
         figs, failed = [], []
         for job in jobs:
             _figure(figs, failed, *job)
@@ -186,7 +187,9 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
         while todo or running:
             while todo and len(running) < processes:
                 k = todo.pop(0)
-                fd, tmp = tempfile.mkstemp(prefix="dbsynth-figure-", suffix=".pickle")
+                # beside the figure, in the run's staging directory: a run killed outright (kill -9 of
+                # the working process) has its staging removed by the supervisor, outcome files with it
+                fd, tmp = tempfile.mkstemp(prefix=".figure-", suffix=".pickle", dir=Path(jobs[k][1]).parent)
                 os.close(fd)
                 pid = os.fork()
                 if pid == 0:  # the child: draw, record, leave without running this process's exit code
@@ -351,8 +354,9 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
 def stage_times(res: RunResult) -> dict[str, float]:
     """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
     test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
-    inside it (``static_check_tasks_s``: the seconds of the checks Dask tasks ran beside the synthesis,
-    summed over tasks — part of ``synthesis_s``'s wall time).  A stage that did not run is left out."""
+    inside it (``static_check_in_tasks_s`` instead when Dask tasks ran the checks beside the synthesis:
+    their seconds summed over tasks, spent inside ``synthesis_s``'s wall time).  A stage that did not
+    run is left out."""
     t: dict[str, float] = {}
     cs = res.certification.stats
     t["certify_s"] = float(cs.get("seconds", 0.0)) - float(cs.get("smallgain_seconds", 0.0))
@@ -363,12 +367,13 @@ def stage_times(res: RunResult) -> dict[str, float]:
     if res.controllers is not None and "seconds" in res.controllers.stats:
         t["synthesis_s"] = float(res.controllers.stats["seconds"])
     cl = res.closed_loop
+    ran = [] if res.controllers is None else [loc.stats["check_s"] for loc in res.controllers.distinct
+                                               if "check_s" in loc.stats]
     if cl is not None:
         static = cl.stats.get("static_s") or 0.0
         t["simulation_s"] = float(cl.stats["seconds"]) - float(static)
-        t["static_check_s"] = float(static)
-    if res.controllers is not None:   # checks that Dask tasks ran beside the synthesis (task seconds, summed)
-        ran = [loc.stats["check_s"] for loc in res.controllers.distinct if "check_s" in loc.stats]
-        if ran:
-            t["static_check_tasks_s"] = float(sum(ran))
+        if not ran or len(ran) < len(res.controllers.distinct):
+            t["static_check_s"] = float(static)       # (the part) run here
+    if ran:   # run by the Dask tasks beside the synthesis: their seconds summed (inside synthesis_s's wall)
+        t["static_check_in_tasks_s"] = float(sum(ran))
     return t

@@ -450,6 +450,24 @@ def test_killed_child_is_one_line_and_leaves_no_staging_or_spool(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == [] and not spool.exists()
 
 
+def test_killed_supervisor_is_said_by_the_child(tmp_path):
+    """kill -9 of the `dbsynth` process itself (the supervisor): the kernel sends its child SIGTERM
+    (PR_SET_PDEATHSIG); the child's one line says that the supervisor ended — the user sent no SIGTERM —
+    and it removes its staging directory."""
+    proc, stage = _staging_run(tmp_path)
+    child = int(stage.name.split("-")[1])
+    proc.kill()
+    _out, err = proc.communicate(timeout=60)   # the child holds the pipes until it has cleaned up
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    import re
+
+    lines = [ln for ln in err.strip().splitlines() if not re.match(r"^\[\d\d:\d\d:\d\d\] ", ln)]
+    assert len(lines) == 1 and "interrupted by SIGTERM (the dbsynth supervisor process ended" in lines[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_bad_blas_threads_variable_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setenv("DBSYNTH_BLAS_THREADS", "two")
     rc, _out, err = _main(["run", "--pairs", "1", "--out", str(tmp_path / "o"), "--no-cache"])

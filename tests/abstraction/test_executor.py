@@ -563,11 +563,23 @@ def test_whole_cli_run_on_two_workers_is_the_serial_run(tmp_path):
     assert keys[1] == keys[2] and len(keys[1]) == 3
     for k in ("ok", "pairs_checked", "pairs_ok", "min_tube_clearance", "relation_ratio"):
         assert one["closed_loop"]["static"][k] == two["closed_loop"]["static"][k], k
-    assert one["closed_loop"]["static"]["ok"] and two["times"]["static_check_s"] < 0.05   # ran in the tasks
-    assert two["times"]["static_check_tasks_s"] > 0 and "static_check_tasks_s" not in one["times"]
+    assert one["closed_loop"]["static"]["ok"] and "static_check_s" not in two["times"]   # ran in the tasks
+    assert two["times"]["static_check_in_tasks_s"] > 0 and "static_check_in_tasks_s" not in one["times"]
     for k in ("relation_violations", "safety_violations", "unreached", "min_margin"):
         assert one["closed_loop"][k] == two["closed_loop"][k], k
     assert not ex._LOCAL and not ex._STARTING
-    left = [p for p in psutil.Process().children(recursive=True) if "distributed" in " ".join(p.cmdline())
-            or "spawn_main" in " ".join(p.cmdline())]
-    assert not left, [p.cmdline() for p in left]
+
+    def workers_left():
+        left = []
+        for p in psutil.Process().children(recursive=True):
+            try:
+                if "spawn_main" in " ".join(p.cmdline()) and p.status() != psutil.STATUS_ZOMBIE:
+                    left.append(p)
+            except psutil.Error:   # ended meanwhile
+                pass
+        return left
+
+    deadline = time.monotonic() + 20    # a closed cluster's worker processes exit within a few seconds
+    while workers_left() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not workers_left()

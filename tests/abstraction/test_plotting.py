@@ -91,6 +91,7 @@ def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
     assert len(figures) == 3
     assert figures == [ln for ln in (tmp_path / "3" / "report.md").read_text().splitlines() if ln.startswith("![")]
     assert not glob.glob(f"{tempfile.gettempdir()}/dbsynth-figure-*")
+    assert not [p for k in (1, 3) for p in (tmp_path / str(k)).iterdir() if p.name.startswith(".figure-")]
     assert {p.pid for p in psutil.Process().children()} <= before   # every child reaped
 
 
