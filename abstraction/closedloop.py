@@ -603,6 +603,9 @@ class _Integrator:
         return b
 
     def _ops(self, K: int, block: int):
+        """Φ(jh) and ∫₀^{jh} e^{As} ds for j = 1..block (h = τ/K), and e^{|A|h}; cached per (K, block),
+        at most ``EXACT_CACHE_BYTES`` of them kept (the oldest dropped first: the base resolution is
+        used every period, a refinement level now and then)."""
         key = (K, block)
         if key not in self._cache:
             h = self.tau / K
@@ -610,8 +613,10 @@ class _Integrator:
             aug = np.zeros((2 * n, 2 * n))
             aug[:n, :n] = self.A
             aug[:n, n:] = np.eye(n)
-            F = _powers(expm(aug * h), block)[1:]
-            self._cache[key] = (F[:, :n, :n], F[:, :n, n:], expm(np.abs(self.A) * h))
+            F = _top_powers(expm(aug * h), n, block)                     # (block, n, 2n): rows :n only
+            self._cache[key] = (F[:, :, :n], F[:, :, n:], expm(np.abs(self.A) * h))
+            while len(self._cache) > 1 and sum(v[0].base.nbytes for v in self._cache.values()) > EXACT_CACHE_BYTES:
+                self._cache.pop(next(k for k in self._cache if k != key))
         return self._cache[key]
 
     def _setup_margins(self):
@@ -775,7 +780,7 @@ class _Integrator:
         m_prev = m0
         if self.exact:
             b = self.drift(u)
-            block = int(min(K, 512, max(1, (1 << 24) // (4 * self.ntot ** 2))))
+            block = exact_block(K, self.ntot)
             Phis, Psis, Eh = self._ops(K, block)
             x = x0
             j = 0
@@ -984,6 +989,34 @@ def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rn
             chosen = np.where(empty[:, None], x0[r], chosen)   # no related point: the nearest post point
             nq[r] = grid.flat_index(np.clip(chosen, 0, shape - 1))
     return nq, rel
+
+
+# the exact network flow's operators kept across periods (_Integrator._ops); with one level's entry
+# beyond it, what abstraction.memory charges the simulation for them
+EXACT_CACHE_BYTES = 64 << 20
+
+
+def exact_block(K: int, ntot: int) -> int:
+    """Sub-steps per batch of the exact flow (``Integrator.advance``): ≤ 512, ≤ 2²⁴ words of (2n)² each."""
+    return int(min(K, 512, max(1, (1 << 24) // (4 * ntot ** 2))))
+
+
+def _top_powers(F: np.ndarray, n: int, K: int) -> np.ndarray:
+    """Rows ``:n`` of ``F^j`` for j = 1..K, ``(K, n, F.shape[0])``, by doubling into one preallocated
+    array.  The whole powers were (2n)² each, held twice over by the doubling's concatenations and kept
+    alive under views: 600 MiB for a 120-state network refined to 320 sub-steps (a user's 60 rooms,
+    twice the memory plan); the top rows are all the flow needs (the lower block of F stays [0 I])."""
+    N = F.shape[0]
+    out = np.empty((K + 1, n, N))
+    out[0] = np.eye(N)[:n]
+    P, m = F, 1
+    while m < K + 1:
+        k = min(m, K + 1 - m)
+        np.matmul(out[:k], P, out=out[m:m + k])
+        m += k
+        if m < K + 1:
+            P = P @ P
+    return out[1:]
 
 
 def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, substeps: int = 20,

@@ -159,12 +159,30 @@ class MemoryPlan:
         return f"MemoryPlan({self.status})\n{self.table()}"
 
 
+def exact_flow_bytes(network, substeps: int = 20, max_substeps: int = 1 << 14) -> int:
+    """What the closed loop's exact network flow keeps (``closedloop._Integrator._ops``) — 0 unless it
+    is used (every subsystem affine, Σn ≤ 256): per refinement level K = substeps·2ᵏ ≤ max_substeps one
+    (block + 1, Σn, 2Σn) array of float64, at most ``EXACT_CACHE_BYTES`` of them plus the one added
+    last.  A 120-state network: 4.6 MiB at K = 20, 67 MiB from K = 320 on (block 291), 131 MiB bound."""
+    from .closedloop import EXACT_CACHE_BYTES, exact_block
+
+    n = sum(s.n for s in network.systems)
+    if n > 256 or not all(s.is_affine for s in network.systems):
+        return 0
+    sizes, K = [], substeps
+    while K <= max_substeps:
+        sizes.append((exact_block(K, n) + 1) * n * 2 * n * 8)
+        K *= 2
+    return int(min(sum(sizes), EXACT_CACHE_BYTES + max(sizes, default=0)))
+
+
 def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120, report: bool = True,
-                chunk_pairs: int = 1 << 21) -> MemoryPlan:
+                chunk_pairs: int = 1 << 21, substeps: int = 20) -> MemoryPlan:
     """Predict the run's memory per stage from the design alone (no abstraction is built).
 
     ``baseline``: the resident set now (default: measured).  ``runs``: closed-loop runs of the simulation;
-    ``report``: whether figures are drawn at the end (:mod:`abstraction.report`).
+    ``report``: whether figures are drawn at the end (:mod:`abstraction.report`); ``substeps``: the
+    simulation's sub-samples per period (its exact network flow, :func:`exact_flow_bytes`).
     """
     import sys
 
@@ -198,7 +216,8 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
     n_max = max((s.n for s in network.systems), default=1)
     r_sim = simulated_runs(runs, N)
     stages["simulation"] = (base + runtime + kept + r_sim * (n_all * 8 * 24 + N * 8 * 16)
-                            + min(r_sim * N * 64, 1 << 19) * (24 * n_max + 40))
+                            + min(r_sim * N * 64, 1 << 19) * (24 * n_max + 40)
+                            + exact_flow_bytes(network, substeps))
     biggest = max((z["states"] for z in subs.values()), default=0)
     # the static check holds, per controlled pair (≤ 2 per state: reach and safety phase), the pair's
     # states, inputs, decoded post box and verdicts (≈ 48n + 64 bytes), plus one chunk's flow work

@@ -194,7 +194,7 @@ def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptio
             too_big, why = exc.name, str(exc)
         else:
             log.append(f"tuned: {design.status}")
-            plan = plan_memory(network, design, runs=options.runs)
+            plan = plan_memory(network, design, runs=options.runs, substeps=options.substeps)
             log.append(f"memory: {plan.status}")
             try:
                 check_budget(plan, options.memory_budget, what=f"the design of tuning {attempt + 1}")

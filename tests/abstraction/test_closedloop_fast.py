@@ -123,3 +123,47 @@ def test_simulate_fast_and_generic_agree():
     for k in ("relation_violations", "safety_violations", "unreached", "late", "domain_violations"):
         assert getattr(a, k) == getattr(b, k), k
     assert abs(a.min_margin - b.min_margin) < 1e-9 and a.ok and b.ok
+
+
+def test_top_powers_are_the_top_rows_of_the_powers(rng):
+    """_top_powers (rows :n of F^j, preallocated doubling) against the full powers, for K not a power of
+    two and at the block cap's typical sizes."""
+    from scipy.linalg import expm
+
+    from abstraction.closedloop import _top_powers
+    from abstraction.verification import _powers
+
+    for n, K in ((1, 1), (3, 7), (6, 20), (10, 33)):
+        A = rng.normal(size=(n, n)) - 2 * np.eye(n)
+        aug = np.zeros((2 * n, 2 * n))
+        aug[:n, :n], aug[:n, n:] = A, np.eye(n)
+        F = expm(aug * 0.05)
+        got = _top_powers(F, n, K)
+        want = _powers(F, K)[1:, :n]
+        assert got.shape == (K, n, 2 * n) and np.allclose(got, want, rtol=1e-12, atol=1e-14)
+        assert np.allclose(got[0], F[:n]) and np.allclose(got[-1], np.linalg.matrix_power(F, K)[:n], rtol=1e-10)
+
+
+def test_exact_flow_cache_stays_within_what_the_plan_charges():
+    """The exact network flow's operator cache (Integrator._ops) over every refinement level a run may
+    use never holds more than abstraction.memory.exact_flow_bytes, which the memory plan charges the
+    simulation (120 states: the size of a user's 60 two-state rooms, whose simulation had peaked at 2×
+    the plan)."""
+    from types import SimpleNamespace
+
+    from abstraction import closedloop as C
+    from abstraction.memory import exact_flow_bytes
+
+    n = 120
+    integ = object.__new__(C._Integrator)
+    integ.ntot, integ.tau, integ.A, integ._cache = n, 0.3, -np.eye(n), {}
+    net = SimpleNamespace(systems=[SimpleNamespace(n=2, is_affine=True)] * 60)
+    bound = exact_flow_bytes(net, 20)
+    most = 0
+    K = 20
+    while K <= 1 << 12:
+        integ._ops(K, C.exact_block(K, n))
+        most = max(most, sum(v[0].base.nbytes for v in integ._cache.values()))
+        K *= 2
+    assert 0 < most <= bound <= C.EXACT_CACHE_BYTES + (C.exact_block(1 << 14, n) + 1) * n * 2 * n * 8
+    assert exact_flow_bytes(SimpleNamespace(systems=[SimpleNamespace(n=2, is_affine=False)]), 20) == 0
