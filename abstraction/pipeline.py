@@ -26,7 +26,7 @@ from designer.certify import Certification, CertifyOptions, certify, demote_to_g
 from designer.conditions import eta_bound
 from designer.errors import UserError
 from designer.model import Network
-from designer.spec import ReachAvoid, SpecError
+from designer.spec import BoxSet, ReachAvoid, SpecError
 from designer.tuning import Design, DesignInfeasible, DesignTooLarge, TuningOptions, tune
 
 from .closedloop import ClosedLoopResult, EmptyDomain, NetworkControllers, domain_fraction, simulate, synthesize_network
@@ -104,10 +104,21 @@ def check_specs(network: Network) -> None:
                         "for □B)")
     for n in missing:
         check_spec(n, network.specs.get(n))
+    seen: set = set()
     for n in network.names:   # regions a run must enter need an interior point inside X'
         sp, X = network.specs[n], network[n].X
+        key = (id(sp), X.lower.tobytes(), X.upper.tobytes())
+        if key in seen:       # copies share their spec object and box: checked once
+            continue
+        seen.add(key)
         if hasattr(sp, "check_inside"):
             sp.check_inside(X.lower, X.upper, n)
+        # the target must keep an interior inside the safe set ∩ X' whatever the design: say so before
+        # certification and a cluster's start-up, not after (tuning found it, a user's trial)
+        if hasattr(sp, "room") and not sp.room(X.lower, X.upper) > 0:
+            raise SpecError(f"spec of {n!r}: what it must keep has no interior point (∞-inradius 0: the "
+                            f"target ∩ the safe set ∩ X' = {BoxSet(X.lower, X.upper)!r}, or the safe set itself "
+                            "for a safety spec) — move the target into X' and the safe set, or enlarge them")
 
 
 def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 256, seed: int = 0) -> tuple[int, int]:
@@ -385,6 +396,7 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
     from .executor import close_local, prestart
 
+    check_specs(network)         # a spec that cannot hold: refused before a cluster starts
     prestart(options.executor)   # an explicit worker count: the cluster starts while we certify and tune
     cert, design, ctrls, log = design_network(network, options=options, progress=progress,
                                               check=verify and stop_after == "verify")

@@ -95,6 +95,25 @@ def test_check_specs_refuses_a_region_outside_x():
         check_specs(bad)
 
 
+def test_a_reach_avoid_target_outside_x_is_refused_before_certification(monkeypatch):
+    """A ReachAvoid target outside X' (no room whatever the design): one SpecError from check_specs,
+    before any certificate is searched or a cluster started (tuning used to find it, after both)."""
+    from abstraction import pipeline
+    from designer.spec import ReachAvoid
+
+    net = small_pair()
+    far = ReachAvoid(target=BoxSet([5.0, 5.0], [6.0, 6.0]), safe=net.specs["a"].safe)
+    bad = type(net)(net.systems, net.couplings, {"a": far, "b": net.specs["b"]})
+
+    def no_certify(*a, **k):
+        raise AssertionError("certification ran")
+
+    monkeypatch.setattr(pipeline, "certify", no_certify)
+    with pytest.raises(SpecError, match=r"spec of 'a': what it must keep has no interior point"):
+        pipeline.run(bad)
+    pipeline.check_specs(net)   # the unchanged network passes
+
+
 def test_static_check_holds_reach_stay_to_its_rank_certificate():
     """Reach-and-stay's static check verifies the rank certificate: ranks never increase, and a move
     that keeps the rank (a stay move) starts in R with its tube in R ∩ B.  Mutation: one state's rank
