@@ -330,6 +330,13 @@ def _scale_out_options(run_opts: dict) -> dict:
     if addr is not None and ("://" not in addr and ":" not in addr or addr.isdigit()):
         raise CliError(f"--scheduler {addr!r}: not a scheduler address — expected e.g. tcp://127.0.0.1:8786 "
                        "(for workers on this machine use --workers N)")
+    if addr is not None:
+        from .executor import ExecutorError, check_executor
+
+        try:
+            check_executor(addr)
+        except ExecutorError as exc:   # the same check as RunOptions', under the option's own name
+            raise CliError(str(exc).replace(f"executor = {addr!r}", f"--scheduler {addr!r}", 1)) from None
     return scale
 
 

@@ -645,6 +645,10 @@ def check_executor(spec) -> None:
         if "://" not in spec and ":" not in spec:
             raise ExecutorError(f"executor = {spec!r}: not a scheduler address — expected e.g. "
                                 "'tcp://127.0.0.1:8786' (or 'serial', 'auto', or a worker count)")
+        port = spec.rsplit(":", 1)[1].split("/")[0]
+        if port.isdigit() and not 1 <= int(port) <= 65535:   # refused at once, not after a connect timeout
+            raise ExecutorError(f"executor = {spec!r}: port {port} is not a TCP port (1–65535) — e.g. "
+                                "'tcp://127.0.0.1:8786', the address `dask scheduler` prints")
         return
     if type(spec).__name__ == "Client" and type(spec).__module__.startswith("distributed"):
         return

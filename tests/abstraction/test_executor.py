@@ -75,7 +75,8 @@ def test_user_error_survives_the_trip_as_its_own_type():
     assert type(exc) is EmptyDomain and exc.name == "r1" and str(exc) == "r1: the winning domain is empty"
 
 
-@pytest.mark.parametrize("bad", [0, -2, True, 2.5, "nonsense", object()])
+@pytest.mark.parametrize("bad", [0, -2, True, 2.5, "nonsense", object(), "tcp://127.0.0.1:99999",
+                                 "tcp://127.0.0.1:0"])
 def test_bad_executor_choice(bad):
     with pytest.raises(ExecutorError, match="executor = "):
         check_executor(bad)
