@@ -300,6 +300,8 @@ CASES = [
     ("model-malformed", ["run", "justaname", "--out", "new"], 2, "must look like package.module:function", "new"),
     # issue 11: scale-out and cache options
     ("workers-zero", ["run", "--workers", "0", "--out", "new"], 2, "--workers must be >= 1, got 0", "new"),
+    ("scheduler-bad-port", ["run", "--scheduler", "tcp://127.0.0.1:99999", "--out", "new"], 2,
+     "--scheduler 'tcp://127.0.0.1:99999': port 99999 is not a TCP port (1–65535)", "new"),
     ("workers-not-int", ["run", "--workers", "two", "--out", "new"], 2, "Invalid value for '--workers'", "new"),
     ("workers-and-scheduler", ["run", "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786", "--out", "new"], 2,
      "--workers and --scheduler exclude each other", "new"),
