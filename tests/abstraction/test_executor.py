@@ -547,6 +547,17 @@ def test_whole_cli_run_on_two_workers_is_the_serial_run(tmp_path):
 
     from abstraction import executor as ex
 
+    def spawned():   # Dask worker processes (multiprocessing spawn) of this process, alive
+        pids = set()
+        for p in psutil.Process().children(recursive=True):
+            try:
+                if "spawn_main" in " ".join(p.cmdline()) and p.status() != psutil.STATUS_ZOMBIE:
+                    pids.add(p.pid)
+            except psutil.Error:   # ended meanwhile
+                pass
+        return pids
+
+    before = spawned()   # another test's module-scoped cluster may be running
     reps = {}
     for w in (1, 2):
         out = tmp_path / f"w{w}"
@@ -570,17 +581,7 @@ def test_whole_cli_run_on_two_workers_is_the_serial_run(tmp_path):
         assert one["closed_loop"][k] == two["closed_loop"][k], k
     assert not ex._LOCAL and not ex._STARTING
 
-    def workers_left():
-        left = []
-        for p in psutil.Process().children(recursive=True):
-            try:
-                if "spawn_main" in " ".join(p.cmdline()) and p.status() != psutil.STATUS_ZOMBIE:
-                    left.append(p)
-            except psutil.Error:   # ended meanwhile
-                pass
-        return left
-
     deadline = time.monotonic() + 20    # a closed cluster's worker processes exit within a few seconds
-    while workers_left() and time.monotonic() < deadline:
+    while spawned() - before and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not workers_left()
+    assert not spawned() - before
