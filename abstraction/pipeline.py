@@ -240,13 +240,13 @@ def _certify(network: Network, options: RunOptions, progress: Progress | None) -
     executor (:func:`abstraction.executor.certify_executor`: ``'auto'`` only when that pays)."""
     from .executor import certify_executor, task_mapper
 
-    if progress:
-        progress("certify", 0, 1)
     first = {}   # one subsystem per distinct structural key
     for s, key in zip(network.systems, network.structural_keys):
         first.setdefault(key, s)
     ex = certify_executor(options.executor, [s.n for s in first.values()])
     if ex.in_process:
+        if progress:
+            progress("certify", 0, 1)
         cert = certify(network, options=options.certify)
     else:
         if progress:
