@@ -396,8 +396,9 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
     from .executor import close_local, prestart
 
-    check_specs(network)         # a spec that cannot hold: refused before a cluster starts
-    prestart(options.executor)   # an explicit worker count: the cluster starts while we certify and tune
+    if isinstance(options.executor, int) and options.executor >= 2:
+        check_specs(network)         # a spec that cannot hold: refused before the cluster starts
+        prestart(options.executor)   # the cluster starts while we certify and tune
     cert, design, ctrls, log = design_network(network, options=options, progress=progress,
                                               check=verify and stop_after == "verify")
     if isinstance(options.executor, int) and options.executor >= 2:
