@@ -433,7 +433,9 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
 def _figure_processes(executor) -> int:
     """Figures drawn at once: one (in this process) when the run was asked to stay in one process
     (``--workers 1``), else up to one per core (:func:`abstraction.report._draw`)."""
-    if executor is None or executor == "serial" or executor == 1:
+    from .executor import stays_here
+
+    if stays_here(executor):
         return 1
     return max(1, min(3, os.cpu_count() or 1))
 

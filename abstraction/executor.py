@@ -286,9 +286,10 @@ class DaskExecutor(Executor):
         """Workers connected now."""
         return len(self._worker_info())
 
-    def _memory_capacity(self) -> int | None:
-        """The smallest worker's MEMORY resource when every worker advertises one, else None."""
-        mem = [w.get("resources", {}).get("MEMORY") for w in self._worker_info().values()]
+    def _memory_capacity(self, workers: dict) -> int | None:
+        """The smallest of ``workers``' (the scheduler's record) MEMORY resources when every worker
+        advertises one, else None."""
+        mem = [w.get("resources", {}).get("MEMORY") for w in workers.values()]
         if not mem or any(m is None for m in mem):
             return None
         return int(min(mem))
@@ -297,7 +298,7 @@ class DaskExecutor(Executor):
         """A scheduler without workers would take the tasks and never run them (dask's scatter gives
         up with "No valid workers found"): wait ``NO_WORKERS_WAIT_S`` for one, else one user error."""
         timeout = NO_WORKERS_WAIT_S
-        if self.client.scheduler_info().get("workers"):
+        if self._worker_info():
             return
         try:
             self.client.wait_for_workers(1, timeout=timeout)
@@ -317,8 +318,9 @@ class DaskExecutor(Executor):
         if not jobs:
             return {"executor": self.label, "tasks": 0}
         self._require_workers()
-        cap = self._memory_capacity()
-        start_workers = set(self._worker_info())
+        workers = self._worker_info()            # one round-trip for the capacity and the lost-worker watch
+        cap = self._memory_capacity(workers)
+        start_workers = set(workers)
         lost: set[str] = set()
         next_look = [time.monotonic() + LOST_WORKER_POLL_S]
 
@@ -422,6 +424,16 @@ _LOCAL: dict[int, DaskExecutor] = {}
 _REMOTE: dict[str, DaskExecutor] = {}  # address → client (connected once per process)
 
 
+def stays_here(spec) -> bool:
+    """Whether ``spec`` runs everything in this process (None, ``'serial'`` or 1)."""
+    return spec is None or spec == "serial" or spec == 1
+
+
+def local_workers(spec) -> int:
+    """The worker count of an explicit LocalCluster choice (an int ≥ 2, not a bool), else 0."""
+    return spec if isinstance(spec, int) and not isinstance(spec, bool) and spec >= 2 else 0
+
+
 _STARTING: dict[int, Any] = {}   # worker count → the thread starting that LocalCluster (prestart)
 
 
@@ -432,7 +444,7 @@ def prestart(spec) -> None:
     :func:`resolve_executor` of that count waits for it; anything else is a no-op."""
     import threading
 
-    if not (isinstance(spec, int) and not isinstance(spec, bool) and spec >= 2):
+    if not local_workers(spec):
         return
     if spec in _STARTING or (spec in _LOCAL and _LOCAL[spec].client.status == "running"):
         return
@@ -574,7 +586,7 @@ def certify_executor(spec, dims: list[int], cores: int | None = None) -> Executo
     start-up ``AUTO_OVERHEAD_S``).  On 2 cores: never for 16 distinct 2-D subsystems (1.2 s to gain),
     from ≈ 40 of them with explicit workers and ≈ 170 with ``'auto'``; far fewer on more cores."""
     work = sum(CERTIFY_S.get(int(n), CERTIFY_S_DEFAULT) for n in dims)
-    if len(dims) < 2 or spec is None or spec == "serial" or spec == 1:
+    if len(dims) < 2 or stays_here(spec):
         return Executor()
 
     def pays(w: int, overhead: float) -> bool:
@@ -627,7 +639,7 @@ def choose_executor(spec, jobs: list[Job]) -> Executor:
         if running is not None and jobs:
             return running
         return resolve_executor(auto_workers(jobs))
-    if not jobs and not (spec is None or spec == "serial" or spec == 1):
+    if not jobs and not stays_here(spec):
         return Executor()  # nothing to run (all cached): start no cluster
     return resolve_executor(spec)
 
@@ -660,7 +672,7 @@ def resolve_executor(spec, *, connect_timeout: float = 10.0) -> Executor:
     """The :class:`Executor` for ``spec`` (see the module docstring); an address must answer within
     ``connect_timeout`` seconds."""
     check_executor(spec)
-    if spec is None or spec == "serial" or spec == 1:
+    if stays_here(spec):
         return Executor()
     if isinstance(spec, int):
         return _local_cluster(spec)

@@ -394,14 +394,14 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
                f"tuned: {design.status}"]
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
-    from .executor import close_local, prestart
+    from .executor import close_local, local_workers, prestart
 
-    if isinstance(options.executor, int) and options.executor >= 2:
+    if local_workers(options.executor):
         check_specs(network)         # a spec that cannot hold: refused before the cluster starts
         prestart(options.executor)   # the cluster starts while we certify and tune
     cert, design, ctrls, log = design_network(network, options=options, progress=progress,
                                               check=verify and stop_after == "verify")
-    if isinstance(options.executor, int) and options.executor >= 2:
+    if local_workers(options.executor):
         # the closed loop runs here: the workers' memory (glibc keeps what a task freed) goes back first
         close_local(options.executor)
     t1 = time.perf_counter()
