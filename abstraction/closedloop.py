@@ -50,7 +50,7 @@ from .spec import AbstractSpec, abstract_spec
 from .specs import SpecMonitor, build_problem, check_spec, policy_for, problem_key, safe_region, solve_problem
 from .synthesis import Controller, HashMismatch, controller_key, solve_reach_avoid
 from .transitions import Abstraction, AbstractionOptions, abstract
-from .verification import StaticCheck, _powers, box_form, margin, start_clearance, static_check
+from .verification import StaticCheck, SubsystemCheck, _powers, box_form, margin, start_clearance, static_check
 
 _STATUS_CHECKS = 8  # spec monitors listed one by one in the closed loop's status line
 
@@ -83,7 +83,7 @@ class LocalSolution:
     stats: dict = field(default_factory=dict)
     # the static check of its pairs when a Dask task ran it beside the synthesis (where the abstraction
     # already is: shipping it back to a worker later would cost more than the check); never cached
-    check: object | None = field(default=None, repr=False)
+    check: SubsystemCheck | None = field(default=None, repr=False)
 
     @property
     def relation(self) -> str:
