@@ -599,6 +599,10 @@ def certify_executor(spec, dims: list[int], cores: int | None = None) -> Executo
             return running if pays(running.workers(), CERTIFY_WARMUP_S) else Executor()
         w = cores or os.cpu_count() or 1
         return resolve_executor(w) if pays(w, CERTIFY_WARMUP_S + AUTO_OVERHEAD_S) else Executor()
+    if isinstance(spec, int) and not pays(spec, CERTIFY_WARMUP_S):
+        # decided on the count alone: resolving would wait here for the LocalCluster that `prestart`
+        # is starting in the background (≈ 2 s of a 16-subsystem run) while this core could certify
+        return Executor()
     # a worker count, a scheduler or a Client: started / connected for the synthesis anyway
     ex = resolve_executor(spec)
     return ex if pays(ex.workers(), CERTIFY_WARMUP_S) else Executor()

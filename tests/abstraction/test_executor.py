@@ -439,6 +439,10 @@ def test_certification_split_only_when_it_pays(local_client, monkeypatch):
     assert ex.certify_executor("auto", [2] * (auto_need - 1), cores=2).in_process and not started
     assert ex.certify_executor("auto", [2] * auto_need, cores=2) is dask_ex and started == [2]
     assert ex.certify_executor("auto", [2] * 10**4, cores=1).in_process
+    # an explicit count decides on the count: no wait for the cluster `prestart` is starting, unless it pays
+    started.clear()
+    assert ex.certify_executor(2, [2] * (need - 1)).in_process and not started
+    assert ex.certify_executor(2, [2] * need) is dask_ex and started == [2]
 
 
 def test_static_check_beside_the_synthesis_is_the_clients(serial, local_client):
