@@ -431,13 +431,11 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
 
 
 def _figure_processes(executor) -> int:
-    """Figures drawn at once: one (in this process) when the run was asked to stay in one process
-    (``--workers 1``), else up to one per core (:func:`abstraction.report._draw`)."""
-    from .executor import stays_here
+    """Figures drawn at once (:func:`abstraction.report._draw`): one, in this process, when the run was
+    asked to stay in one process (``--workers 1``), else up to one per figure (three)."""
+    from .executor import local_processes
 
-    if stays_here(executor):
-        return 1
-    return max(1, min(3, os.cpu_count() or 1))
+    return min(3, local_processes(executor))
 
 
 def _check_log_json(path: Path, out: Path) -> None:

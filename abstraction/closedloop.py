@@ -29,6 +29,7 @@ on its boundary (the same adversarial offsets, in the ∞-norm of the cell).
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -44,6 +45,8 @@ from designer.model import Network
 from designer.spec import BoxSet, Reach, ReachAvoid, Recurrence
 from designer.tuning import Design, require_grid_convention
 
+from ._lockstep import run_lockstep
+from ._lockstep import shared_array as _shared
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
@@ -458,6 +461,34 @@ def simulated_runs(runs: int, N: int) -> int:
     if runs * N <= SIM_PAIR_BUDGET:
         return runs
     return min(runs, max(MIN_RUNS, SIM_PAIR_BUDGET // max(N, 1)))
+
+
+# The closed loop in lock-step processes (simulate(processes=...), abstraction._lockstep): each
+# process refines its share of the distinct subsystems and integrates the whole network itself.  The
+# refinement is interpreter-bound, ≈ 1 ms per (period, distinct subsystem) whatever the runs (16
+# distinct 2-D subsystems over 134 periods: 3 s of the 4.2 s loop, 120 runs or 30 alike), so the split
+# is by subsystem, not by run; below SIM_FORK_GROUP_STEPS (periods × distinct subsystems) a fork and its
+# 2 barriers per period do not pay.  Each process holds the whole state (runs × states floats and the
+# integrator's temporaries): above SIM_FORK_STATES one process simulates.
+SIM_FORK_GROUP_STEPS = 1000
+SIM_FORK_STATES = 1 << 20
+
+
+def _sim_parts(members: list, runs: int, T: int, processes: int) -> list[list[int]]:
+    """The distinct subsystems (groups) each process refines: one part unless ``processes`` ≥ 2 and the
+    loop is long enough; balanced by a call's overhead plus its rows (longest first)."""
+    G = len(members)
+    P = min(int(processes), G) if hasattr(os, "fork") else 1
+    if P < 2 or G * T < SIM_FORK_GROUP_STEPS:
+        return [list(range(G))]
+    cost = [1.0 + runs * m.size / 2000.0 for m in members]
+    parts: list[list[int]] = [[] for _ in range(P)]
+    load = [0.0] * P
+    for g in sorted(range(G), key=lambda g: -cost[g]):
+        p = load.index(min(load))
+        parts[p].append(g)
+        load[p] += cost[g]
+    return [sorted(p) for p in parts]
 
 
 def _mix(runs: int):
@@ -1023,7 +1054,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
              record: int = 256, record_runs: int = 16, resolution: float = 0.1, max_substeps: int = 1 << 14,
              horizon_factor: float = 2.0, window_cap: int = 4096, static: bool = True,
              integrator: str = "auto", progress: Progress | None = None,
-             vector_field: str = "fast") -> ClosedLoopResult:
+             vector_field: str = "fast", processes: int = 1) -> ClosedLoopResult:
     """Run every local controller on the real network from ``runs`` initial states, adversarial ones mixed in.
 
     Every 4th run starts at random (a random winning state, a real state uniform in its relation
@@ -1060,7 +1091,13 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     plus the period's drift, nonlinear ones on their stacked rows; box-form regions' margins on the
     whole state at once) or ``'generic'`` (every class through ``fn_batch`` and :func:`margin`, the
     reference the fast path is tested against).
+    ``processes``: at most this many lock-step processes (forked; :func:`_sim_parts` decides, one for a
+    short loop or a huge state), each refining its share of the distinct subsystems.  The result does
+    not depend on it: every distinct subsystem draws its sampled candidates from its own random
+    stream, and every process integrates the same network on the same inputs.
     """
+    if isinstance(processes, bool) or not isinstance(processes, (int, np.integer)) or processes < 1:
+        raise ValueError(f"processes must be an integer >= 1, got {processes!r}")
     t0 = time.perf_counter()
     net, design = ctrls.network, ctrls.design
     tau = design.tau
@@ -1166,9 +1203,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     # forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
     T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
             *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
-    # per-type judges of the real sampled trace (visits, stays, acceptance) for the non-ReachAvoid specs
-    monitors = {g: SpecMonitor(loc[g], runs * m.size, T) for g, m in enumerate(members)
-                if not isinstance(loc[g].spec, ReachAvoid)}
+    x0 = x
 
     def deriv(xv, u):
         dx = np.empty_like(xv)
@@ -1194,138 +1229,183 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     rec = np.arange(N) if N <= record else np.unique(np.linspace(0, N - 1, record).round().astype(np.int64))
     rec_cols = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in rec])
     keep = np.arange(min(runs, record_runs))
-    dense = np.zeros((keep.size, T * substeps + 1, rec_cols.size))
-    samples = np.zeros((keep.size, T + 1, rec_cols.size))
-    abstract_tr = np.zeros((keep.size, T + 1, rec_cols.size))
-    reach = np.full((runs, N), -1, np.int64)
-    rel_viol = 0
-    max_ratio = 0.0
-    # per (run, subsystem): has its abstract state left the domain (or used a disallowed pair)?
-    dead = np.zeros((runs, N), bool)
-    m_now, bad0 = integ.margins(x)
-    safe_viol = int(bad0.sum())
-    bad_run = bad0.any(axis=1)
-    m_min_all = m_now.min(axis=0)
-    lower_all = m_now.min(axis=0)
-    worst_res = 0.0
-    refined = 0
-    max_k = substeps
     # related candidates lie in the stored post ∩ the relation set's box around q' (ρ₀ = αε√diag P⁻¹)
-    rho0s, cell_margin = [], []
-    for g in range(G):
-        rho0s.append(aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))))
-        cell_margin.append(cms[g])
+    rho0s = [aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))) for g in range(G)]
+    # each distinct subsystem's own random stream for the refinement's sampled candidates: its draws do
+    # not depend on which process refines it, so the result is the same for every `processes`
+    grng = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, G]).spawn(G)]
+    parts = _sim_parts(members, runs, T, processes if runs * ntot <= SIM_FORK_STATES else 1)
+    # the abstract states and the inputs of every subsystem, written by the process that refines it and
+    # read by all (shared pages across the fork; plain arrays in one process)
+    share = _shared if len(parts) > 1 else np.zeros
+    QH, UIDX = share((runs, N), np.int64), share((runs, N), np.int64)
+    QH[:] = qh
 
-    def check_reach(xv, k):
-        for g, m in enumerate(members):
-            pts = xv[:, xcols[g]].reshape(-1, sysg[g].n)
-            if g in monitors:
-                monitors[g].observe(k, pts)
-                continue
-            inr = loc[g].spec.target.contains(pts).reshape(runs, m.size)
-            sub = reach[:, m]
-            sub[(sub < 0) & inr] = k
-            reach[:, m] = sub
+    def advance(p: int, sync: Callable[[], None]) -> dict:
+        """Simulate the whole network over T periods, refining the groups ``parts[p]``.  Every process
+        integrates the whole network (the same arithmetic on the same inputs: the same states); the
+        lead (p = 0) also records and counts what the integration sees."""
+        mine, lead = parts[p], p == 0
+        mem_ = {g: mem[g] for g in mine}
+        x = x0
+        dead = np.zeros((runs, N), bool)
+        reach = np.full((runs, N), -1, np.int64)
+        # per-type judges of the real sampled trace (visits, stays, acceptance) for the non-ReachAvoid specs
+        mons = {g: SpecMonitor(loc[g], runs * members[g].size, T) for g in mine
+                if not isinstance(loc[g].spec, ReachAvoid)}
+        rel_viol, max_ratio = 0, 0.0
+        bad_run = np.zeros(runs, bool)
 
-    samples[:, 0] = x[keep][:, rec_cols]
-    abstract_tr[:, 0] = abstract_coords(qh[keep])[:, rec_cols]
-    dense[:, 0] = x[keep][:, rec_cols]
-    check_reach(x, 0)
-    for k in range(T):
-        if progress:
-            progress("simulation", k, T)
-        uidx = []
-        for g, m in enumerate(members):
-            ui = pol[g].inputs(qh[:, m].ravel(), mem[g]).reshape(runs, m.size)
-            out = ui < 0                           # outside the domain: a soundness bug, counted once
-            sub = dead[:, m]
-            sub |= out
-            dead[:, m] = sub
-            uidx.append(np.where(out, 0, ui))
-        u = [loc[g].inputs.points(uidx[g].ravel()).reshape(runs, members[g].size, -1) for g in range(G)]
-        x_start = x
-        x, m_min, ratio, lower, unsafe, subs = integ.period(x_start, u, substeps, m_now, deriv, keep,
-                                                            resolution=resolution)
-        dense[:, k * substeps + 1:(k + 1) * substeps + 1] = np.moveaxis(subs[:, :, rec_cols], 0, 1)
-        # adaptive resolution: where a sub-interval's speed bound × length is not below `resolution` ×
-        # its margin, integrate the run's period again with 2ᵏ× more sub-steps (the RK4 path with
-        # affine f refines such sub-intervals itself, by interpolation)
-        Kr = np.full(runs, substeps)
-        cap = substeps if integ.hermite else (max_substeps if integ.exact else min(max_substeps, 1024))
-        for _ in range(16):
-            need = (m_min > 0) & (ratio > resolution)
-            rows = np.flatnonzero(need.any(axis=1) & (Kr < cap))
-            if rows.size == 0:
-                break
-            grow = np.maximum(1, np.ceil(np.log2(ratio[rows].max(axis=1) / resolution))).astype(np.int64)
-            Knew = np.minimum(cap, Kr[rows] * 2 ** grow)
-            for Kb in np.unique(Knew):
-                rb = rows[Knew == Kb]
-                _, m2, r2, lo2, un2, _ = integ.period(x_start[rb], [uu[rb] for uu in u], int(Kb), m_now[rb], deriv,
-                                                      resolution=resolution)
-                m_min[rb] = np.minimum(m_min[rb], m2)
-                ratio[rb] = r2
-                lower[rb] = np.maximum(lower[rb], lo2)     # both are valid lower bounds on the period's margin
-                unsafe[rb] |= un2
-                Kr[rb] = Kb
-                refined += rb.size
-        worst_res = max(worst_res, float(np.where(m_min > 0, ratio, 0).max()))
-        max_k = max(max_k, int(Kr.max()))
-        safe_viol += int(unsafe.sum())
-        bad_run |= unsafe.any(axis=1)
-        m_min_all = np.minimum(m_min_all, m_min.min(axis=0))
-        lower_all = np.minimum(lower_all, lower.min(axis=0))
-        m_now, _ = integ.margins(x)
-        # refinement: move every q̂_i to a related stored successor chosen by the run's rule
-        new_qh = np.empty_like(qh)
-        for g, m in enumerate(members):
-            s, grid, ab, lc = sysg[g], loc[g].grid, loc[g].abstraction, loc[g]
-            q1 = x[:, xcols[g]].reshape(-1, s.n)
-            src, ui = qh[:, m].ravel(), uidx[g].ravel()
-            lo, hi, ok = ab.post_box(src, ui)
-            sub = dead[:, m]
-            sub |= ~ok.reshape(runs, m.size)
-            dead[:, m] = sub
-            if growth[g]:
-                nq, ratio_g, viol = _feedback_refine(grid, q1, lo, hi, ok)
-                max_ratio = max(max_ratio, float(ratio_g.max()))
-                rel_viol += int(viol.sum())
-                bad_run |= viol.reshape(runs, m.size).any(axis=1)
-                mem[g], out = pol[g].step(nq, mem[g], q1)
+        def check_reach(xv, k):
+            for g in mine:
+                m = members[g]
+                pts = xv[:, xcols[g]].reshape(-1, sysg[g].n)
+                if g in mons:
+                    mons[g].observe(k, pts)
+                    continue
+                inr = loc[g].spec.target.contains(pts).reshape(runs, m.size)
+                sub = reach[:, m]
+                sub[(sub < 0) & inr] = k
+                reach[:, m] = sub
+
+        m_now, bad0 = integ.margins(x)
+        out = {}
+        if lead:
+            dense = np.zeros((keep.size, T * substeps + 1, rec_cols.size))
+            samples = np.zeros((keep.size, T + 1, rec_cols.size))
+            abstract_tr = np.zeros((keep.size, T + 1, rec_cols.size))
+            samples[:, 0] = x[keep][:, rec_cols]
+            abstract_tr[:, 0] = abstract_coords(QH[keep])[:, rec_cols]
+            dense[:, 0] = x[keep][:, rec_cols]
+            safe_viol = int(bad0.sum())
+            bad_run |= bad0.any(axis=1)
+            m_min_all = m_now.min(axis=0)
+            lower_all = m_now.min(axis=0)
+            worst_res, refined, max_k = 0.0, 0, substeps
+        check_reach(x, 0)
+        for k in range(T):
+            if lead and progress:
+                progress("simulation", k, T)
+            for g in mine:
+                m = members[g]
+                ui = pol[g].inputs(QH[:, m].ravel(), mem_[g]).reshape(runs, m.size)
+                gone = ui < 0                          # outside the domain: a soundness bug, counted once
                 sub = dead[:, m]
-                sub |= out.reshape(runs, m.size)
+                sub |= gone
                 dead[:, m] = sub
-                new_qh[:, m] = nq.reshape(runs, m.size)
-                continue
-            rule = np.repeat(rule_of, m.size)
-            nq, rel = _related_successors(grid, cert[g], aeps[g], rho0s[g], q1, lo, hi, rule,
-                                          pol[g].score, mem[g], rng, window_cap)
-            max_ratio = max(max_ratio, float(rel.max()))
-            rel_viol += int(np.sum(rel > 1 + 1e-9))
-            bad_run |= (rel > 1 + 1e-9).reshape(runs, m.size).any(axis=1)
-            mem[g], out = pol[g].step(nq, mem[g], q1)
-            sub = dead[:, m]
-            sub |= out.reshape(runs, m.size)
-            dead[:, m] = sub
-            new_qh[:, m] = nq.reshape(runs, m.size)
-        qh = new_qh
-        samples[:, k + 1] = x[keep][:, rec_cols]
-        abstract_tr[:, k + 1] = abstract_coords(qh[keep])[:, rec_cols]
-        check_reach(x, k + 1)
-    # the other spec types: progress and violations from their monitors (abstraction.specs.SpecMonitor)
-    spec_viol, spec_checks = 0, {}
-    timed = np.ones((runs, N), bool)          # columns whose progress has a step bound (not recurrence)
-    for g, mon in monitors.items():
-        m = members[g]
-        r_, v_, info = mon.finish(steps0[:, m].ravel())
-        reach[:, m] = r_.reshape(runs, m.size)
-        spec_viol += v_
-        spec_checks[loc[g].name] = info
-        if isinstance(loc[g].spec, Recurrence):
-            timed[:, m] = False
-            bad_run |= mon.gap_bad.reshape(runs, m.size).any(axis=1)
-        elif getattr(mon, "bad", None) is not None:   # LTL traces and DBA gaps the monitor judged bad
-            bad_run |= mon.bad.reshape(runs, m.size).any(axis=1)
+                UIDX[:, m] = np.where(gone, 0, ui)
+            sync()                                     # every group's inputs are in UIDX
+            u = [loc[g].inputs.points(UIDX[:, members[g]].ravel()).reshape(runs, members[g].size, -1)
+                 for g in range(G)]
+            x_start = x
+            x, m_min, ratio, lower, unsafe, subs = integ.period(x_start, u, substeps, m_now, deriv,
+                                                                keep if lead else None, resolution=resolution)
+            if lead:
+                dense[:, k * substeps + 1:(k + 1) * substeps + 1] = np.moveaxis(subs[:, :, rec_cols], 0, 1)
+            # adaptive resolution: where a sub-interval's speed bound × length is not below `resolution` ×
+            # its margin, integrate the run's period again with 2ᵏ× more sub-steps (the RK4 path with
+            # affine f refines such sub-intervals itself, by interpolation)
+            Kr = np.full(runs, substeps)
+            cap = substeps if integ.hermite else (max_substeps if integ.exact else min(max_substeps, 1024))
+            for _ in range(16):
+                need = (m_min > 0) & (ratio > resolution)
+                rows = np.flatnonzero(need.any(axis=1) & (Kr < cap))
+                if rows.size == 0:
+                    break
+                grow = np.maximum(1, np.ceil(np.log2(ratio[rows].max(axis=1) / resolution))).astype(np.int64)
+                Knew = np.minimum(cap, Kr[rows] * 2 ** grow)
+                for Kb in np.unique(Knew):
+                    rb = rows[Knew == Kb]
+                    _, m2, r2, lo2, un2, _ = integ.period(x_start[rb], [uu[rb] for uu in u], int(Kb), m_now[rb],
+                                                          deriv, resolution=resolution)
+                    m_min[rb] = np.minimum(m_min[rb], m2)
+                    ratio[rb] = r2
+                    lower[rb] = np.maximum(lower[rb], lo2)  # both are valid lower bounds on the period's margin
+                    unsafe[rb] |= un2
+                    Kr[rb] = Kb
+                    if lead:
+                        refined += rb.size
+            if lead:
+                worst_res = max(worst_res, float(np.where(m_min > 0, ratio, 0).max()))
+                max_k = max(max_k, int(Kr.max()))
+                safe_viol += int(unsafe.sum())
+                bad_run |= unsafe.any(axis=1)
+                m_min_all = np.minimum(m_min_all, m_min.min(axis=0))
+                lower_all = np.minimum(lower_all, lower.min(axis=0))
+            m_now, _ = integ.margins(x)
+            # refinement: move every q̂_i to a related stored successor chosen by the run's rule (a group
+            # reads and writes its own columns of QH only)
+            for g in mine:
+                m = members[g]
+                s, grid, ab = sysg[g], loc[g].grid, loc[g].abstraction
+                q1 = x[:, xcols[g]].reshape(-1, s.n)
+                src, ui = QH[:, m].ravel(), UIDX[:, m].ravel()
+                lo, hi, ok = ab.post_box(src, ui)
+                sub = dead[:, m]
+                sub |= ~ok.reshape(runs, m.size)
+                if growth[g]:
+                    nq, ratio_g, viol = _feedback_refine(grid, q1, lo, hi, ok)
+                    max_ratio = max(max_ratio, float(ratio_g.max()))
+                    rel_viol += int(viol.sum())
+                    bad_run |= viol.reshape(runs, m.size).any(axis=1)
+                else:
+                    nq, rel = _related_successors(grid, cert[g], aeps[g], rho0s[g], q1, lo, hi,
+                                                  np.repeat(rule_of, m.size), pol[g].score, mem_[g], grng[g],
+                                                  window_cap)
+                    max_ratio = max(max_ratio, float(rel.max()))
+                    rel_viol += int(np.sum(rel > 1 + 1e-9))
+                    bad_run |= (rel > 1 + 1e-9).reshape(runs, m.size).any(axis=1)
+                mem_[g], gone = pol[g].step(nq, mem_[g], q1)
+                sub |= gone.reshape(runs, m.size)
+                dead[:, m] = sub
+                QH[:, m] = nq.reshape(runs, m.size)
+            sync()                                     # every group's new abstract state is in QH
+            if lead:
+                samples[:, k + 1] = x[keep][:, rec_cols]
+                abstract_tr[:, k + 1] = abstract_coords(QH[keep])[:, rec_cols]
+            check_reach(x, k + 1)
+        # the other spec types: progress and violations from their monitors (abstraction.specs.SpecMonitor)
+        timed = np.ones((runs, N), bool)      # columns whose progress has a step bound (not recurrence)
+        checks = {}
+        spec_viol = 0
+        for g, mon in mons.items():
+            m = members[g]
+            r_, v_, info = mon.finish(steps0[:, m].ravel())
+            reach[:, m] = r_.reshape(runs, m.size)
+            spec_viol += v_
+            checks[g] = info
+            if isinstance(loc[g].spec, Recurrence):
+                timed[:, m] = False
+                bad_run |= mon.gap_bad.reshape(runs, m.size).any(axis=1)
+            elif getattr(mon, "bad", None) is not None:   # LTL traces and DBA gaps the monitor judged bad
+                bad_run |= mon.bad.reshape(runs, m.size).any(axis=1)
+        cols = np.concatenate([members[g] for g in mine]) if mine else np.zeros(0, np.int64)
+        out.update(cols=cols, dead=dead[:, cols], reach=reach[:, cols], timed=timed[:, cols], checks=checks,
+                   spec_viol=spec_viol, rel_viol=rel_viol, max_ratio=max_ratio, bad_run=bad_run)
+        if lead:
+            out.update(dense=dense, samples=samples, abstract=abstract_tr, safe_viol=safe_viol,
+                       m_min_all=m_min_all, lower_all=lower_all, worst_res=worst_res, refined=refined,
+                       max_k=max_k)
+        return out
+
+    outs = run_lockstep(len(parts), advance)
+    lead_out = outs[0]
+    dead = np.zeros((runs, N), bool)
+    reach = np.full((runs, N), -1, np.int64)
+    timed = np.ones((runs, N), bool)
+    bad_run = np.zeros(runs, bool)
+    checks_by_group: dict = {}
+    for o in outs:
+        dead[:, o["cols"]], reach[:, o["cols"]], timed[:, o["cols"]] = o["dead"], o["reach"], o["timed"]
+        bad_run |= o["bad_run"]
+        checks_by_group.update(o["checks"])
+    spec_checks = {loc[g].name: checks_by_group[g] for g in sorted(checks_by_group)}
+    spec_viol = sum(o["spec_viol"] for o in outs)
+    rel_viol = sum(o["rel_viol"] for o in outs)
+    max_ratio = max(o["max_ratio"] for o in outs)
+    dense, samples, abstract_tr = lead_out["dense"], lead_out["samples"], lead_out["abstract"]
+    safe_viol, m_min_all, lower_all = lead_out["safe_viol"], lead_out["m_min_all"], lead_out["lower_all"]
+    worst_res, refined, max_k = lead_out["worst_res"], lead_out["refined"], lead_out["max_k"]
     unreached = int(np.sum(reach < 0))
     late = int(np.sum((reach > steps0) & timed))
     bad_run |= dead.any(axis=1) | (reach < 0).any(axis=1) | ((reach > steps0) & timed).any(axis=1)
@@ -1337,7 +1417,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
              "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
              "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
              "interpolated_subintervals": integ.interpolated,
-             "exact_flow": integ.exact,
+             "exact_flow": integ.exact, "processes": len(parts),
              "mix": {"random": random_runs,
                      "rules": {r: int(np.sum(rule_of == k)) for k, r in enumerate(RULES)},
                      "pools": {p: int(np.sum(pool_of == k)) for k, p in enumerate(POOLS)},

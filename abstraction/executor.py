@@ -434,6 +434,16 @@ def local_workers(spec) -> int:
     return spec if isinstance(spec, int) and not isinstance(spec, bool) and spec >= 2 else 0
 
 
+def local_processes(spec) -> int:
+    """Processes this machine's own stages may fork (the closed loop's lock-step parts, the figures):
+    one when the run was asked to stay in one process, the worker count of an explicit LocalCluster
+    (closed by then), else the cores (``'auto'``, or a scheduler elsewhere: this machine's cores are
+    idle while the client simulates)."""
+    if stays_here(spec):
+        return 1
+    return local_workers(spec) or os.cpu_count() or 1
+
+
 _STARTING: dict[int, Any] = {}   # worker count → the thread starting that LocalCluster (prestart)
 
 

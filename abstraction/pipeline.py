@@ -394,7 +394,7 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
                f"tuned: {design.status}"]
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
-    from .executor import close_local, local_workers, prestart
+    from .executor import close_local, local_processes, local_workers, prestart
 
     if local_workers(options.executor):
         check_specs(network)         # a spec that cannot hold: refused before the cluster starts
@@ -407,7 +407,8 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
     t1 = time.perf_counter()
     cl = None
     if verify and stop_after == "verify":
-        cl = simulate(ctrls, runs=options.runs, seed=options.seed, substeps=options.substeps, progress=progress)
+        cl = simulate(ctrls, runs=options.runs, seed=options.seed, substeps=options.substeps, progress=progress,
+                      processes=local_processes(options.executor))
         log.append(cl.status)
     t2 = time.perf_counter()
     return RunResult(cert, design, ctrls, cl, log, {"design_s": t1 - t0, "simulate_s": t2 - t1, "total_s": t2 - t0})
