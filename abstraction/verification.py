@@ -70,6 +70,12 @@ __all__ = ["margin", "SubsystemCheck", "StaticCheck", "static_check", "start_cle
 
 CHUNK = 1 << 16               # pairs per vectorised pass of the static check (memory, not results)
 MAX_TUBE_SUBSTEPS = 4096      # the static check's finest tube sub-division
+# (pair, sub-sample) rows per pass of the affine tube test: its dozen (rows, n) temporaries then stay
+# in a core's L2 cache (2¹⁵ rows × 2 states × 8 B = 0.5 MiB each).  At 2¹⁹ they streamed from memory:
+# the static check of the heterogeneous benchmark's 1.2·10⁶ pairs took 4.4–4.6 s, 2.85 s at 2¹⁵ (the
+# same bits), and two workers checking at once contended for the memory bus.  ≥ 7 pairs per pass up
+# to MAX_TUBE_SUBSTEPS sub-samples.
+TUBE_CHUNK = 1 << 15
 
 _TOL = 1e-9          # index units: a grid point this close to a post's bound counts as on the lenient side
 _MAX_FAIL = 8        # readable failure lines kept
@@ -551,8 +557,10 @@ class _AffineTube:
         self._cache[K] = out
         return out
 
-    def check(self, region: Set, X: np.ndarray, ui: np.ndarray, K: int, chunk: int = 1 << 19):
-        """``ok (P,)`` and certified clearance ``(P,)`` of the tubes of pairs (X, U[ui]) at K sub-samples."""
+    def check(self, region: Set, X: np.ndarray, ui: np.ndarray, K: int, chunk: int = TUBE_CHUNK):
+        """``ok (P,)`` and certified clearance ``(P,)`` of the tubes of pairs (X, U[ui]) at K sub-samples,
+        ``chunk`` (pair, sub-sample) rows per pass: the same bits for any pass of ≥ 2 pairs (each row
+        is computed alone; one pair per pass would take BLAS's matrix-vector path)."""
         Phi, R, Eh, L_rest, uterm, h = self.constants(K)
         form = box_form(region)
         PhiM = Phi.transpose(2, 0, 1).reshape(self.n, -1)                  # x @ PhiM = (Φ(t_j)x)_j, one BLAS call

@@ -179,6 +179,11 @@ def test_tube_check_is_the_reference_bit_for_bit(ctrls, rng):
             ok, clear = tube.check(region, X, ui, K, chunk=1 << 12)
             ok_ref, clear_ref = _tube_reference(tube, region, X, ui, K)
             assert np.array_equal(ok, ok_ref) and np.array_equal(clear, clear_ref), (loc.name, K)
+            # the same bits for any pass of ≥ 2 pairs (TUBE_CHUNK gives ≥ 7 up to MAX_TUBE_SUBSTEPS); a pass
+            # of one pair goes through BLAS's matrix-vector path, whose last bits may differ
+            for chunk in (2 * (K + 1), 5 * (K + 1), 777, 1 << 19):
+                ok_c, clear_c = tube.check(region, X, ui, K, chunk=chunk)
+                assert np.array_equal(ok, ok_c) and np.array_equal(clear, clear_c), (loc.name, K, chunk)
             assert ok.any() and (~ok).any()   # both verdicts exercised
 
 
