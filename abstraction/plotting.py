@@ -404,6 +404,10 @@ def _lines(ax, traces: list, **style) -> None:
 
 def _finish(fig, path):
     fig.tight_layout()
+    # tight_layout leaves a placeholder layout engine behind, and savefig then runs a dry draw of the
+    # whole figure before the real one (every tick and text laid out twice: 0.5 s of Fig. 5's 1.6 s with
+    # 16 panels); the subplot positions it computed stay
+    fig.set_layout_engine(None)
     if path:
         fig.savefig(path, dpi=110)
         plt.close(fig)
