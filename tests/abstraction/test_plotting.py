@@ -71,6 +71,22 @@ def test_one_dimensional_report_is_written(rooms, tmp_path):
         assert (tmp_path / f).stat().st_size > 2000, f
 
 
+def test_each_figure_is_drawn_once(rooms, tmp_path, monkeypatch):
+    """savefig draws each figure once: after tight_layout a placeholder layout engine made matplotlib
+    lay the whole figure out in a dry draw first (a third of Fig. 5's time with 16 panels)."""
+    from matplotlib.figure import Figure
+
+    draws = []
+    real = Figure.draw
+    monkeypatch.setattr(Figure, "draw", lambda self, renderer: (draws.append(self), real(self, renderer))[1])
+    cl = rooms.closed_loop
+    for fn, arg in ((plotting.closed_loop, cl), (plotting.all_trajectories, cl), (plotting.design_sizes, rooms.design)):
+        draws.clear()
+        fn(arg, path=tmp_path / f"{fn.__name__}.png")
+        assert len(draws) == 1, fn.__name__
+        assert (tmp_path / f"{fn.__name__}.png").stat().st_size > 2000
+
+
 def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
     """processes=3: each figure drawn in a forked child — the same report and the same PNG bytes as in
     this process, no temporary outcome file and no child left behind."""
