@@ -9,8 +9,9 @@ subsystems share a certificate or an abstraction.  ``network(K)`` is also a dbsy
 ``python benchmarks/heterogeneous.py [K]`` times the synthesis stage (certify and tune run once and
 are shared) with ``--workers 1`` (serial, in-process) and ``--workers 2`` (a LocalCluster of two
 single-threaded worker processes), then a cached re-run.  ``--whole`` times the whole ``dbsynth run``
-instead (fresh processes, interleaved pairs; η capped as above, or the spec's own grids with
-``--spec-grids``).
+instead (fresh processes, interleaved pairs; η capped as above or at ``--eta-max E``, or the spec's own
+grids with ``--spec-grids``): ``python benchmarks/heterogeneous.py 16 3 --whole --eta-max 0.003`` is
+K = 16 subsystems, 3 pairs.
 """
 
 from __future__ import annotations
@@ -144,9 +145,15 @@ def whole_runs(K: int = 16, pairs: int = REPEAT, *, eta_max: float | None = ETA_
             f"{k[:-2]} {statistics.median(t[k] for t in stages[workers]):.2f}" for k in keys))
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    argv = sys.argv[1:]
+    eta = ETA_MAX
+    if "--eta-max" in argv:        # another grid cap for --whole: e.g. 0.003, where the tasks dominate
+        i = argv.index("--eta-max")
+        eta = float(argv[i + 1])
+        del argv[i:i + 2]
+    args = [a for a in argv if not a.startswith("--")]
     K = int(args[0]) if args else 16
-    if "--whole" in sys.argv:      # the whole pipeline through the CLI, --workers 1 against 2
-        whole_runs(K, eta_max=None if "--spec-grids" in sys.argv else ETA_MAX)
+    if "--whole" in argv:          # the whole pipeline through the CLI, --workers 1 against 2
+        whole_runs(K, int(args[1]) if len(args) > 1 else REPEAT, eta_max=None if "--spec-grids" in argv else eta)
     else:
         main(K)
