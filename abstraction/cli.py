@@ -656,7 +656,8 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     loaded = synthesize_network(net, design, controllers=ctrls)
     if runs is None:
         runs = meta.get("runs")   # as many closed-loop runs as the recorded run had
-    return simulate(loaded, seed=seed, **({} if runs is None else {"runs": int(runs)}))
+    # lock-step processes on this machine's cores: the closed loop's result does not depend on their count
+    return simulate(loaded, seed=seed, processes=os.cpu_count() or 1, **({} if runs is None else {"runs": int(runs)}))
 
 
 cache_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect or empty the result cache.")
