@@ -7,7 +7,7 @@ meet twice per sampling period (a barrier), ~270 times in a run, which a pipe do
 The protocol, over one ``multiprocessing.Pipe`` per child: a child sends ``b"."`` at each ``sync()``
 and waits for the lead's ``b"."``; at the end it sends one pickled ``("ok", result)`` or ``("error",
 exception, traceback text)``.  A child that dies closes its pipe: the lead's next read is an EOF, a
-``RuntimeError`` naming its wait status.  The lead's own exception or interrupt kills the children
+:class:`PartLost` naming its wait status.  The lead's own exception or interrupt kills the children
 (``finally``), and a child dies with the lead (``PR_SET_PDEATHSIG``).
 """
 
@@ -19,7 +19,12 @@ import signal
 import traceback
 from typing import Any, Callable
 
-__all__ = ["run_lockstep", "child_setup", "shared_array"]
+__all__ = ["run_lockstep", "child_setup", "shared_array", "PartLost"]
+
+
+class PartLost(RuntimeError):
+    """A child part ended without its result (killed: the OOM killer, a user's ``kill``); the caller may
+    redo the work in one process (:func:`abstraction.closedloop.simulate` does)."""
 
 _SYNC = b"."
 
@@ -63,7 +68,7 @@ def _receive(conn, pid: int) -> bytes:
                    else f"exited with code {os.WEXITSTATUS(status)}")
         except (ChildProcessError, OSError):
             how = "ended"
-        raise RuntimeError(f"a closed-loop simulation process {how} before its end") from None
+        raise PartLost(f"a closed-loop simulation process {how} before its end") from None
 
 
 def _terminal(msg: bytes):
@@ -127,7 +132,8 @@ def run_lockstep(parts: int, body: Callable[[int, Callable[[], None]], Any]) -> 
                 msg = _receive(c, pid)
                 if msg != _SYNC:
                     _terminal(msg)   # a child that failed raises here; one that ended early:
-                    raise RuntimeError("a closed-loop simulation process ended before its end")
+                    raise RuntimeError("a closed-loop simulation process ended before its end (its part "
+                                       "called sync() fewer times)")
             for c in conns:
                 c.send_bytes(_SYNC)
 

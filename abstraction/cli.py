@@ -497,9 +497,11 @@ def run_cmd(model: Optional[str] = typer.Argument(None, help="package.module:fun
             retries: Optional[int] = typer.Option(None, help="re-tunings when a winning domain is too small"),
             log_json: Optional[Path] = _LOGJSON,
             workers: Optional[int] = typer.Option(None, "--workers", help="worker processes for the per-subsystem "
-                                                  "abstraction + synthesis tasks (a Dask LocalCluster; 1 = in this "
-                                                  "process); default: every core when the predicted work pays for "
-                                                  "starting them, else 1"),
+                                                  "abstraction + synthesis + static-check tasks (a Dask LocalCluster; "
+                                                  "1 = everything in this process); also the most processes the "
+                                                  "closed-loop simulation (affine networks, long enough) and the "
+                                                  "figures fork — the results do not depend on it; default: every "
+                                                  "core when the predicted work pays for starting them, else 1"),
             scheduler: Optional[str] = typer.Option(None, "--scheduler", help="address of an existing Dask scheduler "
                                                     "(e.g. tcp://10.0.0.5:8786) to run the tasks on"),
             cache: Optional[Path] = typer.Option(None, "--cache", help="result cache directory (default "

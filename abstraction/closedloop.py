@@ -45,7 +45,7 @@ from designer.model import Network
 from designer.spec import BoxSet, Reach, ReachAvoid, Recurrence
 from designer.tuning import Design, require_grid_convention
 
-from ._lockstep import run_lockstep
+from ._lockstep import PartLost, run_lockstep
 from ._lockstep import shared_array as _shared
 from .grid import Grid
 from .intersample import intersample_allowed
@@ -468,18 +468,23 @@ def simulated_runs(runs: int, N: int) -> int:
 # refinement is interpreter-bound, ≈ 1 ms per (period, distinct subsystem) whatever the runs (16
 # distinct 2-D subsystems over 134 periods: 3 s of the 4.2 s loop, 120 runs or 30 alike), so the split
 # is by subsystem, not by run; below SIM_FORK_GROUP_STEPS (periods × distinct subsystems) a fork and its
-# 2 barriers per period do not pay.  Each process holds the whole state (runs × states floats and the
-# integrator's temporaries): above SIM_FORK_STATES one process simulates.
+# 2 barriers per period do not pay.  Only affine networks split: there a period's integration is a
+# few matrix products, while a nonlinear network's RK4 periods (fn_batch at every sub-step, refined
+# where fast) dominate and would run in every process (a user's 8 distinct pendulums: 57–127 s with
+# 2 processes against 59–65 s with one).  Each process holds the whole state (runs × states floats
+# and the integrator's temporaries): above SIM_FORK_STATES one process simulates.
 SIM_FORK_GROUP_STEPS = 1000
 SIM_FORK_STATES = 1 << 20
+SIM_FORK_NONLINEAR = False   # split nonlinear networks too (the tests do: the result must not change)
 
 
-def _sim_parts(members: list, runs: int, T: int, processes: int) -> list[list[int]]:
-    """The distinct subsystems (groups) each process refines: one part unless ``processes`` ≥ 2 and the
-    loop is long enough; balanced by a call's overhead plus its rows (longest first)."""
+def _sim_parts(members: list, runs: int, T: int, processes: int, affine: bool = True) -> list[list[int]]:
+    """The distinct subsystems (groups) each process refines: one part unless ``processes`` ≥ 2, the
+    network is affine and the loop is long enough; balanced by a call's overhead plus its rows
+    (longest first)."""
     G = len(members)
     P = min(int(processes), G) if hasattr(os, "fork") else 1
-    if P < 2 or G * T < SIM_FORK_GROUP_STEPS:
+    if P < 2 or not (affine or SIM_FORK_NONLINEAR) or G * T < SIM_FORK_GROUP_STEPS:
         return [list(range(G))]
     cost = [1.0 + runs * m.size / 2000.0 for m in members]
     parts: list[list[int]] = [[] for _ in range(P)]
@@ -1233,8 +1238,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     rho0s = [aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))) for g in range(G)]
     # each distinct subsystem's own random stream for the refinement's sampled candidates: its draws do
     # not depend on which process refines it, so the result is the same for every `processes`
-    grng = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, G]).spawn(G)]
-    parts = _sim_parts(members, runs, T, processes if runs * ntot <= SIM_FORK_STATES else 1)
+    streams = np.random.SeedSequence([seed, G]).spawn(G)
+    # a parity controller's recorded product path so far (its start): where a redone loop starts again
+    traces0 = {g: list(p_.trace) for g, p_ in enumerate(pol) if getattr(p_, "trace", None) is not None}
+    parts = _sim_parts(members, runs, T, processes if runs * ntot <= SIM_FORK_STATES else 1, integ.affine)
     # the abstract states and the inputs of every subsystem, written by the process that refines it and
     # read by all (shared pages across the fork; plain arrays in one process)
     share = _shared if len(parts) > 1 else np.zeros
@@ -1247,6 +1254,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         lead (p = 0) also records and counts what the integration sees."""
         mine, lead = parts[p], p == 0
         mem_ = {g: mem[g] for g in mine}
+        grng = {g: np.random.default_rng(streams[g]) for g in mine}   # fresh: a redone loop draws alike
         x = x0
         dead = np.zeros((runs, N), bool)
         reach = np.full((runs, N), -1, np.int64)
@@ -1283,9 +1291,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             lower_all = m_now.min(axis=0)
             worst_res, refined, max_k = 0.0, 0, substeps
         check_reach(x, 0)
+        label = "simulation" if len(parts) == 1 else f"simulation ({len(parts)} lock-step processes)"
         for k in range(T):
             if lead and progress:
-                progress("simulation", k, T)
+                progress(label, k, T)
             for g in mine:
                 m = members[g]
                 ui = pol[g].inputs(QH[:, m].ravel(), mem_[g]).reshape(runs, m.size)
@@ -1388,7 +1397,21 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                        max_k=max_k)
         return out
 
-    outs = run_lockstep(len(parts), advance)
+    lost = 0
+    try:
+        outs = run_lockstep(len(parts), advance)
+    except PartLost as exc:
+        # a part killed (the OOM killer, a user): its share is redone here, the whole loop in this process
+        # — the same result, since no part's draws or arithmetic depend on the split
+        lost = len(parts) - 1
+        if progress:
+            progress(f"{exc}; the closed loop runs again in this process", 0, 0)
+        parts = [list(range(G))]
+        QH[:] = qh
+        integ.interpolated = 0
+        for g, tr in traces0.items():
+            pol[g].trace[:] = tr
+        outs = run_lockstep(1, advance)
     lead_out = outs[0]
     dead = np.zeros((runs, N), bool)
     reach = np.full((runs, N), -1, np.int64)
@@ -1417,7 +1440,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
              "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
              "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
              "interpolated_subintervals": integ.interpolated,
-             "exact_flow": integ.exact, "processes": len(parts),
+             "exact_flow": integ.exact, "processes": len(parts), "processes_lost": lost,
              "mix": {"random": random_runs,
                      "rules": {r: int(np.sum(rule_of == k)) for k, r in enumerate(RULES)},
                      "pools": {p: int(np.sum(pool_of == k)) for k, p in enumerate(POOLS)},

@@ -339,6 +339,10 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
     res.times["report_s"] = t_now - t_text
     res.times["writing_s"] = t_text - t_start
     times = ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())
+    if cl is not None and cl.stats.get("processes", 1) > 1:   # where the closed loop ran (not its result)
+        times += f" (closed loop in {cl.stats['processes']} lock-step processes)"
+    if cl is not None and cl.stats.get("processes_lost"):
+        times += " (a lock-step process was lost: the closed loop ran again in one process)"
     md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
     (out / "report.md").write_text("\n".join(md) + "\n")
     report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),

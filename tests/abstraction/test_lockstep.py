@@ -120,7 +120,7 @@ def _same(a, b):
     assert a.status == b.status
     da, db = a.to_dict(), b.to_dict()
     for d in (da, db):
-        for k in ("seconds", "static_s", "processes"):
+        for k in ("seconds", "static_s", "processes", "processes_lost"):
             d["stats"].pop(k)
         d["static"].pop("seconds")
     assert da == db
@@ -162,6 +162,7 @@ def test_simulation_in_parts_equals_one_process(which, tmp_path, monkeypatch):
     ctrls = (_parity_controllers(tmp_path) if which == "parity" else _growth_controllers() if which == "growth"
              else _mixed_controllers(which))
     monkeypatch.setattr(closedloop, "SIM_FORK_GROUP_STEPS", 0)
+    monkeypatch.setattr(closedloop, "SIM_FORK_NONLINEAR", True)   # the parity pair is nonlinear
     before = _children()
     one = simulate(ctrls, runs=12, processes=1)
     two = simulate(ctrls, runs=12, processes=3)
@@ -171,6 +172,42 @@ def test_simulation_in_parts_equals_one_process(which, tmp_path, monkeypatch):
     if which == "parity":
         assert "parity" in {info.get("kind") for info in one.stats["specs"].values()}
     assert _children() <= before
+
+
+@pytest.mark.parametrize("which", ["patrol", "parity"])
+def test_a_killed_part_is_redone_in_this_process(which, tmp_path, monkeypatch):
+    """SIGKILL of the forked part mid-loop (the OOM killer, a user): the loop runs again in this process,
+    says so on the progress line, and gives the one-process result (fresh streams, the parity traces
+    and counters reset)."""
+    ctrls = _parity_controllers(tmp_path) if which == "parity" else _mixed_controllers(which)
+    monkeypatch.setattr(closedloop, "SIM_FORK_GROUP_STEPS", 0)
+    monkeypatch.setattr(closedloop, "SIM_FORK_NONLINEAR", True)
+    lead, calls = os.getpid(), [0]
+    real = closedloop._related_successors
+
+    def dying(*a, **k):
+        calls[0] += 1
+        if os.getpid() != lead and calls[0] == 7:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(*a, **k)
+
+    ref = simulate(ctrls, runs=12, processes=1)
+    monkeypatch.setattr(closedloop, "_related_successors", dying)
+    lines = []
+    before = _children()
+    got = simulate(ctrls, runs=12, processes=2, progress=lambda stage, k, n: lines.append(stage))
+    assert got.stats["processes"] == 1 and got.stats["processes_lost"] == 1
+    assert any("killed by SIGKILL" in s and "runs again in this process" in s for s in lines), set(lines)
+    assert any(s.startswith("simulation (2 lock-step processes)") for s in lines)
+    _same(ref, got)
+    assert _children() <= before
+
+
+def test_nonlinear_networks_stay_in_one_process():
+    """Their RK4 periods dominate and would run in every part: no split (SIM_FORK_NONLINEAR off)."""
+    members = [np.arange(1)] * 16
+    assert len(_sim_parts(members, runs=120, T=10**3, processes=2, affine=True)) == 2
+    assert _sim_parts(members, runs=120, T=10**3, processes=2, affine=False) == [list(range(16))]
 
 
 def test_processes_is_validated():
