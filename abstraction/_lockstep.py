@@ -17,7 +17,10 @@ import os
 import pickle
 import signal
 import traceback
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["run_lockstep", "child_setup", "shared_array", "PartLost"]
 
@@ -106,7 +109,7 @@ def run_lockstep(parts: int, body: Callable[[int, Callable[[], None]], Any]) -> 
                         c.close()
                     child_setup()
 
-                    def sync():
+                    def sync(there=there):   # this child's end (bound now: the loop goes on in the lead)
                         there.send_bytes(_SYNC)
                         if there.recv_bytes() != _SYNC:   # pragma: no cover - the lead sends nothing else
                             raise RuntimeError("lock-step protocol broken")
