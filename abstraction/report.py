@@ -178,6 +178,8 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
     import signal
     import tempfile
 
+    from ._lockstep import child_setup
+
     outcome: dict[int, tuple] = {}
     running: dict[int, tuple[int, str]] = {}  # pid → (job index, outcome file)
     # the longest first (Fig. 5 takes as long as the others together), so that the others fill the
@@ -195,15 +197,7 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
                 if pid == 0:  # the child: draw, record, leave without running this process's exit code
                     code = 1
                     try:
-                        try:
-                            import ctypes
-
-                            ctypes.CDLL(None).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
-                        except Exception:  # noqa: BLE001 - not Linux: the parent still reaps it
-                            pass
-                        import warnings
-
-                        warnings.simplefilter("ignore")   # nothing on the parent's terminal
+                        child_setup()   # dies with us, leaves interrupts to us, no warnings on our terminal
                         figs, failed = [], []
                         _figure(figs, failed, *jobs[k])
                         with open(tmp, "wb") as fh:
