@@ -1106,7 +1106,6 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     t0 = time.perf_counter()
     net, design = ctrls.network, ctrls.design
     tau = design.tau
-    rng = np.random.default_rng(seed)
     N = len(net)
     runs_requested = runs
     runs = simulated_runs(runs, N)  # huge networks: fewer runs, each still covering every subsystem
@@ -1151,9 +1150,14 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     stc = static_check(ctrls, progress=progress) if static else None
     rule_of, pool_of, off_of, rand_of = _mix(runs)
     clear_of = {} if stc is None else {sc.name: sc.clearance for sc in stc.subsystems}
-    qh = np.zeros((runs, N), np.int64)
-    x = np.zeros((runs, ntot))
-    for g, m in enumerate(members):
+    # the horizon from the controllers' step bounds (≥ the one the starts give): only to decide the split
+    T_est = max(int(np.ceil(horizon_factor * max(int(pol[g].state_steps().max(initial=0)) for g in range(G)))),
+                MIN_SAFETY_STEPS, *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+
+    def start_group(g: int, rng) -> np.ndarray:
+        """Group g's starts (abstract states into QH, real states into X0, their step bounds into STEPS0)
+        from its own random stream; returns the controllers' memory at the first sample."""
+        m = members[g]
         s, lc, c = sysg[g], loc[g], cert[g]
         clear = clear_of.get(lc.name)
         pools = _start_pools(lc, start_clearance(ctrls, lc) if clear is None else clear, pol[g].state_steps())
@@ -1168,7 +1172,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         for k, pool in enumerate(pools):
             rows = np.flatnonzero(pool_of == k)
             pick[rows] = pool[rng.integers(0, pool.size, (rows.size, m.size))]
-        qh[:, m] = pick
+        QH[:, m] = pick
         flat = pick.ravel()
         pts = lc.grid.points(flat)
         kind = np.repeat(off_of, m.size)
@@ -1197,18 +1201,11 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         if sel.size:
             _, first, back = np.unique(flat[sel], return_index=True, return_inverse=True)
             d[sel] = _press(s, regions[g], c, pts[sel][first], u0[sel][first], wbox[g], tau, edge, rng)[1][back]
-        x[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
-    # the memory at the first sample, from the real start (LTL: its letter); the bound of each start
-    mem = [pol[g].start(qh[:, m].ravel(), x[:, xcols[g]].reshape(-1, sysg[g].n)) for g, m in enumerate(members)]
-    steps0 = np.zeros((runs, N), np.int64)
-    for g, m in enumerate(members):
-        steps0[:, m] = pol[g].steps(qh[:, m].ravel(), mem[g]).reshape(runs, m.size)
-    longest = int(steps0.max())
-    # the safety phase needs a horizon of its own: a pure safety spec has reach bound 0, and "stay in B
-    # forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
-    T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
-            *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
-    x0 = x
+        X0[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
+        # the memory at the first sample, from the real start (LTL: its letter); the bound of each start
+        mem_g = pol[g].start(QH[:, m].ravel(), X0[:, xcols[g]].reshape(-1, s.n))
+        STEPS0[:, m] = pol[g].steps(QH[:, m].ravel(), mem_g).reshape(runs, m.size)
+        return mem_g
 
     def deriv(xv, u):
         dx = np.empty_like(xv)
@@ -1236,26 +1233,31 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     keep = np.arange(min(runs, record_runs))
     # related candidates lie in the stored post ∩ the relation set's box around q' (ρ₀ = αε√diag P⁻¹)
     rho0s = [aeps[g] * np.sqrt(np.diag(np.linalg.inv(cert[g].P))) for g in range(G)]
-    # each distinct subsystem's own random stream for the refinement's sampled candidates: its draws do
-    # not depend on which process refines it, so the result is the same for every `processes`
-    streams = np.random.SeedSequence([seed, G]).spawn(G)
-    # a parity controller's recorded product path so far (its start): where a redone loop starts again
-    traces0 = {g: list(p_.trace) for g, p_ in enumerate(pol) if getattr(p_, "trace", None) is not None}
-    parts = _sim_parts(members, runs, T, processes if runs * ntot <= SIM_FORK_STATES else 1, integ.affine)
-    # the abstract states and the inputs of every subsystem, written by the process that refines it and
+    # each distinct subsystem's own random streams (its starts, its refinement's sampled candidates): its
+    # draws do not depend on which process runs it, so the result is the same for every `processes`
+    streams = [ss.spawn(2) for ss in np.random.SeedSequence([seed, G]).spawn(G)]
+    parts = _sim_parts(members, runs, T_est, processes if runs * ntot <= SIM_FORK_STATES else 1, integ.affine)
+    # the starts, abstract states and inputs of every subsystem, written by the process that runs it and
     # read by all (shared pages across the fork; plain arrays in one process)
     share = _shared if len(parts) > 1 else np.zeros
-    QH, UIDX = share((runs, N), np.int64), share((runs, N), np.int64)
-    QH[:] = qh
+    QH, UIDX, STEPS0 = (share((runs, N), np.int64) for _ in range(3))
+    X0 = share((runs, ntot), float)
 
     def advance(p: int, sync: Callable[[], None]) -> dict:
-        """Simulate the whole network over T periods, refining the groups ``parts[p]``.  Every process
-        integrates the whole network (the same arithmetic on the same inputs: the same states); the
-        lead (p = 0) also records and counts what the integration sees."""
+        """Simulate the whole network over T periods, starting and refining the groups ``parts[p]``.
+        Every process integrates the whole network (the same arithmetic on the same inputs: the same
+        states); the lead (p = 0) also records and counts what the integration sees."""
         mine, lead = parts[p], p == 0
-        mem_ = {g: mem[g] for g in mine}
-        grng = {g: np.random.default_rng(streams[g]) for g in mine}   # fresh: a redone loop draws alike
-        x = x0
+        # fresh generators from fixed seed sequences: a redone loop draws alike
+        mem_ = {g: start_group(g, np.random.default_rng(streams[g][0])) for g in mine}
+        grng = {g: np.random.default_rng(streams[g][1]) for g in mine}
+        sync()                                         # every group's starts are in QH, X0 and STEPS0
+        longest = int(STEPS0.max())
+        # the safety phase needs a horizon of its own: a pure safety spec has reach bound 0, and "stay in
+        # B forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
+        T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
+                *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+        x = np.array(X0)
         dead = np.zeros((runs, N), bool)
         reach = np.full((runs, N), -1, np.int64)
         # per-type judges of the real sampled trace (visits, stays, acceptance) for the non-ReachAvoid specs
@@ -1379,7 +1381,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         spec_viol = 0
         for g, mon in mons.items():
             m = members[g]
-            r_, v_, info = mon.finish(steps0[:, m].ravel())
+            r_, v_, info = mon.finish(STEPS0[:, m].ravel())
             reach[:, m] = r_.reshape(runs, m.size)
             spec_viol += v_
             checks[g] = info
@@ -1392,7 +1394,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         out.update(cols=cols, dead=dead[:, cols], reach=reach[:, cols], timed=timed[:, cols], checks=checks,
                    spec_viol=spec_viol, rel_viol=rel_viol, max_ratio=max_ratio, bad_run=bad_run)
         if lead:
-            out.update(dense=dense, samples=samples, abstract=abstract_tr, safe_viol=safe_viol,
+            out.update(T=T, longest=longest, dense=dense, samples=samples, abstract=abstract_tr, safe_viol=safe_viol,
                        m_min_all=m_min_all, lower_all=lower_all, worst_res=worst_res, refined=refined,
                        max_k=max_k)
         return out
@@ -1407,10 +1409,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         if progress:
             progress(f"{exc}; the closed loop runs again in this process", 0, 0)
         parts = [list(range(G))]
-        QH[:] = qh
         integ.interpolated = 0
-        for g, tr in traces0.items():
-            pol[g].trace[:] = tr
         outs = run_lockstep(1, advance)
     lead_out = outs[0]
     dead = np.zeros((runs, N), bool)
@@ -1429,6 +1428,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     dense, samples, abstract_tr = lead_out["dense"], lead_out["samples"], lead_out["abstract"]
     safe_viol, m_min_all, lower_all = lead_out["safe_viol"], lead_out["m_min_all"], lead_out["lower_all"]
     worst_res, refined, max_k = lead_out["worst_res"], lead_out["refined"], lead_out["max_k"]
+    T, longest, steps0 = lead_out["T"], lead_out["longest"], np.array(STEPS0)
     unreached = int(np.sum(reach < 0))
     late = int(np.sum((reach > steps0) & timed))
     bad_run |= dead.any(axis=1) | (reach < 0).any(axis=1) | ((reach > steps0) & timed).any(axis=1)
