@@ -133,12 +133,18 @@ def _start_cluster(tmp: Path, workers: int, nanny: bool = True):
     procs = [subprocess.Popen([str(exe), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                "--scheduler-file", str(sched_file)], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)]
-    deadline = time.monotonic() + 60
-    while not sched_file.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
     import json
 
-    address = json.loads(sched_file.read_text())["address"]
+    # the scheduler writes its file in place: an existing file may still be empty or half-written (a
+    # busy machine: JSONDecodeError once in CI-like runs), so wait for one that parses
+    deadline = time.monotonic() + 60
+    address = None
+    while address is None and time.monotonic() < deadline:
+        try:
+            address = json.loads(sched_file.read_text())["address"]
+        except (OSError, ValueError, KeyError):
+            time.sleep(0.1)
+    assert address is not None, f"`dask scheduler` wrote no readable {sched_file} within 60 s"
     for k in range(workers):
         procs.append(subprocess.Popen([str(exe), "worker", address, "--nthreads", "1", "--resources",
                                        f"MEMORY={4 << 30}", "--no-dashboard", "--name", f"w{k}",
