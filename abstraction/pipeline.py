@@ -261,8 +261,13 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
     """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small.
 
     ``check``: the closed loop's static check will follow — Dask tasks then run it beside the synthesis
-    (:func:`abstraction.closedloop.synthesize_network`'s ``check_at``)."""
-    check_specs(network)
+    (:func:`abstraction.closedloop.synthesize_network`'s ``check_at``).  An explicit worker count's
+    LocalCluster starts in the background once the specs pass, while this process certifies and tunes."""
+    from .executor import local_workers, prestart
+
+    check_specs(network)   # a spec that cannot hold: refused before any work and before a cluster starts
+    if local_workers(options.executor):
+        prestart(options.executor)
     log: list[str] = []
     cert = _certify(network, options, progress)
     log.append(f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct) in "
@@ -394,11 +399,8 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
                f"tuned: {design.status}"]
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
-    from .executor import close_local, local_processes, local_workers, prestart
+    from .executor import close_local, local_processes, local_workers
 
-    if local_workers(options.executor):
-        check_specs(network)         # a spec that cannot hold: refused before the cluster starts
-        prestart(options.executor)   # the cluster starts while we certify and tune
     cert, design, ctrls, log = design_network(network, options=options, progress=progress,
                                               check=verify and stop_after == "verify")
     if local_workers(options.executor):
