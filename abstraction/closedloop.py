@@ -1150,9 +1150,15 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     stc = static_check(ctrls, progress=progress) if static else None
     rule_of, pool_of, off_of, rand_of = _mix(runs)
     clear_of = {} if stc is None else {sc.name: sc.clearance for sc in stc.subsystems}
-    # the horizon from the controllers' step bounds (≥ the one the starts give): only to decide the split
-    T_est = max(int(np.ceil(horizon_factor * max(int(pol[g].state_steps().max(initial=0)) for g in range(G)))),
-                MIN_SAFETY_STEPS, *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+    def horizon(longest: int) -> int:
+        """Periods simulated for starts whose longest reach bound is ``longest``.  The safety phase needs
+        a horizon of its own: a pure safety spec has reach bound 0, and "stay in B forever" checked over
+        2 samples would say nothing — at least MIN_SAFETY_STEPS periods."""
+        return max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
+                   *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+
+    # from the controllers' step bounds (≥ the starts'): only to decide the split, before the starts
+    T_est = horizon(max(int(p_.state_steps().max(initial=0)) for p_ in pol))
 
     def start_group(g: int, rng) -> np.ndarray:
         """Group g's starts (abstract states into QH, real states into X0, their step bounds into STEPS0)
@@ -1253,10 +1259,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         grng = {g: np.random.default_rng(streams[g][1]) for g in mine}
         sync()                                         # every group's starts are in QH, X0 and STEPS0
         longest = int(STEPS0.max())
-        # the safety phase needs a horizon of its own: a pure safety spec has reach bound 0, and "stay in
-        # B forever" checked over 2 samples would say nothing — at least MIN_SAFETY_STEPS periods
-        T = max(int(np.ceil(horizon_factor * longest)), longest + 1, MIN_SAFETY_STEPS,
-                *[p_.horizon() for p_ in pol if hasattr(p_, "horizon")])
+        T = horizon(longest)
         x = np.array(X0)
         dead = np.zeros((runs, N), bool)
         reach = np.full((runs, N), -1, np.int64)
