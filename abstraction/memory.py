@@ -92,17 +92,16 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
                   + P                            # the inter-sample mask
                   + 2 * S                        # abstract target / safe masks
                   + S * (1 + 4 + 4 + 1 + 4) + S * ((M + 7) // 8))   # the controller's arrays
-    if system.is_affine and _HAVE_NUMBA:
+    if system.is_affine:
         # the compiled affine post (abstraction._affine_kernels) writes the boxes in place: a chunk holds
-        # only its sources' indices, coordinates and XΦᵀ (3 words per source and axis), not pairs × n
-        # temporaries (the numpy factor below charged 192 MiB for the cascade's s2 that were never
-        # allocated: 441 MiB planned against 205 measured).  The tube test may still take the numpy
-        # path (a safe set without a compiled box program): charged as such
-        abstraction = max(1, chunk_pairs // max(M, 1)) * n * 8 * 3
-        tube = min(P, chunk_pairs) * n * 8 * _TUBE_AFFINE
-    elif system.is_affine:
-        ck = min(LM, chunk_pairs)
-        abstraction = ck * n * 8 * _ABSTRACT_AFFINE
+        # only its sources' indices, coordinates and XΦᵀ (3 words per source and axis), not the numpy
+        # path's pairs × n temporaries (charged for the cascade's s2 when compiled, they were 192 MiB
+        # never allocated: 441 MiB planned against 205 measured).  The tube test may still take the
+        # numpy path (a safe set without a compiled box program): charged as such
+        if _HAVE_NUMBA:
+            abstraction = max(1, chunk_pairs // max(M, 1)) * n * 8 * 3
+        else:
+            abstraction = min(LM, chunk_pairs) * n * 8 * _ABSTRACT_AFFINE
         tube = min(P, chunk_pairs) * n * 8 * _TUBE_AFFINE
     elif _HAVE_NUMBA:  # the fused kernel of abstraction._codegen: blocks of 128 sources per thread, and
         # LLVM's working set when the model's kernel is compiled (a cache miss)
