@@ -408,8 +408,9 @@ def _run(model, pairs, out, stop_after: str, force: bool, *, config: Path | None
         from abstraction.pipeline import run
         from abstraction.report import write_outputs
 
-        from .executor import close_executors
+        from .executor import close_executors, import_while_waiting
 
+        import_while_waiting("abstraction.plotting")   # the figures' (write_outputs), if the tasks run on Dask
         try:
             with warnings.catch_warnings(record=True) as caught, _Progress(json_log=log_json) as cb:
                 warnings.simplefilter("always", UserWarning)

@@ -266,6 +266,30 @@ class Executor:
         return {"executor": self.label, "tasks": len(jobs)}
 
 
+_WHILE_WAITING: list[str] = []   # modules to import while a Dask map's workers compute (import_while_waiting)
+
+
+def import_while_waiting(*modules: str) -> None:
+    """Import ``modules`` (dotted names) during the next Dask map, after its tasks are submitted.
+
+    This process only waits then, and what it imports afterwards is on the run's critical path:
+    matplotlib and dbsynth's plotting took 0.5 s of a 2-worker run just before its figures were drawn
+    (the figures' children fork from this process).  A serial run imports them where it needs them,
+    as before.  An import that fails here is left to the place that needs the module, which reports it.
+    """
+    _WHILE_WAITING.extend(m for m in modules if m not in _WHILE_WAITING)
+
+
+def _import_waiting() -> None:
+    import importlib
+
+    while _WHILE_WAITING:
+        try:
+            importlib.import_module(_WHILE_WAITING.pop(0))
+        except Exception:  # noqa: BLE001 - imported again where it is needed, and reported there
+            pass
+
+
 NO_WORKERS_WAIT_S = 10.0   # how long a map waits for a scheduler's first worker
 LOST_WORKER_POLL_S = 1.0   # how often a map asks the scheduler whether a worker has left
 
@@ -351,9 +375,11 @@ class DaskExecutor(Executor):
                 shared = self.client.scatter(blob, broadcast=len(jobs) > 1, hash=False)  # once per worker
             # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
             res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
+            # the largest predicted work first (longest processing time first): in submission order, Dask
+            # ran the 16-subsystem benchmark's largest task last, alone, for 1.3 s on one of two cores
             fut = self.client.submit(_run_task, fn, shared, job.args, spool,
                                      key=f"dbsynth-{job.key}-{_token(blob, job)}-{resubmitted}", resources=res,
-                                     retries=1, pure=False)
+                                     retries=1, pure=False, priority=int(job.pairs))
             futures[fut] = job
             return fut
 
@@ -361,6 +387,7 @@ class DaskExecutor(Executor):
         try:
             for job in jobs:
                 submit(job)
+            _import_waiting()
             pending = as_completed(list(futures), loop=self.client.loop)
             for fut in pending:
                 job = futures.pop(fut)  # released below: the worker need not keep the result

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -153,9 +154,12 @@ def _figure(figs: list, failed: list, fn, path: Path, caption: str, kw: dict) ->
         path.unlink(missing_ok=True)
 
 
-def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
+def _draw(jobs: list[tuple], processes: int, meanwhile: Callable[[], None] | None = None) -> tuple[list, list]:
     """Draw the figure ``jobs`` (``_figure``'s arguments after ``figs, failed``); returns ``(figs,
-    failed)`` in job order whatever order they finish in.
+    failed)`` in job order whatever order they finish in.  ``meanwhile()`` runs in this process once,
+    while the first children draw (before the figures when they are drawn here): the report's other
+    files are written beside the figures, not before them (the controllers' archives, 0.7 s of a
+    16-subsystem run, took this process while the other core waited).
 
     With ``processes > 1`` (and ``os.fork``), each figure is drawn in a forked child, ``processes`` at
     a time: matplotlib's layout and rendering hold the GIL (Fig. 5 of 16 subsystems: ≈ 2.3 s, the
@@ -170,6 +174,8 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
     from . import plotting  # noqa: F401 - imported once here, not in every child
 
     if processes <= 1 or len(jobs) < 2 or not hasattr(os, "fork"):   # in this process, in order
+        if meanwhile is not None:
+            meanwhile()
         figs, failed = [], []
         for job in jobs:
             _figure(figs, failed, *job)
@@ -206,6 +212,9 @@ def _draw(jobs: list[tuple], processes: int) -> tuple[list, list]:
                     finally:
                         os._exit(code)
                 running[pid] = (k, tmp)
+            if meanwhile is not None:
+                meanwhile, later = None, meanwhile
+                later()
             pid, status = _reap(running)
             k, tmp = running.pop(pid)
             try:
@@ -267,11 +276,19 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
     rows = []
     if ctrls is not None:
         (out / "controllers").mkdir(exist_ok=True)
+
+    saving = [0.0]
+
+    def save_controllers() -> None:   # while the figures are drawn (:func:`_draw`)
+        t0 = time.perf_counter()
+        for loc in ctrls.distinct if ctrls is not None else ():
+            i = ctrls.network.index(loc.name)
+            loc.controller.save(out / "controllers" / f"{loc.name}.npz", system=loc.name, tau=res.design.tau,
+                                eta=float(res.design.eta[i]), omega=float(res.design.omega[i]),
+                                epsilon=loc.epsilon, coupling=res.design.coupling)
+        saving[0] = time.perf_counter() - t0
+
     for loc in ctrls.distinct if ctrls is not None else ():
-        i = ctrls.network.index(loc.name)
-        loc.controller.save(out / "controllers" / f"{loc.name}.npz", system=loc.name,
-                            tau=res.design.tau, eta=float(res.design.eta[i]), omega=float(res.design.omega[i]),
-                            epsilon=loc.epsilon, coupling=res.design.coupling)
         st = loc.stats
         rows.append(f"| {loc.name} | {loc.relation} "
                     f"| {st['states']} | {st['inputs']} | {st['pairs']:.3g} | {st['transitions']:.3g} | "
@@ -286,7 +303,6 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
                "| subsystem | relation | states | inputs | pairs | transitions | tube-allowed | domain | invariant | "
                "abstraction s | tube s | synthesis s |", "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows, "",
                ctrls.status + " (the times of a cache hit are those of the run that computed it)", ""]
-    t_text = time.perf_counter()
     cl = res.closed_loop
     jobs: list[tuple] = []   # the figures, drawn together below
     summary = None
@@ -321,17 +337,18 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
     else:
         shown, caption = res.design, "Tuned parameters and the τ scan of predicted abstraction size"
     jobs.append(("design_sizes", out / "design.png", caption, dict(design=shown)))
-    figs, failed = _draw(jobs, processes)
+    figs, failed = _draw(jobs, processes, meanwhile=save_controllers)
     md += ["## Figures", ""] + [f"![{c}]({f})  \n{c}" for f, c in figs]
     md += [f"- {f} could not be drawn ({why}) — a bug in dbsynth's plotting; the results above are unaffected"
            for f, why, _ in failed]
     md += ["", "## Log", ""]
     res.times.update(stage_times(res))
     t_now = time.perf_counter()
-    # report_s: the markdown text and the figures; writing_s: what came before them (the paper's hand
-    # choice, the controllers .npz); report.md/report.json themselves are written after this measure
-    res.times["report_s"] = t_now - t_text
-    res.times["writing_s"] = t_text - t_start
+    # report_s: the markdown text, the figures and the controllers' .npz (written while the figures are
+    # drawn), wall time; writing_s: the .npz alone, inside report_s; report.md/report.json themselves
+    # are written after this measure
+    res.times["report_s"] = t_now - t_start
+    res.times["writing_s"] = saving[0]
     times = ", ".join(f"{k} {v:.2f} s" for k, v in res.times.items())
     if cl is not None and cl.stats.get("processes", 1) > 1:   # where the closed loop ran (not its result)
         times += f" (closed loop in {cl.stats['processes']} lock-step processes)"

@@ -262,8 +262,16 @@ class ReachAvoidPolicy:
 
     width = 1
 
-    def __init__(self, loc, cell_margin: np.ndarray):
-        self.c, self.t, self.cm = loc.controller, loc.abstract_spec.target, cell_margin
+    def __init__(self, loc, cell_margin):
+        """``cell_margin``: every cell's margin to the unsafe set (S,), or a function computing it when
+        first needed — the split closed loop computes it in the process that refines this subsystem."""
+        self.c, self.t, self._cm = loc.controller, loc.abstract_spec.target, cell_margin
+
+    @property
+    def cm(self) -> np.ndarray:
+        if callable(self._cm):
+            self._cm = self._cm()
+        return self._cm
 
     def start(self, x, real):
         return (self.t[x] & self.c.invariant[x]).astype(np.int64)[:, None]
