@@ -1189,7 +1189,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         for k, pool in enumerate(pools):
             rows = np.flatnonzero(pool_of == k)
             pick[rows] = pool[rng.integers(0, pool.size, (rows.size, m.size))]
-        QH[:, m] = pick
+        QH[0][:, m] = pick
         flat = pick.ravel()
         pts = lc.grid.points(flat)
         kind = np.repeat(off_of, m.size)
@@ -1220,8 +1220,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             d[sel] = _press(s, regions[g], c, pts[sel][first], u0[sel][first], wbox[g], tau, edge, rng)[1][back]
         X0[:, xcols[g]] = (pts + d).reshape(runs, m.size, -1)
         # the memory at the first sample, from the real start (LTL: its letter); the bound of each start
-        mem_g = pol[g].start(QH[:, m].ravel(), X0[:, xcols[g]].reshape(-1, s.n))
-        STEPS0[:, m] = pol[g].steps(QH[:, m].ravel(), mem_g).reshape(runs, m.size)
+        mem_g = pol[g].start(pick.ravel(), X0[:, xcols[g]].reshape(-1, s.n))
+        STEPS0[:, m] = pol[g].steps(pick.ravel(), mem_g).reshape(runs, m.size)
         return mem_g
 
     def deriv(xv, u):
@@ -1255,9 +1255,14 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     streams = [ss.spawn(2) for ss in np.random.SeedSequence([seed, G]).spawn(G)]
     parts = _sim_parts(members, runs, T_est, processes if runs * ntot <= SIM_FORK_STATES else 1, integ.affine)
     # the starts, abstract states and inputs of every subsystem, written by the process that runs it and
-    # read by all (shared pages across the fork; plain arrays in one process)
+    # read by all (shared pages across the fork; plain arrays in one process).  The abstract states and
+    # inputs are double-buffered, period k in buffer k % 2: a part writes period k + 1's before the
+    # period's one barrier while another may still read period k's — one barrier a period, not two
+    # (on this 2-core VM a barrier costs 1–7 ms of waking a descheduled core: 429 of them were 0.7–1.2 s
+    # of a 6 s loop)
     share = _shared if len(parts) > 1 else np.zeros
-    QH, UIDX, STEPS0 = (share((runs, N), np.int64) for _ in range(3))
+    QH, UIDX = share((2, runs, N), np.int64), share((2, runs, N), np.int64)
+    STEPS0 = share((runs, N), np.int64)
     X0 = share((runs, ntot), float)
 
     def advance(p: int, sync: Callable[[], None]) -> dict:
@@ -1299,7 +1304,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             samples = np.zeros((keep.size, T + 1, rec_cols.size))
             abstract_tr = np.zeros((keep.size, T + 1, rec_cols.size))
             samples[:, 0] = x[keep][:, rec_cols]
-            abstract_tr[:, 0] = abstract_coords(QH[keep])[:, rec_cols]
+            abstract_tr[:, 0] = abstract_coords(QH[0][keep])[:, rec_cols]
             dense[:, 0] = x[keep][:, rec_cols]
             safe_viol = int(bad0.sum())
             bad_run |= bad0.any(axis=1)
@@ -1308,19 +1313,25 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             worst_res, refined, max_k = 0.0, 0, substeps
         check_reach(x, 0)
         label = "simulation" if len(parts) == 1 else f"simulation ({len(parts)} lock-step processes)"
-        for k in range(T):
-            if lead and progress:
-                progress(label, k, T)
+
+        def set_inputs(b: int) -> None:
+            """This part's groups' inputs at the abstract states QH[b] into UIDX[b]."""
             for g in mine:
                 m = members[g]
-                ui = pol[g].inputs(QH[:, m].ravel(), mem_[g]).reshape(runs, m.size)
+                ui = pol[g].inputs(QH[b][:, m].ravel(), mem_[g]).reshape(runs, m.size)
                 gone = ui < 0                          # outside the domain: a soundness bug, counted once
                 sub = dead[:, m]
                 sub |= gone
                 dead[:, m] = sub
-                UIDX[:, m] = np.where(gone, 0, ui)
-            sync()                                     # every group's inputs are in UIDX
-            u = [loc[g].inputs.points(UIDX[:, members[g]].ravel()).reshape(runs, members[g].size, -1)
+                UIDX[b][:, m] = np.where(gone, 0, ui)
+
+        set_inputs(0)
+        sync()                                         # every group's first inputs are in UIDX[0]
+        for k in range(T):
+            if lead and progress:
+                progress(label, k, T)
+            b, nb = k % 2, (k + 1) % 2
+            u = [loc[g].inputs.points(UIDX[b][:, members[g]].ravel()).reshape(runs, members[g].size, -1)
                  for g in range(G)]
             x_start = x
             x, m_min, ratio, lower, unsafe, subs = integ.period(x_start, u, substeps, m_now, deriv,
@@ -1364,7 +1375,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 m = members[g]
                 s, grid, ab = sysg[g], loc[g].grid, loc[g].abstraction
                 q1 = x[:, xcols[g]].reshape(-1, s.n)
-                src, ui = QH[:, m].ravel(), UIDX[:, m].ravel()
+                src, ui = QH[b][:, m].ravel(), UIDX[b][:, m].ravel()
                 lo, hi, ok = ab.post_box(src, ui)
                 sub = dead[:, m]
                 sub |= ~ok.reshape(runs, m.size)
@@ -1383,11 +1394,13 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 mem_[g], gone = pol[g].step(nq, mem_[g], q1)
                 sub |= gone.reshape(runs, m.size)
                 dead[:, m] = sub
-                QH[:, m] = nq.reshape(runs, m.size)
-            sync()                                     # every group's new abstract state is in QH
-            if lead:
+                QH[nb][:, m] = nq.reshape(runs, m.size)
+            if k + 1 < T:                              # the next period's inputs (none after the last)
+                set_inputs(nb)
+            sync()                                     # every group's new abstract state and inputs are in
+            if lead:                                   # QH[nb] and UIDX[nb]
                 samples[:, k + 1] = x[keep][:, rec_cols]
-                abstract_tr[:, k + 1] = abstract_coords(QH[keep])[:, rec_cols]
+                abstract_tr[:, k + 1] = abstract_coords(QH[nb][keep])[:, rec_cols]
             check_reach(x, k + 1)
         # the other spec types: progress and violations from their monitors (abstraction.specs.SpecMonitor)
         timed = np.ones((runs, N), bool)      # columns whose progress has a step bound (not recurrence)
