@@ -285,13 +285,18 @@ class _Table:
     """Summed-area table of a mask on the grid: number of mask states in index boxes, 2ⁿ gathers each."""
 
     def __init__(self, mask: np.ndarray, shape):
-        C = np.asarray(mask, np.int64).reshape(shape)
-        for k in range(len(shape)):
-            C = np.cumsum(C, axis=k)
-        self.T = np.pad(C, [(1, 0)] * len(shape)).ravel()
-        ps = np.array(shape) + 1
-        self.strides = np.array([int(np.prod(ps[k + 1:])) for k in range(len(shape))], np.int64)
-        self.n = len(shape)
+        # the zero-padded table summed in place, in int32 where the counts fit: half the memory traffic
+        # of int64 sums and a padded copy (2.2 → 1.4 ms for 501² cells; the reach test builds one
+        # table per step level, ≈ 60 per subsystem)
+        n = len(shape)
+        ps = tuple(int(k) + 1 for k in shape)
+        T = np.zeros(ps, np.int32 if int(np.prod(ps)) < 2**31 else np.int64)
+        T[(slice(1, None),) * n] = np.asarray(mask, bool).reshape(shape)
+        for k in range(n):
+            np.cumsum(T, axis=k, out=T)
+        self.T = T.ravel()
+        self.strides = np.array([int(np.prod(ps[k + 1:])) for k in range(n)], np.int64)
+        self.n = n
 
     def count(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         out = np.zeros(lo.shape[0], np.int64)

@@ -227,3 +227,20 @@ def test_falsification_million_samples_cascade():
     assert f.ok, f.status
     for c in f.counts.values():
         assert c["post_samples"] >= 10**6 and c["tube_points"] >= 10**6 and c["min_margin"] > 0
+
+
+@pytest.mark.parametrize("shape", [(37,), (19, 23), (7, 9, 11)])
+def test_summed_area_counts_are_brute_force_counts(shape, rng):
+    """The static check's box counts (``_Table``: the reach, invariant and rank tests) against counting
+    the mask's cells in each index box directly, on 1-, 2- and 3-D grids, boxes touching the borders."""
+    from abstraction.verification import _Table
+
+    mask = rng.random(int(np.prod(shape))) < 0.6
+    dims = np.array(shape)
+    lo = rng.integers(0, dims, (400, len(shape)))
+    hi = np.minimum(dims - 1, lo + rng.integers(0, 6, (400, len(shape))))
+    lo[0], hi[0] = 0, dims - 1                       # the whole grid
+    got = _Table(mask, shape).count(lo, hi)
+    cube = mask.reshape(shape)
+    want = [int(cube[tuple(slice(a, b + 1) for a, b in zip(l, h))].sum()) for l, h in zip(lo, hi)]
+    assert got.tolist() == want
