@@ -44,6 +44,7 @@ if not os.environ.get("MPLBACKEND") and "ipykernel" not in sys.modules:
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import to_rgba_array  # noqa: E402
 from matplotlib.patches import Ellipse, Polygon, Rectangle  # noqa: E402
 
 from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope, Union  # noqa: E402
@@ -533,8 +534,9 @@ def all_trajectories(result, *, path=None, max_lines: int = 4000, axes: Axes | N
                 xs = result.dense[r][:, cols]
                 traces.append(np.column_stack([td, xs[:, 0]]) if len(cols) == 1 else xs)
         # one collection, the colour cycle per trace as separate lines would get it
-        cycle = plt.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"])
-        _lines(ax, traces, colors=[cycle[k % len(cycle)] for k in range(len(traces))], linewidths=0.4, alpha=0.6)
+        # (as RGBA rows: 4000 colour names were parsed one by one, 0.12 s of the figure)
+        cycle = to_rgba_array(plt.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"]))
+        _lines(ax, traces, colors=cycle[np.arange(len(traces)) % len(cycle)], linewidths=0.4, alpha=0.6)
         if len(comps) == 1:
             ax.set_xlabel(tlabel)
             if td[-1] > 0:

@@ -121,22 +121,37 @@ def whole_runs(K: int = 16, pairs: int = REPEAT, *, eta_max: float | None = ETA_
     import json
     import subprocess
 
+    def cpu_ticks():   # /proc/stat's cpu line: (all ticks, stolen ticks) — the hypervisor's share of this VM
+        try:
+            v = [int(t) for t in open("/proc/stat").readline().split()[1:]]
+            return sum(v[:8]), v[7]
+        except (OSError, IndexError, ValueError):
+            return 0, 0
+
     here = os.path.abspath(__file__)
     exe = os.path.join(os.path.dirname(sys.executable), "dbsynth")
     ratios, stages = [], {1: [], 2: []}
     for p in range(pairs):
-        wall = {}
+        wall, steal = {}, {}
         for workers in (1, 2):
             with tempfile.TemporaryDirectory() as d:
+                c0 = cpu_ticks()
                 t0 = time.perf_counter()
                 subprocess.run([exe, "run", f"{here}:network", "--pairs", str(K), "--out", f"{d}/o", "--no-cache",
                                 "--workers", str(workers), "--max-inputs", "41", "--tau", "0.02:0.3",
                                 *(["--eta-max", str(eta_max)] if eta_max else [])], check=True, capture_output=True)
                 wall[workers] = time.perf_counter() - t0
+                c1 = cpu_ticks()
+                steal[workers] = (c1[1] - c0[1]) / max(1, c1[0] - c0[0])
                 stages[workers].append(json.loads(open(f"{d}/o/report.json").read())["times"])
+                if "--stages" in sys.argv:   # each run's own stage times (which stage moved between runs)
+                    print(f"  --workers {workers}: " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in stages[workers][-1].items()
+                                                             if k.endswith("_s") and k != "model_s"))
         ratios.append(wall[2] / wall[1])
+        # steal: CPU time the hypervisor gave to other guests while the run wanted it (on the 2-core VM
+        # this grows when both cores are busy, and the 2-worker run pays it twice at every barrier)
         print(f"pair {p + 1}: dbsynth run --workers 1 {wall[1]:.1f} s, --workers 2 {wall[2]:.1f} s wall: "
-              f"{ratios[-1]:.2f}")
+              f"{ratios[-1]:.2f} (CPU stolen by the hypervisor: {steal[1]:.0%} and {steal[2]:.0%})")
     print(f"whole run (eta_max {eta_max}): --workers 2 / --workers 1 = {statistics.median(ratios):.2f} (median of "
           f"{pairs} pairs, range {min(ratios):.2f}–{max(ratios):.2f}; target ≤ 0.6)")
     for workers in (1, 2):
