@@ -487,6 +487,17 @@ def prestart(spec) -> None:
         return
 
     def start() -> None:
+        # niced, as the workers' own start-up will be (_worker_warm): on Linux a nice value is the
+        # thread's, and the threads this one starts (Dask's event loop, the nannies' process watchers)
+        # and the worker processes they spawn inherit it — so the workers' interpreter start and
+        # imports, before their preload runs, do not take the core that certifies
+        from ._worker_warm import WORKER_NICE
+
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + WORKER_NICE)
+        except (AttributeError, OSError):  # pragma: no cover - not Linux, or not permitted
+            pass
         try:
             _local_cluster(spec, _joining=False)
         except BaseException:  # noqa: BLE001 - the caller's own start (not in the background) reports it
