@@ -15,12 +15,18 @@ from __future__ import annotations
 import os
 
 WORKER_NICE = 5
+NICE_ENV = "DBSYNTH_WORKER_NICE"   # the absolute nice value the client asks for (executor._worker_environ)
 
 
 def dask_setup(worker) -> None:  # noqa: ARG001 - the preload protocol passes the worker
+    # absolute, not relative: a worker spawned by the client's niced start-up thread (executor.prestart)
+    # is there already, and must not be niced twice
     try:
-        os.nice(WORKER_NICE)
-    except OSError:  # pragma: no cover - not permitted: run at the normal priority
+        now = os.nice(0)
+        target = int(os.environ.get(NICE_ENV, now + WORKER_NICE))
+        if target > now:
+            os.nice(target - now)
+    except (OSError, ValueError):  # pragma: no cover - not permitted: run at the priority it has
         pass
     import abstraction.closedloop  # noqa: F401
     import abstraction.verification  # noqa: F401

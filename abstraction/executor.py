@@ -556,8 +556,14 @@ def _worker_environ() -> dict:
     one, which is theirs to keep."""
     import dask
 
+    from ._worker_warm import NICE_ENV, WORKER_NICE
+
     env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
     env.pop(_TRIM, None)
+    try:   # this process's own (main thread's) nice value + WORKER_NICE, whichever thread starts the cluster
+        env[NICE_ENV] = str(os.getpriority(os.PRIO_PROCESS, os.getpid()) + WORKER_NICE)
+    except (AttributeError, OSError):  # pragma: no cover - not POSIX
+        pass
     if _USER_TRIM is None:
         os.environ.pop(_TRIM, None)
     return env
