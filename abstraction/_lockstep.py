@@ -2,7 +2,9 @@
 
 Why fork and not Dask: every process needs the whole closed-loop state (controllers, abstractions,
 the integrator's operators — hundreds of MiB), which a fork shares copy-on-write; and the processes
-meet twice per sampling period (a barrier), ~270 times in a run, which a pipe does in microseconds.
+meet once per sampling period (a barrier), ~200 times in a run, which a pipe does in microseconds —
+plus the time to wake a core the hypervisor descheduled meanwhile (1–7 ms a barrier on the 2-core VM,
+which is why the closed loop double-buffers its exchanged arrays to need one barrier a period, not two).
 
 The protocol, over one ``multiprocessing.Pipe`` per child: a child sends ``b"."`` at each ``sync()``
 and waits for the lead's ``b"."``; at the end it sends one pickled ``("ok", result)`` or ``("error",

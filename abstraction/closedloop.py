@@ -474,7 +474,7 @@ def simulated_runs(runs: int, N: int) -> int:
 # refinement is interpreter-bound, ≈ 1 ms per (period, distinct subsystem) whatever the runs (16
 # distinct 2-D subsystems over 134 periods: 3 s of the 4.2 s loop, 120 runs or 30 alike), so the split
 # is by subsystem, not by run; below SIM_FORK_GROUP_STEPS (periods × distinct subsystems) a fork and its
-# 2 barriers per period do not pay.  Only affine networks split: there a period's integration is a
+# barrier per period do not pay.  Only affine networks split: there a period's integration is a
 # few matrix products, while a nonlinear network's RK4 periods (fn_batch at every sub-step, refined
 # where fast) dominate and would run in every process (a user's 8 distinct pendulums: 57–127 s with
 # 2 processes against 59–65 s with one).  Each process holds the whole state (runs × states floats
