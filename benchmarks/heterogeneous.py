@@ -11,7 +11,8 @@ are shared) with ``--workers 1`` (serial, in-process) and ``--workers 2`` (a Loc
 single-threaded worker processes), then a cached re-run.  ``--whole`` times the whole ``dbsynth run``
 instead (fresh processes, interleaved pairs; η capped as above or at ``--eta-max E``, or the spec's own
 grids with ``--spec-grids``): ``python benchmarks/heterogeneous.py 16 3 --whole --eta-max 0.003`` is
-K = 16 subsystems, 3 pairs.
+K = 16 subsystems, 3 pairs; each pair also prints the share of CPU time the hypervisor stole (this VM's
+second core is slower, for everything, while it is high), and ``--stages`` each run's stage times.
 """
 
 from __future__ import annotations
@@ -145,7 +146,8 @@ def whole_runs(K: int = 16, pairs: int = REPEAT, *, eta_max: float | None = ETA_
                 steal[workers] = (c1[1] - c0[1]) / max(1, c1[0] - c0[0])
                 stages[workers].append(json.loads(open(f"{d}/o/report.json").read())["times"])
                 if "--stages" in sys.argv:   # each run's own stage times (which stage moved between runs)
-                    print(f"  --workers {workers}: " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in stages[workers][-1].items()
+                    last = stages[workers][-1]
+                    print(f"  --workers {workers}: " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in last.items()
                                                              if k.endswith("_s") and k != "model_s"))
         ratios.append(wall[2] / wall[1])
         # steal: CPU time the hypervisor gave to other guests while the run wanted it (on the 2-core VM
