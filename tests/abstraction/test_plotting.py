@@ -8,6 +8,7 @@ controller on the abstraction, in a result object carrying only the fields the p
 
 import os
 import signal
+import time
 from types import SimpleNamespace
 
 import casadi as ca
@@ -103,6 +104,10 @@ def test_figures_drawn_in_forked_processes_are_the_same(rooms, tmp_path):
         assert write_outputs(rooms, tmp_path / str(k), meta={"model": "rooms"}, processes=k) == []
     for f in ("fig4_closed_loop.png", "fig5_all_trajectories.png", "design.png"):
         assert (tmp_path / "3" / f).read_bytes() == (tmp_path / "1" / f).read_bytes(), f
+    saved = sorted(p.name for p in (tmp_path / "1" / "controllers").iterdir())   # written while drawing
+    assert saved and saved == sorted(p.name for p in (tmp_path / "3" / "controllers").iterdir())
+    for f in saved:
+        assert (tmp_path / "3" / "controllers" / f).read_bytes() == (tmp_path / "1" / "controllers" / f).read_bytes()
     figures = [ln for ln in (tmp_path / "1" / "report.md").read_text().splitlines() if ln.startswith("![")]
     assert len(figures) == 3
     assert figures == [ln for ln in (tmp_path / "3" / "report.md").read_text().splitlines() if ln.startswith("![")]
@@ -394,3 +399,31 @@ def test_named_states_label_the_axes(tmp_path):
     with pytest.raises(ModelError, match="state_names must be 2 non-empty strings"):
         ControlSystem("bad", x, u, ca.SX(0, 1), ca.vertcat(-x[0], -x[1]), ([0, 0], [1, 1]), ([0], [1]),
                       state_names=("only one",))
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_meanwhile_runs_once_here_while_the_figures_draw(tmp_path, processes):
+    """``_draw(..., meanwhile=f)``: f runs once, in this process — with processes > 1 while a child is
+    still drawing (the report's controllers are written then), else before the figures."""
+    import psutil
+
+    from abstraction.report import _draw
+
+    def slow(*, path):
+        time.sleep(0.5)
+        fig, ax = plt.subplots()
+        fig.savefig(path)
+
+    calls = []
+
+    def meanwhile():
+        calls.append((os.getpid(), len(psutil.Process().children()), (tmp_path / "a.png").exists()))
+
+    jobs = [(slow, tmp_path / "a.png", "A", {}), (slow, tmp_path / "b.png", "B", {})]
+    figs, failed = _draw(jobs, processes, meanwhile=meanwhile)
+    assert failed == [] and [f for f, _ in figs] == ["a.png", "b.png"]
+    assert len(calls) == 1 and calls[0][0] == os.getpid()
+    if processes > 1:
+        assert calls[0][1] >= 1          # a child was drawing
+    else:
+        assert calls[0][2] is False      # before the first figure
