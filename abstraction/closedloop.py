@@ -32,7 +32,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field, replace
-from functools import partial
+from functools import lru_cache, partial
 from typing import Callable
 
 import numpy as np
@@ -965,6 +965,16 @@ def _pieces(m_a, m_b, Lh):
     return np.where(pos, Lh, 0) / np.where(pos, mm, 1), 0.5 * (m_a + m_b - Lh)
 
 
+@lru_cache(maxsize=256)
+def _box_offsets(widths: tuple[int, ...]) -> np.ndarray:
+    """The index offsets of a box of ``widths`` in raster order, ``(∏ widths, n)``, read-only: the
+    refinement asks for the same few boxes every period (a meshgrid per call was 0.4 s of a 16-subsystem
+    loop's 4 s)."""
+    offs = np.stack(np.meshgrid(*[np.arange(k) for k in widths], indexing="ij"), -1).reshape(-1, len(widths))
+    offs.flags.writeable = False
+    return offs
+
+
 def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rng, window_cap,
                         cells: int = 1 << 19):
     """The refinement's successor choice for the rows ``q1 (Q, n)`` (real states after a period) with
@@ -1003,8 +1013,7 @@ def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rn
             c_lo, c_hi, w = clo[r], chi_[r], width[r]
             wmax = np.maximum(w.max(axis=0), 1)  # ≥ 1 candidate: rows of width 0 are marked invalid below
             if np.prod(wmax) <= window_cap:      # every point of the candidate box
-                offs = np.stack(np.meshgrid(*[np.arange(k) for k in wmax], indexing="ij"), -1).reshape(-1, n)
-                cand = c_lo[:, None, :] + offs[None]                                 # (q, C, n)
+                cand = c_lo[:, None, :] + _box_offsets(tuple(int(k) for k in wmax))[None]   # (q, C, n)
             else:                                # too many: a random sample of each row's box (any related
                 frac = rng.random((r.size, window_cap, n))                       # successor is allowed)
                 cand = c_lo[:, None, :] + np.floor(frac * w[:, None, :]).astype(np.int64)
