@@ -232,20 +232,20 @@ def _guard(fn):
             typer.echo(f"error: {_first_line(exc)}", err=True)
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
-            typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+            typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
             _SAID["interrupted"] = True
             raise typer.Exit(code=130) from None
         except Interrupted as exc:
-            typer.echo(f"error: {_interrupted_line(exc)}; nothing was written", err=True)
+            typer.echo(f"error: {_interrupted_line(exc)}; {_what_was_written()}", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
         except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in the log
             cause = _interruption(exc)
             if isinstance(cause, KeyboardInterrupt):
-                typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+                typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
                 _SAID["interrupted"] = True
                 raise typer.Exit(code=130) from None
             if cause is not None:
-                typer.echo(f"error: {_interrupted_line(cause)}; nothing was written", err=True)
+                typer.echo(f"error: {_interrupted_line(cause)}; {_what_was_written()}", err=True)
                 raise typer.Exit(code=128 + cause.signum) from None
             log = _write_log(exc)
             typer.echo(f"internal error: {type(exc).__name__}: {_first_line(exc)} (details in {log})", err=True)
@@ -255,6 +255,17 @@ def _guard(fn):
 
 
 _PARENT = os.getppid()   # the supervisor, for a supervised command (abstraction._launch)
+
+
+def _what_was_written() -> str:
+    """The end of an interrupt's line: nothing was written — unless the output was already in place
+    when the signal came (while the summary was printed, or at exit), which must not be denied."""
+    from .outdir import COMMITTED
+
+    if not COMMITTED:
+        return "nothing was written"
+    out = COMMITTED[-1]
+    return f"the output was already complete in {out} (`dbsynth verify {out}` checks it)"
 
 
 def _interrupted_line(exc) -> str:
@@ -748,7 +759,15 @@ def main() -> None:  # the CLI (the console script is abstraction._launch.main, 
     else:
         if rc == 130 and not _SAID.get("interrupted"):
             # typer turns a KeyboardInterrupt while it parses the arguments into a silent Exit(130)
-            typer.echo("error: interrupted (SIGINT); nothing was written", err=True)
+            typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
+    if os.environ.get(_SUPERVISED) == "1":
+        # the command is over (its output in place, its line said): an interrupt during the interpreter's
+        # shutdown (freeing the abstractions, the atexit handlers: ≈ 0.2 s) would find the default
+        # SIGUSR1 action, kill this process, and have the supervisor report "nothing was written"
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGUSR1):
+            signal.signal(sig, signal.SIG_IGN)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

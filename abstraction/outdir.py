@@ -212,6 +212,9 @@ def _signals_raise() -> Iterator[None]:
             signal.signal(s, h)
 
 
+COMMITTED: list[Path] = []   # outputs this process has put in place (the CLI's interrupt line names them)
+
+
 @contextmanager
 def staged_output(out: Path, *, force: bool = False, manifest: dict | None = None) -> Iterator[Path]:
     """Yield a staging directory; on normal exit it becomes ``out`` (with its manifest), else it vanishes.
@@ -244,6 +247,7 @@ def staged_output(out: Path, *, force: bool = False, manifest: dict | None = Non
             _write_manifest(stage, manifest or {})
             _swap_in(stage, out, force=force)
             stage = None
+            COMMITTED.append(out)
         finally:
             if stage is not None:
                 shutil.rmtree(stage, ignore_errors=True)

@@ -523,3 +523,35 @@ def test_resource_tracker_warning_of_a_killed_child_is_silenced(monkeypatch):
         assert p.returncode == -signal.SIGKILL
         runs[label] = p.stderr   # the tracker holds the same stderr pipe: run() reads until it exits
     assert "leaked semaphore" in runs["plain"] and "leaked semaphore" not in runs["child"], runs
+
+
+def test_an_interrupt_after_the_output_is_in_place_says_so(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C that lands after the output was swapped in (while the summary prints, at exit) must not
+    say "nothing was written": the line names the complete output; one inside the staging still says
+    nothing was written, and leaves nothing (a user's trial: 4 of 4 SIGINTs 0–0.2 s after the swap)."""
+    import typer
+
+    from abstraction import outdir
+    from abstraction.cli import _guard
+
+    monkeypatch.setattr(outdir, "COMMITTED", [])
+
+    def run(out, *, late: bool):
+        def f():
+            with outdir.staged_output(out, manifest={"command": "run", "model": "test"}) as stage:
+                (stage / "report.md").write_text("done\n")
+                if not late:
+                    raise KeyboardInterrupt
+            raise KeyboardInterrupt
+        return f
+
+    with pytest.raises(typer.Exit) as e:
+        _guard(run(tmp_path / "early", late=False))()
+    err = capsys.readouterr().err
+    assert e.value.exit_code == 130 and "nothing was written" in err and not (tmp_path / "early").exists()
+    with pytest.raises(typer.Exit) as e:
+        _guard(run(tmp_path / "late", late=True))()
+    err = capsys.readouterr().err
+    assert e.value.exit_code == 130 and "nothing was written" not in err, err
+    assert f"the output was already complete in {tmp_path / 'late'}" in err and err.count("\n") == 1
+    assert (tmp_path / "late" / "report.md").read_text() == "done\n"
