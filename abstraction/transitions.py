@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from designer.bounds import BoundOptions, DomainError, enclose, interval_eval
-from designer.errors import UserError
+from designer.errors import UserError, format_bytes
 from designer.integrate import rk4
 from designer.model import ControlSystem
 
@@ -325,8 +325,8 @@ def abstract(system: ControlSystem, states: Grid, inputs: Grid, *, tau: float, w
     need = size["post_bytes"] + size["synthesis_bytes"]
     if need > options.memory_budget:
         raise SizeError(
-            f"system {system.name!r}: the abstraction and its synthesis need {need / 2**30:.2f} GiB for "
-            f"{size['pairs']:.3g} (state, input) pairs > memory_budget {options.memory_budget / 2**30:.2f} GiB — "
+            f"system {system.name!r}: the abstraction and its synthesis need {format_bytes(need)} for "
+            f"{size['pairs']:.3g} (state, input) pairs > memory_budget {format_bytes(options.memory_budget)} — "
             "coarsen η/ω or raise the budget (memory_budget, --memory-budget)"
         )
     n_slices = size["slices"]

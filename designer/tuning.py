@@ -70,7 +70,7 @@ import numpy as np
 
 from .certify import Certification
 from .conditions import eta_bound, intersample_factor
-from .errors import UserError
+from .errors import UserError, format_bytes
 from .linear import flow_operators, robust_input_gain
 
 __all__ = ["TuningOptions", "Design", "DesignInfeasible", "DesignTooLarge", "ConventionError", "TauEdgeWarning",
@@ -895,8 +895,8 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         if bytes_ > options.memory_budget:
             raise DesignTooLarge(
                 s.name,
-                f"subsystem {s.name!r}: the tuned abstraction would need {bytes_ / 2**30:.1f} GiB "
-                f"({pairs:.3g} pairs) > memory_budget {options.memory_budget / 2**30:.1f} GiB — enlarge the "
+                f"subsystem {s.name!r}: the tuned abstraction would need {format_bytes(bytes_)} "
+                f"({pairs:.3g} pairs) > memory_budget {format_bytes(options.memory_budget)} — enlarge the "
                 "targets (larger ε and η become admissible), shrink X'/U', or raise memory_budget "
                 "(--memory-budget; fewer inputs raise ω and so force a finer η)")
     if not crow:
@@ -1005,8 +1005,8 @@ def _growth_grid(s, room: float, options: "TuningOptions") -> tuple[float, float
         if eta * 1.05 > cap:
             raise DesignInfeasible(
                 f"subsystem {s.name!r} (growth-bound relation): cells small enough for its target (η ≤ {cap:.3g}) "
-                f"need {_predicted_bytes(s.n, s.X.grid_size(eta) * n_in) / 2**30:.1f} GiB > memory_budget "
-                f"{options.memory_budget / 2**30:.1f} GiB — enlarge the target, shrink X', use fewer inputs "
+                f"need {format_bytes(_predicted_bytes(s.n, s.X.grid_size(eta) * n_in))} > memory_budget "
+                f"{format_bytes(options.memory_budget)} — enlarge the target, shrink X', use fewer inputs "
                 "(TuningOptions.growth_inputs, [tuning] growth_inputs in --config) or raise memory_budget "
                 "(--memory-budget)")
         eta *= 1.05

@@ -56,8 +56,16 @@ def test_too_few_inputs_names_the_input_term(cert3):
 
 
 def test_memory_refusal_before_building(cert3):
-    with pytest.raises(DesignInfeasible, match=r"GiB .* memory_budget"):
+    # both sizes in a unit that shows them (it read "need 0.0 GiB > memory_budget 0.0 GiB" for small budgets)
+    with pytest.raises(DesignInfeasible, match=r"would need [1-9][\d.]* MiB \([\d.e+]+ pairs\) > memory_budget 1 MiB"):
         tune(cert3, options=TuningOptions(memory_budget=1 << 20, tau_points=4, golden_steps=0))
+
+
+def test_format_bytes_picks_the_unit():
+    from designer.errors import format_bytes
+
+    assert [format_bytes(b) for b in (0, 1023, 1024, 1536, 5 << 20, 8.8 * 2**30, 3 << 40)] == [
+        "0 B", "1023 B", "1 KiB", "1.5 KiB", "5 MiB", "8.8 GiB", "3 TiB"]
 
 
 def test_options_validate():
