@@ -20,9 +20,10 @@ __all__ = ["write_outputs", "design_markdown"]
 def _specs_markdown(net, cl) -> list[str]:
     """Each subsystem's spec in its own notation (□, ◇, the formula) and, after a closed loop, what its
     monitor saw (recurrence visit counts, LTL acceptance, reach-and-stay at the end)."""
-    from designer.spec import spec_notation
+    from designer.spec import Reach, ReachAvoid, Safety, spec_notation
 
     checks = {} if cl is None else cl.stats.get("specs", {})
+    margins = None if cl is None else getattr(cl, "subsystem_margin", None)
     rows = []
     if len(net) > LARGE_NETWORK:  # one row per distinct spec object, with its count, not 10⁵ rows
         by: dict[int, list[str]] = {}
@@ -51,6 +52,17 @@ def _specs_markdown(net, cl) -> list[str]:
                     f"an odd largest priority; memory mismatches {info['memory_mismatches']}")
         elif info and info.get("kind") == "reach-stay":
             seen = f"in R at the last sample: {info['in_R_at_end']} runs"
+        elif cl is not None and isinstance(sp, (Safety, ReachAvoid, Reach)):   # from the loop's own arrays
+            i = net.index(name)                                               # (network-indexed: (R, N), (N,))
+            parts = []
+            if isinstance(sp, (ReachAvoid, Reach)):
+                rs = np.asarray(cl.reach_step)[:, i]
+                hit = rs >= 0
+                parts.append(f"target reached in {int(hit.sum())}/{rs.size} runs"
+                             + (f", by sample {int(rs[hit].max())}" if hit.any() else ""))
+            if margins is not None and not isinstance(sp, Reach):
+                parts.append(f"smallest dense-time margin to the unsafe set {float(margins[i]):.3g}")
+            seen = "; ".join(parts)
         rows.append(f"| {name} | {type(sp).__name__} | {spec_notation(sp)} | {seen} |")
     note = ("Regions of LTL and recurrence specs are visited at sampling instants; □B (and ReachStay's stay "
             "in R) hold in dense time through the inter-sample tubes.")

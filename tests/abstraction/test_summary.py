@@ -108,3 +108,23 @@ def test_report_in_summary_mode_with_stage_times(small_run, tmp_path, monkeypatc
         assert js["times"][key] >= 0, key
     t = js["times"]
     assert t["certify_s"] + t["small_gain_s"] + t["tune_s"] + t["synthesis_s"] <= t["design_s"] + 1e-6
+
+
+def test_specification_rows_say_what_the_closed_loop_saw(small_run, tmp_path):
+    """A ReachAvoid row names how many runs reached the target, by which sample, and the subsystem's
+    smallest dense-time margin — from the closed loop's own arrays (the column was empty: a user's trial)."""
+    import abstraction.report as report
+
+    assert not report.write_outputs(small_run, tmp_path, meta={"model": "test"})
+    section = (tmp_path / "report.md").read_text().split("## Specifications")[1].split("##")[0].splitlines()
+    rows = {r.split("|")[1].strip(): r.split("|")[4].strip() for r in section
+            if r.startswith("| s") and not r.startswith("| subsystem")}
+    cl = small_run.closed_loop
+    net = small_run.certification.network
+    assert set(rows) == set(net.names)
+    for name, seen in rows.items():
+        i = net.index(name)
+        rs = cl.reach_step[:, i]
+        assert seen == (f"target reached in {int((rs >= 0).sum())}/{rs.size} runs, by sample {int(rs.max())}; "
+                        f"smallest dense-time margin to the unsafe set {float(cl.subsystem_margin[i]):.3g}")
+        assert (rs >= 0).all()
