@@ -206,9 +206,11 @@ class Certification:
             else:
                 head = (f"{n:>10} {c.lam:7.4f} {c.alpha_lo:7.4f} {c.alpha_hi:7.4f} {c.sigma_u:7.4f} "
                         f"{c.sigma_d:7.4f}")
-            rows.append(f"{head} {s.chi.upper:8.4f} ({s.chi.sampled:6.3f}) "
-                        f"{s.psi.upper:8.4f} ({s.psi.sampled:6.3f}) {s.psi_cw.upper:8.4f} ({s.psi_cw.sampled:6.3f})"
-                        f"  {s.reason}")
+            # ψ, ψ_cw bound the coupling in the certificate's V: without one (the growth-bound relation,
+            # whose abstraction takes the neighbours as a disturbance box) they are not defined — not 0
+            psi = (f"{s.psi.upper:8.4f} ({s.psi.sampled:6.3f}) {s.psi_cw.upper:8.4f} ({s.psi_cw.sampled:6.3f})"
+                   if c is not None else f"{'—':>17} {'—':>17}")
+            rows.append(f"{head} {s.chi.upper:8.4f} ({s.chi.sampled:6.3f}) {psi}  {s.reason}")
         return "\n".join(rows)
 
     @property

@@ -223,7 +223,10 @@ def test_small_gain_over_certified_subsystems_only():
     assert "growth-bound relation for g" in cert.status
     d = cert.to_dict()["subsystems"]
     assert [x["relation"] for x in d] == ["growth", "bisimulation", "bisimulation"]
-    assert "growth" in cert.table().splitlines()[2]
+    row = cert.table().splitlines()[2]
+    assert "growth" in row
+    # no certificate: α, ᾱ, σ_u, σ_d and the coupling bounds ψ, ψ_cw (defined through V) are "—", not 0
+    assert row.split("growth")[0].count("—") == 6, row
 
 
 def test_forced_growth_and_forced_bisimulation():
