@@ -89,8 +89,13 @@ def design_markdown(res: RunResult, hc: dict | None) -> str:
     (from :func:`paper_hand_choice`)."""
     cert, design = res.certification, res.design
     unit = design.time_unit
+    sg = cert.smallgain
+    growth = [s.name for s in cert.subsystems if s.growth]
+    over = (f" (over the certified subsystems; {', '.join(growth[:4])}{' …' if len(growth) > 4 else ''} "
+            f"{'has' if len(growth) == 1 else 'have'} the growth-bound relation, which needs no small-gain term)"
+            if growth else "")
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
-             f"Small gain: {cert.smallgain.status}", ""]
+             sg.status[:1].upper() + sg.status[1:] + over + ".", ""]
     if any(s.growth for s in cert.subsystems):  # say which relation each subsystem got, and why
         lines += ["## Relation per subsystem", "", "| subsystem | relation | why |", "|---|---|---|",
                   *[f"| {n} | {cert[n].relation} | {cert[n].reason} |" for n in cert.representatives().values()],
