@@ -1268,9 +1268,11 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
     # inputs are double-buffered, period k in buffer k % 2: a part writes period k + 1's before the
     # period's one barrier while another may still read period k's — one barrier a period, not two
     # (on this 2-core VM a barrier costs 1–7 ms of waking a descheduled core: 429 of them were 0.7–1.2 s
-    # of a 6 s loop)
+    # of a 6 s loop).  One process reads each period's arrays before it writes the next: one buffer
+    # (2·10⁶ subsystems × 24 runs: 384 MiB each)
     share = _shared if len(parts) > 1 else np.zeros
-    QH, UIDX = share((2, runs, N), np.int64), share((2, runs, N), np.int64)
+    nbuf = 2 if len(parts) > 1 else 1
+    QH, UIDX = share((nbuf, runs, N), np.int64), share((nbuf, runs, N), np.int64)
     STEPS0 = share((runs, N), np.int64)
     X0 = share((runs, ntot), float)
 
@@ -1339,7 +1341,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         for k in range(T):
             if lead and progress:
                 progress(label, k, T)
-            b, nb = k % 2, (k + 1) % 2
+            b, nb = k % nbuf, (k + 1) % nbuf
             u = [loc[g].inputs.points(UIDX[b][:, members[g]].ravel()).reshape(runs, members[g].size, -1)
                  for g in range(G)]
             x_start = x
