@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from designer.errors import format_bytes
+
 from ._native import num_threads
 from .grid import Grid, SizeError
 
@@ -248,8 +250,8 @@ def check_budget(plan: MemoryPlan, budget: int, *, what: str = "the run") -> Non
     if big[0] is not None:
         z = big[1]
         who = (f"; largest: {big[0]!r} with {z['states']} states × {z['inputs']} inputs "
-               f"({(z['persistent'] + z['synthesis']) / _MiB:.0f} MiB for its arrays and synthesis)")
-    raise SizeError(f"{what} would need {plan.peak / 2**30:.2f} GiB at its peak ({plan.peak_stage}) > "
-                    f"memory_budget {budget / 2**30:.2f} GiB{who} — raise memory_budget (--memory-budget), lower "
+               f"({format_bytes(z['persistent'] + z['synthesis'])} for its arrays and synthesis)")
+    raise SizeError(f"{what} would need {format_bytes(plan.peak)} at its peak ({plan.peak_stage}) > "
+                    f"memory_budget {format_bytes(budget)}{who} — raise memory_budget (--memory-budget), lower "
                     "max_inputs (--max-inputs), "
                     "or give the spec more room (larger target and safe sets let ε and η grow)")

@@ -23,7 +23,7 @@ def _specs_markdown(net, cl) -> list[str]:
     from designer.spec import Reach, ReachAvoid, Safety, spec_notation
 
     checks = {} if cl is None else cl.stats.get("specs", {})
-    margins = None if cl is None else getattr(cl, "subsystem_margin", None)
+    margins = None if cl is None else cl.subsystem_margin
     rows = []
     if len(net) > LARGE_NETWORK:  # one row per distinct spec object, with its count, not 10⁵ rows
         by: dict[int, list[str]] = {}
@@ -90,13 +90,13 @@ def design_markdown(res: RunResult, hc: dict | None) -> str:
     cert, design = res.certification, res.design
     unit = design.time_unit
     sg = cert.smallgain
-    growth = [s.name for s in cert.subsystems if s.growth]
+    growth = cert.growth_names
     over = (f" (over the certified subsystems; {', '.join(growth[:4])}{' …' if len(growth) > 4 else ''} "
             f"{'has' if len(growth) == 1 else 'have'} the growth-bound relation, which needs no small-gain term)"
             if growth else "")
     lines = ["## Certificates and sound bounds (∞-norm)", "", "```", cert.table(), "```", "",
              sg.status[:1].upper() + sg.status[1:] + over + ".", ""]
-    if any(s.growth for s in cert.subsystems):  # say which relation each subsystem got, and why
+    if growth:  # say which relation each subsystem got, and why
         lines += ["## Relation per subsystem", "", "| subsystem | relation | why |", "|---|---|---|",
                   *[f"| {n} | {cert[n].relation} | {cert[n].reason} |" for n in cert.representatives().values()],
                   "", "Bisimulation: the paper's disturbance bisimulation (V(q, q̂) ≤ αε, Cor. 1). Growth: the "
@@ -229,9 +229,9 @@ def _draw(jobs: list[tuple], processes: int, meanwhile: Callable[[], None] | Non
                     finally:
                         os._exit(code)
                 running[pid] = (k, tmp)
-            if meanwhile is not None:
-                meanwhile, later = None, meanwhile
-                later()
+            if meanwhile is not None:   # once, with the first children drawing
+                meanwhile()
+                meanwhile = None
             pid, status = _reap(running)
             k, tmp = running.pop(pid)
             try:
