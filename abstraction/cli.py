@@ -768,7 +768,48 @@ def main() -> None:  # the CLI (the console script is abstraction._launch.main, 
 
         for sig in (signal.SIGINT, signal.SIGUSR1):
             signal.signal(sig, signal.SIG_IGN)
+        _leave(rc if isinstance(rc, int) else 0)
     sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _leave(rc: int) -> None:
+    """End the supervised child once its command is over (its output in place, its line said).
+
+    Why not ``sys.exit``: the interpreter's own shutdown then frees every object one by one and tears
+    down every module — the abstractions, the controllers, the closed loop's traces.  From the summary
+    line to the exit that took 0.55–0.73 s of a 16-subsystem ``--workers 2`` run (20 s in all), and
+    0.10–0.15 s this way.  This process is the supervisor's own child (:mod:`abstraction._launch`), so
+    none of that teardown is visible outside it.  What a normal exit does that matters still happens,
+    in the interpreter's order (``Py_FinalizeEx``):
+
+    1. non-daemon threads are waited for, and thread pools told to stop;
+    2. the ``atexit`` handlers run (the Dask clusters' close, ``weakref.finalize``, logging's flush);
+    3. Python's and C's output buffers are flushed;
+    4. then ``os._exit(rc)``.
+
+    Where this interpreter lacks the hooks for steps 1–2, it exits the normal way.
+    """
+    import atexit
+    import threading
+
+    wait_threads = getattr(threading, "_shutdown", None)   # what Py_FinalizeEx calls first
+    run_atexit = getattr(atexit, "_run_exitfuncs", None)
+    if wait_threads is None or run_atexit is None:   # pragma: no cover - another interpreter
+        sys.exit(rc)
+    wait_threads()
+    run_atexit()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe: nothing more can be said on it
+            pass
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)   # what CasADi or a solver printed through C's stdio
+    except (OSError, AttributeError):   # pragma: no cover - no C library to ask
+        pass
+    os._exit(rc)
 
 
 if __name__ == "__main__":

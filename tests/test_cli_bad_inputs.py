@@ -555,3 +555,44 @@ def test_an_interrupt_after_the_output_is_in_place_says_so(tmp_path, capsys, mon
     assert e.value.exit_code == 130 and "nothing was written" not in err, err
     assert f"the output was already complete in {tmp_path / 'late'}" in err and err.count("\n") == 1
     assert (tmp_path / "late" / "report.md").read_text() == "done\n"
+
+
+def test_leave_waits_for_threads_runs_atexit_and_flushes(tmp_path):
+    """The supervised child's fast exit (``cli._leave``) skips only the interpreter's teardown: a
+    non-daemon thread still writing is waited for, an idle thread pool is stopped, the atexit handlers
+    run, and what Python and C had buffered on stdout reaches the pipe; the exit code is kept."""
+    script = f"""
+import atexit, ctypes, sys, threading, time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from abstraction.cli import _leave
+d = Path({str(tmp_path)!r})
+atexit.register(lambda: (d / "atexit").write_text("ran"))
+threading.Thread(target=lambda: (time.sleep(0.3), (d / "thread").write_text("done"))).start()
+pool = ThreadPoolExecutor(2)
+list(pool.map(abs, [1, 2]))          # its idle workers are non-daemon threads too
+sys.stdout.write("python, unflushed")
+ctypes.CDLL(None).printf(b" and C, unflushed")
+_leave(3)
+"""
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 3, p.stderr
+    assert p.stdout == "python, unflushed and C, unflushed", p.stdout
+    assert (tmp_path / "thread").read_text() == "done" and (tmp_path / "atexit").read_text() == "ran"
+    assert time.perf_counter() - t0 < 30
+
+
+def test_a_whole_supervised_run_says_everything_before_it_exits(tmp_path):
+    """The real console script to the end (the child leaves through ``_leave``): exit 0, the summary's
+    last line on stdout, the JSON log complete and closed, the output verified."""
+    exe = Path(sys.executable).with_name("dbsynth")
+    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path / "cache")}
+    p = subprocess.run([str(exe), "run", "--pairs", "1", "--out", "o", "--log-json", "log.jsonl"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.rstrip().splitlines()[-1].startswith("report: "), p.stdout
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert records and (tmp_path / "log.jsonl").read_text().endswith("\n")
+    v = subprocess.run([str(exe), "verify", "o"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert v.returncode == 0, v.stdout + v.stderr
