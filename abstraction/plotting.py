@@ -420,6 +420,15 @@ def _panel_figure(k: int, size: float, max_cols: int = 4):
     cols = min(k, max_cols)
     rows = math.ceil(k / cols)
     fig, axs = plt.subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
+    if k > 1:
+        # at most 5 ticks per axis: matplotlib's default put 9 labels (-2.0, -1.5, … 2.0) on a 4-inch
+        # panel, touching each other, and laying out tick labels is most of a panel figure's time
+        # (Fig. 5 of 16 panels: 2.40–2.49 s → 1.92–2.15 s)
+        from matplotlib.ticker import MaxNLocator
+
+        for ax in axs.flat:
+            ax.xaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_major_locator(MaxNLocator(4))
     return fig, axs.ravel()
 
 
