@@ -34,6 +34,17 @@ class PartLost(RuntimeError):
 _SYNC = b"."
 
 
+def before_fork() -> None:
+    """In this process, before each fork: a LocalCluster being stopped in the background
+    (:func:`abstraction.executor.close_local`) is waited for, so that a child never starts while its
+    workers still hold their memory, nor copies that thread mid-shutdown."""
+    import sys
+
+    executor = sys.modules.get("abstraction.executor")   # not loaded: no cluster was ever started
+    if executor is not None:
+        executor.finish_closing()
+
+
 def child_setup() -> None:
     """In a forked child: die with the parent, leave interrupts to it (the parent's ``finally`` ends
     us), print no warnings on its terminal."""
@@ -99,6 +110,7 @@ def run_lockstep(parts: int, body: Callable[[int, Callable[[], None]], Any]) -> 
 
     conns: list = []
     pids: list[int] = []
+    before_fork()
     try:
         for p in range(1, parts):
             here, there = Pipe()

@@ -521,6 +521,7 @@ def _local_cluster(n: int, *, _joining: bool = True) -> DaskExecutor:
     ex = _LOCAL.get(n)
     if ex is not None and ex.client.status == "running":
         return ex
+    finish_closing()   # an earlier cluster still stopping: not two clusters' workers at once
     import logging
 
     import dask
@@ -569,29 +570,57 @@ def _worker_environ() -> dict:
     return env
 
 
-def close_local(n: int) -> None:
+def close_local(n: int, *, wait: bool = True) -> None:
     """Stop the LocalCluster of ``n`` workers this process started (waiting for a background start),
-    if any; 0.13–0.18 s on the 2-core machine."""
+    if any; 0.13–0.3 s on the 2-core machine, mostly waiting for the worker processes to end.
+
+    ``wait=False``: stop it in a background thread, while this process goes on (the closed loop's
+    set-up, 0.3 s); :func:`finish_closing` waits for it, and every fork of this process does so first
+    (:func:`abstraction._lockstep.before_fork`): the workers' memory is back before the lock-step
+    parts or the figures' children exist, as it was when this call waited."""
+    import threading
+
     _join_start(n)
     ex = _LOCAL.pop(n, None)
-    if ex is not None:
-        try:
-            ex.close()
-        except Exception:  # noqa: BLE001 - shutting down: nothing left to save
-            pass
+    if ex is None:
+        return
+    if wait:
+        _close_quietly(ex)
+        return
+    t = threading.Thread(target=_close_quietly, args=(ex,), name=f"dbsynth-close-{n}-workers", daemon=True)
+    _CLOSING.append(t)
+    t.start()
+
+
+_CLOSING: list = []   # threads stopping a LocalCluster (close_local(wait=False))
+
+
+def finish_closing() -> None:
+    """Wait for the LocalClusters being stopped in the background (:func:`close_local`)."""
+    import threading
+
+    while _CLOSING:
+        t = _CLOSING.pop()
+        if t is not threading.current_thread():
+            t.join()
+
+
+def _close_quietly(ex) -> None:
+    try:
+        ex.close()
+    except Exception:  # noqa: BLE001 - shutting down: nothing left to save
+        pass
 
 
 def close_executors() -> None:
     """Stop the LocalClusters this process started and its clients of external schedulers (also at exit);
-    a cluster still starting in the background is waited for first, then stopped."""
+    a cluster still starting in the background is waited for first, then stopped; one being stopped in
+    the background is waited for."""
     for n in list(_STARTING):
         _join_start(n)
     while _LOCAL or _REMOTE:
-        _, ex = (_LOCAL or _REMOTE).popitem()
-        try:
-            ex.close()
-        except Exception:  # noqa: BLE001 - shutting down: nothing left to save
-            pass
+        _close_quietly((_LOCAL or _REMOTE).popitem()[1])
+    finish_closing()
 
 
 atexit.register(close_executors)

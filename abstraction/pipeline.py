@@ -404,8 +404,9 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
     cert, design, ctrls, log = design_network(network, options=options, progress=progress,
                                               check=verify and stop_after == "verify")
     if local_workers(options.executor):
-        # the closed loop runs here: the workers' memory (glibc keeps what a task freed) goes back first
-        close_local(options.executor)
+        # the closed loop runs here: the workers' memory (glibc keeps what a task freed) goes back before
+        # its lock-step processes fork — stopped meanwhile, while this process sets the closed loop up
+        close_local(options.executor, wait=False)
     t1 = time.perf_counter()
     cl = None
     if verify and stop_after == "verify":

@@ -201,13 +201,14 @@ def _draw(jobs: list[tuple], processes: int, meanwhile: Callable[[], None] | Non
     import signal
     import tempfile
 
-    from ._lockstep import child_setup
+    from ._lockstep import before_fork, child_setup
 
     outcome: dict[int, tuple] = {}
     running: dict[int, tuple[int, str]] = {}  # pid → (job index, outcome file)
     # the longest first (Fig. 5 takes as long as the others together), so that the others fill the
     # remaining processes meanwhile
     todo = sorted(range(len(jobs)), key=lambda k: jobs[k][0] != "all_trajectories")
+    before_fork()
     try:
         while todo or running:
             while todo and len(running) < processes:

@@ -544,6 +544,33 @@ def test_prestarted_cluster_is_the_one_used_and_its_workers_are_warm_and_niced()
     assert not ours() - before
 
 
+def test_cluster_stopped_in_the_background_is_gone_before_any_fork():
+    """close_local(2, wait=False) returns at once; the next fork of this process (a lock-step part,
+    a figure's child) waits for the stop: the child sees no worker process alive, and no thread is
+    left stopping a cluster."""
+    from abstraction import executor as ex
+    from abstraction._lockstep import run_lockstep
+
+    try:
+        got = resolve_executor(2)
+        pids = [int(p) for p in got.client.run(os.getpid).values()]
+        assert len(pids) == 2
+        ex.close_local(2, wait=False)
+        assert 2 not in ex._LOCAL
+
+        def alive(pid):
+            try:
+                with open(f"/proc/{pid}/stat") as fh:   # a zombie of the nanny's counts as gone
+                    return fh.read().split(")")[-1].split()[0] != "Z"
+            except OSError:
+                return False
+
+        seen = run_lockstep(2, lambda p, sync: [alive(pid) for pid in pids])
+        assert seen == [[False, False], [False, False]] and not ex._CLOSING
+    finally:
+        ex.close_executors()
+
+
 def test_whole_cli_run_on_two_workers_is_the_serial_run(tmp_path):
     """`dbsynth run --workers 2` end to end (background cluster start, synthesis and static check as
     tasks, figures in forked processes, the cluster closed before the closed loop) against
