@@ -376,7 +376,9 @@ class DaskExecutor(Executor):
             # ask for the predicted memory, capped at one worker's share: a bigger task still runs, alone
             res = {"MEMORY": max(1, min(int(job.memory), cap))} if cap is not None else None
             # the largest predicted work first (longest processing time first): in submission order, Dask
-            # ran the 16-subsystem benchmark's largest task last, alone, for 1.3 s on one of two cores
+            # ran the 16-subsystem benchmark's largest task last, alone, for 1.3 s on one of two cores.
+            # The priority orders what waits in the scheduler's queue; tasks asking for a resource skip
+            # that queue and are given to a worker as they arrive, so they are also submitted in LPT order
             fut = self.client.submit(_run_task, fn, shared, job.args, spool,
                                      key=f"dbsynth-{job.key}-{_token(blob, job)}-{resubmitted}", resources=res,
                                      retries=1, pure=False, priority=int(job.pairs))
@@ -385,7 +387,7 @@ class DaskExecutor(Executor):
 
         first_fail: tuple[int, UserError] | None = None
         try:
-            for job in jobs:
+            for job in sorted(jobs, key=lambda j: -int(j.pairs)):   # stable: ties keep the caller's order
                 submit(job)
             _import_waiting()
             pending = as_completed(list(futures), loop=self.client.loop)
