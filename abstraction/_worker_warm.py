@@ -6,6 +6,9 @@
   while this machine's client process certifies and tunes on one core (``executor.prestart``), and
   the workers' start-up must take the idle cores, not that one.  During a map the client mostly waits,
   so the niced workers then run at full speed;
+* it ignores SIGINT: a terminal's Ctrl-C reaches every process of its group, these workers too, and
+  each printed a ``KeyboardInterrupt`` traceback (and the scheduler its "Removing worker" errors) over
+  the client's one line — the client stops them itself as it cleans up;
 * it imports what every synthesis task imports (the abstraction and static-check stack, numpy, scipy,
   CasADi, numba), so that the first task of each worker does not pay it.
 """
@@ -27,6 +30,12 @@ def dask_setup(worker) -> None:  # noqa: ARG001 - the preload protocol passes th
         if target > now:
             os.nice(target - now)
     except (OSError, ValueError):  # pragma: no cover - not permitted: run at the priority it has
+        pass
+    try:
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # pragma: no cover - not the worker's main thread: the default stays
         pass
     import abstraction.closedloop  # noqa: F401
     import abstraction.verification  # noqa: F401

@@ -186,6 +186,13 @@ class _Progress:
         return False
 
     def __call__(self, stage: str, k: int, n: int) -> None:
+        _interrupt_pending()
+        try:
+            self._show(stage, k, n)
+        except BrokenPipeError:   # the reader of the progress went away (`2>&1 | head`): the run goes on
+            _silence(sys.stderr)
+
+    def _show(self, stage: str, k: int, n: int) -> None:
         now = time.time()
         key = stage.split(" ")[0]
         if self.json is not None:
@@ -225,21 +232,36 @@ def _guard(fn):
         from .outdir import Interrupted
 
         try:
-            return fn(*args, **kwargs)
+            out = fn(*args, **kwargs)
+            _SIGNALS["over"] = True     # the command is over: a late signal is not an interrupt
+            return out
         except typer.Exit:
+            _SIGNALS["over"] = True
             raise
+        except BrokenPipeError:
+            # the reader of stdout went away (`dbsynth run … | head -2`) while the summary printed: the
+            # output is in place (COMMITTED) and nobody is left to read a line about it
+            for stream in (sys.stdout, sys.stderr):
+                _silence(stream)
+            from .outdir import COMMITTED
+
+            raise typer.Exit(code=0 if COMMITTED else 141) from None
         except UserError as exc:
             typer.echo(f"error: {_first_line(exc)}", err=True)
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
+            _SIGNALS["delivered"] = True
             typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
             _SAID["interrupted"] = True
             raise typer.Exit(code=130) from None
         except Interrupted as exc:
+            _SIGNALS["delivered"] = True
             typer.echo(f"error: {_interrupted_line(exc)}; {_what_was_written()}", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
         except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in the log
             cause = _interruption(exc)
+            if cause is not None:
+                _SIGNALS["delivered"] = True
             if isinstance(cause, KeyboardInterrupt):
                 typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
                 _SAID["interrupted"] = True
@@ -721,23 +743,72 @@ from ._launch import _SUPERVISED, _needs_supervisor, _supervise, normalize_argv 
 _SAID: dict = {}   # whether the interrupted line was printed (by the command wrapper)
 
 
+_SIGNALS: dict = {"raised": None, "delivered": False, "over": False}   # the supervised child's interrupt
+
+
 def _interrupt_once() -> None:
-    """In a supervised child: SIGUSR1 (the supervisor's SIGINT) and SIGINT raise KeyboardInterrupt once;
-    the second copy of a terminal's Ctrl-C (sent to the whole process group) must not break the cleanup."""
+    """In a supervised child: the first SIGUSR1 (the supervisor's SIGINT) or SIGINT raises
+    KeyboardInterrupt, the first SIGTERM or SIGHUP :class:`abstraction.outdir.Interrupted`; later ones,
+    and any once the command is over, do nothing.
+
+    Why a handler that returns rather than ``SIG_IGN``: a terminal's Ctrl-C reaches this process twice
+    (its own SIGINT, and the supervisor's SIGUSR1).  When the second had already arrived at the C level
+    as the first one's handler switched both to ``SIG_IGN``, Python raised ``OSError: Signal 10 ignored
+    due to race condition`` from wherever it was — a traceback on the user's terminal, mid-cleanup.
+    Why :func:`_interrupt_pending`: an exception raised while a finalizer runs (``weakref.finalize``,
+    ``__del__``) is printed and dropped; the interrupt was then lost and the run went on to exit 0.
+    """
     import signal
 
-    def handler(_signum, _frame):
-        for sig in (signal.SIGINT, signal.SIGUSR1):
-            signal.signal(sig, signal.SIG_IGN)
-        raise KeyboardInterrupt
+    from .outdir import Interrupted
 
-    for sig in (signal.SIGINT, signal.SIGUSR1):
+    _SIGNALS.update(raised=None, delivered=False, over=False)
+
+    def handler(signum, _frame):
+        if _SIGNALS["over"] or _SIGNALS["raised"] is not None or _SIGNALS["delivered"]:
+            return
+        _SIGNALS["raised"] = signum
+        if signum in (signal.SIGINT, signal.SIGUSR1):
+            raise KeyboardInterrupt
+        raise Interrupted(signum)
+
+    handler.raises_interrupted = True   # abstraction.outdir keeps it while it stages the output
+    for sig in (signal.SIGINT, signal.SIGUSR1, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, handler)
+
+
+def _interrupt_pending() -> None:
+    """Raise again an interrupt that the handler raised but nobody received (it landed in a finalizer,
+    which drops exceptions): called at every progress report, so the run still stops."""
+    signum = _SIGNALS["raised"]
+    if signum is None or _SIGNALS["delivered"] or _SIGNALS["over"]:
+        return
+    import signal
+
+    from .outdir import Interrupted
+
+    _SIGNALS["delivered"] = True   # once: this raise reaches the command's guard like any other
+    if signum in (signal.SIGINT, signal.SIGUSR1):
+        raise KeyboardInterrupt
+    raise Interrupted(signum)
+
+
+def _silence(stream) -> None:
+    """Point ``stream``'s file descriptor at /dev/null: its reader is gone (a closed pipe), and every
+    later write, and the flush at exit, must not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):   # not a real file (a test's capture): nothing to redirect
+        pass
 
 
 def main() -> None:  # the CLI (the console script is abstraction._launch.main, which calls this)
     """``dbsynth``; ``dbsynth MODEL [...]`` means ``dbsynth run MODEL [...]``.  Usage errors are one line too."""
     from typer._click.exceptions import ClickException
+
+    from .outdir import Interrupted
 
     argv = normalize_argv(sys.argv[1:])
     if argv[0] in ("--version", "-V"):
@@ -753,21 +824,21 @@ def main() -> None:  # the CLI (the console script is abstraction._launch.main, 
         typer.echo(f"error: {exc.format_message().strip().splitlines()[0]} (see `dbsynth {argv[0]} --help`)",
                    err=True)
         rc = 2
-    except KeyboardInterrupt:
-        typer.echo("error: interrupted (SIGINT)", err=True)
+    except KeyboardInterrupt:   # after the command's guard (its end, typer's own code): say what is there
+        typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
         rc = 130
+    except Interrupted as exc:
+        typer.echo(f"error: {_interrupted_line(exc)}; {_what_was_written()}", err=True)
+        rc = 128 + exc.signum
     else:
         if rc == 130 and not _SAID.get("interrupted"):
             # typer turns a KeyboardInterrupt while it parses the arguments into a silent Exit(130)
             typer.echo(f"error: interrupted (SIGINT); {_what_was_written()}", err=True)
     if os.environ.get(_SUPERVISED) == "1":
-        # the command is over (its output in place, its line said): an interrupt during the interpreter's
-        # shutdown (freeing the abstractions, the atexit handlers: ≈ 0.2 s) would find the default
-        # SIGUSR1 action, kill this process, and have the supervisor report "nothing was written"
-        import signal
-
-        for sig in (signal.SIGINT, signal.SIGUSR1):
-            signal.signal(sig, signal.SIG_IGN)
+        # the command is over (its output in place, its line said): a signal during the exit (the
+        # atexit handlers) does nothing (_interrupt_once's handler), rather than SIGUSR1's default
+        # action killing this process and the supervisor reporting "nothing was written"
+        _SIGNALS["over"] = True
         _leave(rc if isinstance(rc, int) else 0)
     sys.exit(rc if isinstance(rc, int) else 0)
 

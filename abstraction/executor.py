@@ -602,9 +602,9 @@ def finish_closing() -> None:
     import threading
 
     while _CLOSING:
-        t = _CLOSING.pop()
-        if t is not threading.current_thread():
-            t.join()
+        if _CLOSING[-1] is not threading.current_thread():
+            _CLOSING[-1].join()     # an interrupt here leaves it listed: the exit's close waits for it
+        _CLOSING.pop()
 
 
 def _close_quietly(ex) -> None:

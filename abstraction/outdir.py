@@ -199,12 +199,20 @@ def _signals_raise() -> Iterator[None]:
         yield
         return
 
-    def handler(signum, _frame):
-        for s in (signal.SIGTERM, signal.SIGHUP):   # once: a second copy must not break the cleanup
-            signal.signal(s, signal.SIG_IGN)
-        raise Interrupted(signum)
+    raised: list[int] = []
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP)}
+    def handler(signum, _frame):
+        # once: a second copy must not break the cleanup.  Not by switching to SIG_IGN: a copy already
+        # pending then makes Python raise "OSError: Signal N ignored due to race condition" mid-cleanup
+        if not raised:
+            raised.append(signum)
+            raise Interrupted(signum)
+
+    # the CLI's own handler (abstraction.cli._interrupt_once) raises Interrupted already, and knows
+    # whether the command is over: it stays
+    mine = [s for s in (signal.SIGTERM, signal.SIGHUP)
+            if not getattr(signal.getsignal(s), "raises_interrupted", False)]
+    old = {s: signal.signal(s, handler) for s in mine}
     try:
         yield
     finally:

@@ -596,3 +596,86 @@ def test_a_whole_supervised_run_says_everything_before_it_exits(tmp_path):
     assert records and (tmp_path / "log.jsonl").read_text().endswith("\n")
     v = subprocess.run([str(exe), "verify", "o"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert v.returncode == 0, v.stdout + v.stderr
+
+
+def _child(script: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+
+
+def test_a_pending_second_signal_is_no_traceback():
+    """A terminal's Ctrl-C reaches the supervised child twice (SIGINT, and the supervisor's SIGUSR1).
+    Both pending at once: one KeyboardInterrupt, and the second copy does nothing — with handlers that
+    switched to SIG_IGN, Python raised "OSError: Signal 10 ignored due to race condition" later."""
+    p = _child("""
+import os, signal
+from abstraction import cli
+cli._interrupt_once()
+both = {signal.SIGINT, signal.SIGUSR1}
+signal.pthread_sigmask(signal.SIG_BLOCK, both)
+os.kill(os.getpid(), signal.SIGUSR1)
+os.kill(os.getpid(), signal.SIGINT)
+try:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, both)
+    for _ in range(10000):
+        pass
+    print("no interrupt")
+except KeyboardInterrupt:
+    print("interrupted once")
+for _ in range(10000):
+    pass
+os.kill(os.getpid(), signal.SIGTERM)        # later signals: nothing either
+for _ in range(10000):
+    pass
+print("went on")
+""")
+    assert p.returncode == 0 and p.stdout.split() == ["interrupted", "once", "went", "on"], p.stdout + p.stderr
+    assert "Traceback" not in p.stderr and "race condition" not in p.stderr, p.stderr
+
+
+def test_an_interrupt_dropped_by_a_finalizer_is_raised_at_the_next_progress():
+    """The handler's KeyboardInterrupt lands in a weakref finalizer, which prints and drops it; the
+    next progress report raises it again (the run used to go on to exit 0, deaf to further Ctrl-C)."""
+    p = _child("""
+import os, signal, weakref
+from abstraction import cli
+cli._interrupt_once()
+class Box:
+    pass
+def finalizer():
+    os.kill(os.getpid(), signal.SIGUSR1)
+    for _ in range(10000):
+        pass
+b = Box()
+weakref.finalize(b, finalizer)
+del b
+print("dropped")
+progress = cli._Progress()
+try:
+    progress("synthesis", 0, 2)
+    print("not raised")
+except KeyboardInterrupt:
+    print("raised")
+progress("synthesis", 1, 2)                 # once: not again
+print("once")
+""")
+    assert p.returncode == 0 and p.stdout.split() == ["dropped", "raised", "once"], p.stdout + p.stderr
+    assert "KeyboardInterrupt" in p.stderr      # what the finalizer dropped (Python prints it)
+
+
+@pytest.mark.parametrize("both", [False, True], ids=["stdout", "stdout+stderr"])
+def test_a_reader_that_closes_early_loses_nothing(tmp_path, both):
+    """`dbsynth run … | head -2` and `… 2>&1 | head -2`: the reader goes away after two lines; the run
+    still completes its output (progress that cannot be shown is dropped), exits 0, files no bug log."""
+    exe = Path(sys.executable).with_name("dbsynth")
+    env = {**os.environ, "DBSYNTH_LOG_DIR": str(tmp_path / "logs"), "DBSYNTH_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.Popen([str(exe), "run", "--pairs", "1", "--out", "o"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT if both else subprocess.PIPE)
+    first = [proc.stdout.readline() for _ in range(2)]
+    proc.stdout.close()                          # what `head -2` does
+    err = proc.stderr.read().decode() if not both else ""
+    rc = proc.wait(timeout=300)
+    assert all(first) and rc == 0, (first, err)
+    assert "internal error" not in err and "Traceback" not in err, err
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
+    v = subprocess.run([str(exe), "verify", "o"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert v.returncode == 0, v.stdout + v.stderr

@@ -494,14 +494,16 @@ def test_workers_keep_the_dynamic_malloc_threshold():
 
 
 def _worker_state():
+    import signal
     import sys
 
-    return os.nice(0), "abstraction.verification" in sys.modules
+    return os.nice(0), "abstraction.verification" in sys.modules, signal.getsignal(signal.SIGINT) == signal.SIG_IGN
 
 
 def test_prestarted_cluster_is_the_one_used_and_its_workers_are_warm_and_niced():
     """prestart(2) starts the LocalCluster in the background; resolve_executor(2) waits for that one
-    (no second cluster); its workers run niced (WORKER_NICE) with the task stack imported; anything
+    (no second cluster); its workers run niced (WORKER_NICE) with the task stack imported and SIGINT
+    ignored (a terminal's Ctrl-C is the client's to handle); anything
     but a worker count ≥ 2 starts nothing; close_executors waits for a start in flight and leaves no
     process behind."""
     import psutil
@@ -532,7 +534,7 @@ def test_prestarted_cluster_is_the_one_used_and_its_workers_are_warm_and_niced()
         ex.prestart(2)                                   # running already: nothing new
         assert not ex._STARTING
         state = got.client.run(_worker_state)
-        assert [tuple(v) for v in state.values()] == [(base + WORKER_NICE, True)] * 2
+        assert [tuple(v) for v in state.values()] == [(base + WORKER_NICE, True, True)] * 2   # niced, warm, no Ctrl-C
     finally:
         ex.close_executors()
     ex.prestart(2)
