@@ -619,6 +619,46 @@ def _thread_pointers_py(counts, final):
 thread_pointers = _kernel(_thread_pointers_py)
 
 
+def _box_extrema_py(key_max, key_min, strides, lo, hi, out_max, out_min):
+    """Per pair p: the largest ``key_max`` and the smallest ``key_min`` over the cells of the index box
+    ``lo[p] … hi[p]`` (inclusive, n-D; ``strides`` of the row-major grid), by visiting every cell.
+    The static check's box tests (abstraction.verification: "every cell of the post is in the set")
+    as one pass, where summed-area tables needed one table of the whole grid per step level."""
+    P, n = lo.shape
+    idx = np.empty(n, np.int64)
+    for p in range(P):
+        for k in range(n):
+            idx[k] = lo[p, k]
+        mx = key_max[0]
+        mn = key_min[0]
+        first = True
+        while True:
+            flat = 0
+            for k in range(n):
+                flat += idx[k] * strides[k]
+            a = key_max[flat]
+            b = key_min[flat]
+            if first or a > mx:
+                mx = a
+            if first or b < mn:
+                mn = b
+            first = False
+            k = n - 1
+            while k >= 0:
+                idx[k] += 1
+                if idx[k] <= hi[p, k]:
+                    break
+                idx[k] = lo[p, k]
+                k -= 1
+            if k < 0:
+                break
+        out_max[p] = mx
+        out_min[p] = mn
+
+
+box_extrema = _kernel(_box_extrema_py)
+
+
 def safety_fixed_point(shape, relative, dep_axes, slice_strides, lo_arr, hi_arr, valid, allowed, Z,
                        quantile: float = 0.999, threads: int | None = None):
     """νZ.Z₀ ∩ Pre(Z) in place on ``Z (S,)``; returns ``(alive (S, M), removed states)``.

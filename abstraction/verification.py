@@ -308,6 +308,45 @@ class _Table:
         return out
 
 
+DIRECT_BOX_CELLS = 1.0   # box tests by visiting cells while they hold ≤ this × (levels × grid cells)
+
+
+def _box_tests(shape, inv, winning, steps, lo, hi, vol, ok, safe, reach, lev):
+    """The reach-avoid controller's two box tests, per pair: ``(invariant failed, reach failed)``.
+
+    * invariant: a safety-phase pair (``safe``) whose post box has a cell outside ``inv``;
+    * reach: a reach pair of step level L (``lev``) whose post box has a cell outside
+      ``winning ∩ {0 ≤ steps < L}`` — every successor is strictly closer to the target.
+
+    Two exact methods.  Visiting every cell of every post box (:data:`abstraction._kernels.box_extrema`:
+    the box's largest step, its smallest invariant bit) touches Σ vol cells once.  Summed-area tables
+    (:class:`_Table`) answer a box in 2ⁿ reads, but need a table of the whole grid per step level: 148
+    tables of 1.78·10⁶ cells for one subsystem at η = 0.003, 0.49 of its 1.58 s check, and memory
+    traffic that made two concurrent checks each 33 % slower.  The cells are visited while they are
+    fewer than the tables' cells (``DIRECT_BOX_CELLS``), the tables used beyond (huge posts); a test
+    checks that both give the same answers.
+    """
+    levels = np.unique(lev[reach])
+    S = int(np.prod(shape))
+    if float(vol[ok].sum()) <= DIRECT_BOX_CELLS * max(1, levels.size) * S:
+        from ._kernels import _strides, box_extrema
+
+        far = np.iinfo(np.int32).max   # not winning: never closer than any level
+        key_max = np.where(winning & (steps >= 0), steps, far).astype(np.int32)
+        key_min = np.ascontiguousarray(inv, bool).view(np.uint8)
+        bmax, bmin = np.empty(lo.shape[0], np.int64), np.empty(lo.shape[0], np.int64)
+        box_extrema(key_max, key_min, _strides(shape), np.ascontiguousarray(lo, np.int64),
+                    np.ascontiguousarray(hi, np.int64), bmax, bmin)
+        return safe & ok & (bmin == 0), reach & ok & (bmax >= lev)
+    f_inv = safe & ok & (_Table(inv, shape).count(lo, hi) != vol)
+    f_reach = np.zeros(lo.shape[0], bool)
+    for L in levels:
+        sel = np.flatnonzero(reach & (lev == L) & ok)
+        tab = _Table(winning & (steps >= 0) & (steps < L), shape)
+        f_reach[sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
+    return f_inv, f_reach
+
+
 def _rank_moves(ab, rank: np.ndarray, choice: np.ndarray):
     """Reach-and-stay's rank certificate (:func:`abstraction.games.solve_reach_stay`), per state with a
     rank: is the chosen pair a *stay* move (some successor has the state's own rank — then the state must
@@ -707,14 +746,10 @@ def _check_local(ctrls, loc, members, *, chunk: int, max_tube_substeps: int) -> 
             fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)
     else:
         inv = ctrl.invariant if ctrl.invariant is not None else ctrl.winning
-        t_inv = _Table(inv, grid.shape)
-        fail["invariant"] = safe & ok & (t_inv.count(lo, hi) != vol)
         steps = ctrl.steps
         lev = np.where(reach, steps[s], 0)
-        for L in np.unique(lev[reach]):
-            sel = np.flatnonzero(reach & (lev == L) & ok)
-            tab = _Table(ctrl.winning & (steps >= 0) & (steps < L), grid.shape)
-            fail["reach"][sel] = tab.count(lo[sel], hi[sel]) != vol[sel]
+        fail["invariant"], fail["reach"] = _box_tests(grid.shape, inv, ctrl.winning, steps, lo, hi, vol, ok,
+                                                      safe, reach, lev)
         tmask = (ctrl.winning & (steps == 0)) | (loc.abstract_spec.target & inv)
         tsel = np.flatnonzero(tmask[s])
         fail["target"][tsel] = ~loc.spec.target.contains_ball(X[tsel], rho0)

@@ -244,3 +244,45 @@ def test_summed_area_counts_are_brute_force_counts(shape, rng):
     cube = mask.reshape(shape)
     want = [int(cube[tuple(slice(a, b + 1) for a, b in zip(l, h))].sum()) for l, h in zip(lo, hi)]
     assert got.tolist() == want
+
+
+@pytest.mark.parametrize("shape", [(37,), (19, 23), (7, 9, 11)])
+def test_box_tests_visit_cells_as_the_tables_count_them(shape, rng, monkeypatch):
+    """The reach and invariant box tests (``_box_tests``) by visiting every cell of every post box
+    (the compiled kernel) and by summed-area tables give the answers of a brute-force loop over the
+    boxes, on 1-, 2- and 3-D grids, boxes touching the borders, losing cells, pairs with no valid post."""
+    from abstraction import verification as V
+
+    S, P = int(np.prod(shape)), 500
+    dims = np.array(shape)
+    winning = rng.random(S) < 0.8
+    steps = np.where(winning, rng.integers(0, 6, S), -1).astype(np.int32)
+    inv = winning & (rng.random(S) < 0.9)
+    lo = rng.integers(0, dims, (P, len(shape)))
+    hi = np.minimum(dims - 1, lo + rng.integers(0, 4, (P, len(shape))))
+    lo[0], hi[0] = 0, dims - 1                         # the whole grid
+    ok = rng.random(P) < 0.9
+    lo, hi = np.where(ok[:, None], lo, 0), np.where(ok[:, None], hi, 0)
+    vol = np.prod(hi - lo + 1, axis=1)
+    safe, reach = rng.random(P) < 0.5, rng.random(P) < 0.7
+    lev = np.where(reach, rng.integers(1, 7, P), 0)
+    want_inv, want_reach = np.zeros(P, bool), np.zeros(P, bool)
+    w3, s3, i3 = winning.reshape(shape), steps.reshape(shape), inv.reshape(shape)
+    for p in range(P):
+        box = tuple(slice(a, b + 1) for a, b in zip(lo[p], hi[p]))
+        want_inv[p] = safe[p] and ok[p] and not i3[box].all()
+        want_reach[p] = reach[p] and ok[p] and not (w3[box] & (s3[box] >= 0) & (s3[box] < lev[p])).all()
+    assert want_inv.any() and want_reach.any() and not want_reach.all()
+    for direct in (np.inf, 0.0):                       # visit the cells / always the tables
+        monkeypatch.setattr(V, "DIRECT_BOX_CELLS", direct)
+        f_inv, f_reach = V._box_tests(shape, inv, winning, steps, lo, hi, vol, ok, safe, reach, lev)
+        assert f_inv.tolist() == want_inv.tolist() and f_reach.tolist() == want_reach.tolist()
+
+
+@pytest.mark.parametrize("direct", [np.inf, 0.0], ids=["cells", "tables"])
+def test_mutation_post_grown_fails_with_either_box_method(ctrls, monkeypatch, direct):
+    from abstraction import verification as V
+
+    monkeypatch.setattr(V, "DIRECT_BOX_CELLS", direct)
+    assert static_check(ctrls).ok
+    test_mutation_post_grown_into_losing_states_fails(ctrls)
