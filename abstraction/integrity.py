@@ -54,12 +54,25 @@ def meta_digest(meta: dict) -> str:
 
 def save_archive(path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
     """Write ``arrays`` and ``meta`` (plus a sha256 per array and one over everything) to a compressed
-    ``.npz``; returns the path numpy wrote (``.npz`` appended when missing)."""
+    ``.npz``; returns the path written (``.npz`` appended when missing, as numpy does).
+
+    The archive is what ``np.savez_compressed`` writes — one ``NAME.npy`` member per array, deflated,
+    read by ``np.load`` — but at zlib level 1 instead of its default 6, which numpy does not let one
+    choose: the 16 controllers of the heterogeneous benchmark (72 MB of arrays) took 0.73 s to write,
+    0.24–0.28 s this way, as 2.1 MB instead of 1.0 MB (boolean and step arrays compress well either way).
+    """
+    import zipfile
+
     path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(path.suffix + ".npz")
     meta = {**meta, "arrays_sha256": array_digests(arrays)}
     meta["sha256"] = meta_digest(meta)
-    np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
-    return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, a in {"meta": np.array(json.dumps(meta)), **arrays}.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:   # as numpy's own _savez
+                np.lib.format.write_array(fh, np.asanyarray(a), allow_pickle=False)
+    return path
 
 
 def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
