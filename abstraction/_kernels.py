@@ -619,13 +619,15 @@ def _thread_pointers_py(counts, final):
 thread_pointers = _kernel(_thread_pointers_py)
 
 
-def _box_extrema_py(key_max, key_min, strides, lo, hi, out_max, out_min):
+def _box_extrema_py(key_max, key_min, strides, lo, hi, out_max, out_min, idx):
     """Per pair p: the largest ``key_max`` and the smallest ``key_min`` over the cells of the index box
     ``lo[p] … hi[p]`` (inclusive, n-D; ``strides`` of the row-major grid), by visiting every cell.
     The static check's box tests (abstraction.verification: "every cell of the post is in the set")
-    as one pass, where summed-area tables needed one table of the whole grid per step level."""
+    as one pass, where summed-area tables needed one table of the whole grid per step level.
+    ``idx (n,)`` int64 scratch: the kernels allocate nothing (abstraction._native loads them without
+    numba's runtime; an allocating kernel fell back to numba's dispatcher, whose NRT then met the
+    loader's stub symbols in the same process and aborted it)."""
     P, n = lo.shape
-    idx = np.empty(n, np.int64)
     for p in range(P):
         for k in range(n):
             idx[k] = lo[p, k]

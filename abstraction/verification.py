@@ -336,7 +336,7 @@ def _box_tests(shape, inv, winning, steps, lo, hi, vol, ok, safe, reach, lev):
         key_min = np.ascontiguousarray(inv, bool).view(np.uint8)
         bmax, bmin = np.empty(lo.shape[0], np.int64), np.empty(lo.shape[0], np.int64)
         box_extrema(key_max, key_min, _strides(shape), np.ascontiguousarray(lo, np.int64),
-                    np.ascontiguousarray(hi, np.int64), bmax, bmin)
+                    np.ascontiguousarray(hi, np.int64), bmax, bmin, np.empty(len(shape), np.int64))
         return safe & ok & (bmin == 0), reach & ok & (bmax >= lev)
     f_inv = safe & ok & (_Table(inv, shape).count(lo, hi) != vol)
     f_reach = np.zeros(lo.shape[0], bool)

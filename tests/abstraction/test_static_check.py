@@ -286,3 +286,30 @@ def test_mutation_post_grown_fails_with_either_box_method(ctrls, monkeypatch, di
     monkeypatch.setattr(V, "DIRECT_BOX_CELLS", direct)
     assert static_check(ctrls).ok
     test_mutation_post_grown_into_losing_states_fails(ctrls)
+
+
+_CHECK_CHILD = """
+import sys
+from models import small_pair_controllers
+from abstraction.verification import static_check
+st = static_check(small_pair_controllers())
+print(st.ok, "numba" in sys.modules)
+"""
+
+
+def test_the_static_check_runs_without_numba_once_compiled(tmp_path):
+    """The box tests' kernel loads from the object-code cache like the others: a process that has
+    compiled it once never imports numba again (a kernel that allocates falls back to numba's
+    dispatcher, and numba's runtime beside the loader's stubs aborted the test process)."""
+    import os
+    import subprocess
+    import sys
+
+    here = os.path.dirname(__file__)
+    env = dict(os.environ, DBSYNTH_KERNEL_DIR=str(tmp_path),
+               PYTHONPATH=os.pathsep.join([os.path.abspath(os.path.join(here, "..", "..")), os.path.abspath(os.path.join(here, "..")),
+                                           os.environ.get("PYTHONPATH", "")]))
+    runs = [subprocess.run([sys.executable, "-c", _CHECK_CHILD], env=env, capture_output=True, text=True,
+                           timeout=600) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[-1].stderr
+    assert runs[0].stdout.split()[0] == "True" and runs[1].stdout.split() == ["True", "False"], runs[1].stdout
