@@ -306,9 +306,9 @@ def test_the_static_check_runs_without_numba_once_compiled(tmp_path):
     import sys
 
     here = os.path.dirname(__file__)
+    paths = [os.path.abspath(os.path.join(here, "..", "..")), os.path.abspath(os.path.join(here, ".."))]
     env = dict(os.environ, DBSYNTH_KERNEL_DIR=str(tmp_path),
-               PYTHONPATH=os.pathsep.join([os.path.abspath(os.path.join(here, "..", "..")), os.path.abspath(os.path.join(here, "..")),
-                                           os.environ.get("PYTHONPATH", "")]))
+               PYTHONPATH=os.pathsep.join([*paths, os.environ.get("PYTHONPATH", "")]))
     runs = [subprocess.run([sys.executable, "-c", _CHECK_CHILD], env=env, capture_output=True, text=True,
                            timeout=600) for _ in range(2)]
     assert all(r.returncode == 0 for r in runs), runs[-1].stderr
