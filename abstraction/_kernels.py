@@ -625,8 +625,9 @@ def _box_extrema_py(key_max, key_min, strides, lo, hi, out_max, out_min, idx):
     The static check's box tests (abstraction.verification: "every cell of the post is in the set")
     as one pass, where summed-area tables needed one table of the whole grid per step level.
     ``idx (n,)`` int64 scratch: the kernels allocate nothing (abstraction._native loads them without
-    numba's runtime; an allocating kernel fell back to numba's dispatcher, whose NRT then met the
-    loader's stub symbols in the same process and aborted it)."""
+    numba's runtime).  Allocating, this one was refused by the loader and ran on numba's dispatcher,
+    importing numba into a process that had loaded native kernels already; a later numba kernel there
+    died with "Fatal Python error: PyEval_SaveThread" (the test suite in a clean clone)."""
     P, n = lo.shape
     for p in range(P):
         for k in range(n):
