@@ -147,8 +147,15 @@ def _llvm():
             os.abort()
 
         _STATE["stubs"] = (gil_ensure, gil_release, dtor)   # keep the callbacks alive
-        for name, cb in zip(_STUBBED, _STATE["stubs"]):
-            ll.add_symbol(name, ctypes.cast(cb, ctypes.c_void_p).value)
+        if "numba" not in sys.modules:
+            # only for loading object files, which only a process without numba does (NativeKernel.
+            # __call__).  The symbol table is the process's, numba's too: registered after numba had
+            # registered its own helpers of these names, the stubs replaced them in every kernel numba
+            # compiled afterwards — the first nogil dispatch then died with "Fatal Python error:
+            # PyEval_SaveThread" (a kernel stored for the next process in the middle of a test session).
+            # A numba imported later registers its own over these; the kernels loaded before keep theirs.
+            for name, cb in zip(_STUBBED, _STATE["stubs"]):
+                ll.add_symbol(name, ctypes.cast(cb, ctypes.c_void_p).value)
         tm = ll.Target.from_default_triple().create_target_machine(
             cpu=ll.get_host_cpu_name(), features=ll.get_host_cpu_features().flatten(), codemodel="jitdefault")
         _STATE["llvm"] = (ll, tm)

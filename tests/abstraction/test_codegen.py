@@ -295,3 +295,37 @@ def test_compiling_a_kernel_is_announced(monkeypatch, tmp_path):
         kern(a, out)
     assert np.array_equal(out, 2 * a)
     assert seen and seen[0].startswith("compiling the twice kernel") and str(tmp_path) in seen[0]
+
+
+_STORE_THEN_NUMBA = textwrap.dedent("""
+    import numpy as np
+    import numba
+    import casadi as ca
+    from abstraction import _codegen as cg
+    from abstraction._kernels import box_extrema
+    numba.njit(lambda a: a + 1)(1)      # numba's helpers are in the process's symbol table
+    k = np.arange(12, dtype=np.int32)
+    a, b = np.empty(1, np.int64), np.empty(1, np.int64)
+    box_extrema(k, np.ones(12, np.uint8), np.array([4, 1]), np.zeros((1, 2), np.int64),
+                np.array([[2, 3]]), a, b, np.empty(2, np.int64))   # numba loaded: stored for the next process
+    x = ca.SX.sym("x", 2)
+    mod = cg.compile_function(ca.Function("f", [x], [ca.vertcat(ca.sin(x[0]), x[0] * x[1])]))
+    Z = np.random.default_rng(0).uniform(-1, 1, (500, 2))
+    out = np.empty((500, 2))
+    mod.rows(Z, out)                    # a nogil numba kernel compiled after the store
+    print(int(a[0]), int(b[0]), bool(np.allclose(out[:, 1], Z[:, 0] * Z[:, 1])))
+""")
+
+
+def test_a_kernel_stored_in_a_numba_process_leaves_numba_working(tmp_path):
+    """Storing a kernel's object file for the next process, in a process where numba is loaded, must
+    not replace numba's GIL helpers in the symbol table: numba's later nogil kernels then died with
+    "Fatal Python error: PyEval_SaveThread" (a clean clone's test session, 2026-12-15)."""
+    root = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+    env = dict(os.environ, DBSYNTH_KERNEL_DIR=str(tmp_path / "kernels"), NUMBA_CACHE_DIR=str(tmp_path / "numba"),
+               PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", _STORE_THEN_NUMBA], env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["11", "1", "True"], r.stdout
+    assert list((tmp_path / "kernels").glob("*.json"))        # the object file was stored
