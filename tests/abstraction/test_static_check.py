@@ -290,17 +290,27 @@ def test_mutation_post_grown_fails_with_either_box_method(ctrls, monkeypatch, di
 
 _CHECK_CHILD = """
 import sys
-from models import small_pair_controllers
-from abstraction.verification import static_check
-st = static_check(small_pair_controllers())
-print(st.ok, "numba" in sys.modules)
+import numpy as np
+from abstraction import verification as V
+V.DIRECT_BOX_CELLS = float("inf")      # the kernel, whatever the sizes
+shape, P = (9, 7), 50
+rng = np.random.default_rng(0)
+winning = rng.random(63) < 0.8
+steps = np.where(winning, rng.integers(0, 4, 63), -1).astype(np.int32)
+lo = rng.integers(0, 5, (P, 2))
+hi = lo + 2
+ones = np.ones(P, bool)
+vol = np.prod(hi - lo + 1, axis=1)
+f_inv, f_reach = V._box_tests(shape, winning, winning, steps, lo, hi, vol, ones, ones, ones, np.full(P, 3))
+print(int(f_inv.sum()) + int(f_reach.sum()) > 0, "numba" in sys.modules)
 """
 
 
 def test_the_static_check_runs_without_numba_once_compiled(tmp_path):
     """The box tests' kernel loads from the object-code cache like the others: a process that has
-    compiled it once never imports numba again (a kernel that allocates falls back to numba's
-    dispatcher, and numba's runtime beside the loader's stubs aborted the test process)."""
+    compiled it once (the first child, in a fresh kernel directory) never imports numba again (a
+    kernel that allocates falls back to numba's dispatcher, and numba loaded beside native kernels
+    aborted the test process)."""
     import os
     import subprocess
     import sys
