@@ -849,7 +849,7 @@ def _leave(rc: int) -> None:
     Why not ``sys.exit``: the interpreter's own shutdown then frees every object one by one and tears
     down every module — the abstractions, the controllers, the closed loop's traces.  From the summary
     line to the exit that took 0.55–0.73 s of a 16-subsystem ``--workers 2`` run (20 s in all), and
-    0.10–0.15 s this way.  This process is the supervisor's own child (:mod:`abstraction._launch`), so
+    0.13–0.17 s this way.  This process is the supervisor's own child (:mod:`abstraction._launch`), so
     none of that teardown is visible outside it.  What a normal exit does that matters still happens,
     in the interpreter's order (``Py_FinalizeEx``):
 
