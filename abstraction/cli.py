@@ -760,17 +760,13 @@ def _interrupt_once() -> None:
     """
     import signal
 
-    from .outdir import Interrupted
-
     _SIGNALS.update(raised=None, delivered=False, over=False)
 
     def handler(signum, _frame):
         if _SIGNALS["over"] or _SIGNALS["raised"] is not None or _SIGNALS["delivered"]:
             return
         _SIGNALS["raised"] = signum
-        if signum in (signal.SIGINT, signal.SIGUSR1):
-            raise KeyboardInterrupt
-        raise Interrupted(signum)
+        _raise_for(signum)
 
     handler.raises_interrupted = True   # abstraction.outdir keeps it while it stages the output
     for sig in (signal.SIGINT, signal.SIGUSR1, signal.SIGTERM, signal.SIGHUP):
@@ -783,11 +779,17 @@ def _interrupt_pending() -> None:
     signum = _SIGNALS["raised"]
     if signum is None or _SIGNALS["delivered"] or _SIGNALS["over"]:
         return
+    _SIGNALS["delivered"] = True   # once: this raise reaches the command's guard like any other
+    _raise_for(signum)
+
+
+def _raise_for(signum: int) -> None:
+    """The exception a signal becomes: KeyboardInterrupt for SIGINT and SIGUSR1 (the supervisor's
+    SIGINT), :class:`abstraction.outdir.Interrupted` for SIGTERM and SIGHUP."""
     import signal
 
     from .outdir import Interrupted
 
-    _SIGNALS["delivered"] = True   # once: this raise reaches the command's guard like any other
     if signum in (signal.SIGINT, signal.SIGUSR1):
         raise KeyboardInterrupt
     raise Interrupted(signum)
