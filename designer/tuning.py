@@ -251,7 +251,7 @@ class Design:
         forced = " (forced: growth-bound subsystems)" if ng and self.coupling == "robust" else ""
         return (f"design ({self.coupling} coupling{forced}): τ = {self.tau:.4g} {self.time_unit}{at}, {len(rows)} "
                 f"distinct abstractions, {tot:.3g} (state, input) "
-                f"pairs in all, largest {max(v['bytes'] for v in rows) / 2**20:.0f} MiB predicted{mix}"
+                f"pairs in all, largest {format_bytes(max(v['bytes'] for v in rows))} predicted{mix}"
                 + (f"; warning: {edge}" if edge else ""))
 
     def distinct_rows(self) -> list[int]:
