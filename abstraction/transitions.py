@@ -11,8 +11,28 @@ grid points within η (∞-norm) of an enclosure ``[c − r, c + r]`` of the tim
   "Cells the box touches" and "grid points within η of the box" are the same index range, so both
   relations share :func:`_index_box`.
 
-*Nonlinear enclosure (derived, sound).*  With the a-priori enclosure K ⊇ every trajectory piece of
-length τ from X' (K = X' ⊕ δ, δ ≥ τ·sup_K|f|, checked), the Metzler bound M (M_kk ≥ sup ∂f_k/∂x_k,
+*A-priori box (derived, sound).*  K = Π_k [lo_k − δ⁻_k, hi_k + δ⁺_k] ⊇ X' = Π_k [lo_k, hi_k] holds
+every trajectory piece of length ≤ τ that starts in X' (any û ∈ U, any measurable w(·) in W) when
+every margin is positive and exceeds what f can push across its face's slab:
+
+    δ⁺_k > τ·max(0, sup{f_k(x, û, w) : x ∈ K, x_k ≥ hi_k}),  δ⁻_k > τ·max(0, −inf{f_k : x ∈ K, x_k ≤ lo_k}).
+
+Proof: suppose x(·) from x(0) ∈ X' leaves K before τ, and let t* be the infimum of the times it is
+outside.  K is closed and x(0) lies in its interior (δ > 0), so 0 < t* < τ, x([0, t*]) ⊆ K and some
+face is reached at t*, say x_k(t*) = hi_k + δ⁺_k.  Let s be the last time in [0, t*] with
+x_k(s) ≤ hi_k (x_k(0) ≤ hi_k, continuity): x_k(s) = hi_k, and on [s, t*] the state is in the slab
+K ∩ {x_k ≥ hi_k}.  So δ⁺_k = ∫_s^{t*} f_k dt ≤ (t* − s)·max(0, sup_slab f_k) ≤ τ·max(0, sup_slab f_k),
+against the hypothesis.  (Until t* the solution stays in the compact K, so it exists that long.)
+The same argument from a start c with c_k ≤ hi_k, or with hi_k < c_k ≤ hi_k + δ⁺_k − h·sup_K|f_k|
+(then reaching the face takes longer than h), shows that a flow of length h from any c in
+Π_k [min(lo_k, K_lo,k + hF_k), max(hi_k, K_hi,k − hF_k)], F = sup_K|f|, stays in K: that box is where
+Euler centres may be.  The older uniform margin δ ≥ τ·sup_K|f| implies these conditions but has no
+solution for a stabilizing superlinear drift (−x³: sup_K|f| grows faster than δ); the slab
+conditions hold there with δ ≈ 0, since f_k ≤ 0 on the upper slab.  Found by iteration
+(:func:`_apriori_box`), with the inequalities themselves as the exit test.
+
+*Nonlinear enclosure (derived, sound).*  With the a-priori box K ⊇ every trajectory piece of
+length τ from X' (above), the Metzler bound M (M_kk ≥ sup ∂f_k/∂x_k,
 M_kl ≥ sup|∂f_k/∂x_l|) and G ≥ sup|∂f/∂w| on K×{û}×W, and D ≥ sup|(∂f/∂x) f| on K×{û}×{w_c}, Euler
 sub-steps of length h give, for the error e_j between any true trajectory and the Euler centre c_j,
 
@@ -40,7 +60,7 @@ import numpy as np
 from designer.bounds import BoundOptions, DomainError, enclose, interval_eval
 from designer.errors import UserError, format_bytes
 from designer.integrate import rk4
-from designer.model import ControlSystem
+from designer.model import ControlSystem, ModelError
 
 from .grid import Grid, SizeError
 
@@ -499,6 +519,67 @@ def _per_input_sup(fn: ca.Function, K_lo, K_hi, U, W_lo, W_hi, splits: int):
     return olo, ohi
 
 
+def _apriori_box(system: ControlSystem, fx: ca.Function, lower, upper, Ulo, Uhi, wl, wu, tau: float):
+    r"""The a-priori box of the module doc and sup |f| on it: ``(K_lo, K_hi, F)``, each ``(n,)``.
+
+    Margins δ± with δ > τ·max(0, ±sup f_k) on each face's slab, found by iteration: each step
+    overshoots by 25 %, so that it passes a fixed point in finitely many steps; the exit test is the
+    inequality itself, no tolerance."""
+    n = lower.size
+
+    def bound(lo, hi):
+        return enclose(fx, np.concatenate([lo, Ulo, wl]), np.concatenate([hi, Uhi, wu]),
+                       options=BoundOptions(splits=2, refine_rounds=2))
+
+    width = np.maximum(upper - lower, 0.0)
+    # δ must be > 0 on every face (the proof's contradiction needs it); 1e-9 of the box is nothing
+    floor = 1e-9 * np.maximum(width, np.maximum(np.abs(lower), np.abs(upper))) + 1e-300
+    ceiling = 1e6 * np.maximum(1.0, np.maximum(width, np.maximum(np.abs(lower), np.abs(upper))))
+    dlo, dhi = floor.copy(), floor.copy()
+    for _ in range(200):
+        Klo, Khi = lower - dlo, upper + dhi
+        need_lo, need_hi = np.empty(n), np.empty(n)
+        try:
+            for k in range(n):
+                # the slab K ∩ {x_k ≥ hi_k}: how fast may x_k grow there?
+                slo = Klo.copy()
+                slo[k] = upper[k]
+                _, fhi = bound(slo, Khi)
+                need_hi[k] = 1.01 * tau * max(0.0, fhi[k])
+                shi = Khi.copy()
+                shi[k] = lower[k]
+                flo, _ = bound(Klo, shi)
+                need_lo[k] = 1.01 * tau * max(0.0, -flo[k])
+            done = np.all(need_lo <= dlo) and np.all(need_hi <= dhi)
+            if done:
+                flo, fhi = bound(Klo, Khi)
+                F = np.maximum(np.abs(flo), np.abs(fhi))
+        except DomainError as exc:
+            # K is X' widened by the distance a trajectory may travel in τ: say so, and what helps —
+            # advice to shrink X' alone would not (K grows with τ·sup f wherever X' is)
+            raise DomainError(
+                f"system {system.name!r}: f is not defined on the a-priori enclosure of the τ-flow, X' widened "
+                f"by δ⁻ = [{', '.join(f'{d:.3g}' for d in dlo)}] below and δ⁺ = [{', '.join(f'{d:.3g}' for d in dhi)}] "
+                f"above (every state a trajectory from X' might reach within τ = {tau:.4g}; "
+                f"{str(exc).split(' — ')[0]}) — guard the expression where trajectories "
+                "cannot go (e.g. sqrt(fmax(h, 0)) for a level h ≥ 0), allow a smaller τ (TuningOptions.tau_range, "
+                "--tau lo:hi), or move X' away from where f is undefined",
+                operation=exc.operation, box=exc.box, proven=exc.proven) from None
+        if done:
+            if np.all(np.isfinite(F)):
+                return Klo, Khi, F
+            break
+        if not (np.all(np.isfinite(need_lo)) and np.all(np.isfinite(need_hi))):
+            break
+        dlo = np.maximum(dlo, 1.25 * need_lo)
+        dhi = np.maximum(dhi, 1.25 * need_hi)
+        if np.any(dlo > ceiling) or np.any(dhi > ceiling):
+            break   # the margin outgrows X' a million times over: f pushes outward faster than it grows
+    raise ModelError(f"system {system.name!r}: no a-priori enclosure of the τ-flow found at τ = {tau:.4g} (f pushes "
+                     "trajectories out of X' faster than any margin around it grows) — use a smaller τ (--tau) or "
+                     "a smaller X'")
+
+
 @dataclass(frozen=True, eq=False)
 class EulerSetup:
     r"""The input-independent-of-x part of the derived Euler enclosure (set up once per abstraction).
@@ -552,44 +633,11 @@ def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.nda
     F_all = ca.Function("enc", [z], [ca.vertcat(ca.vec(ca.densify(Jx)),
                                                  ca.vec(ca.densify(ca.jacobian(system.f, system.w))),
                                                  ca.densify(Jx @ system.f), system.f)])
-    # a-priori enclosure: K = X' ⊕ δ with δ ≥ τ·sup_K |f| contains every true trajectory piece of length
-    # ≤ τ that starts in X' (a trajectory leaving K would need more than τ to cross the margin δ).
-    # With F(δ) ≈ F₀ + Lδ the least such δ is τF₀/(1 − τL); plain iteration δ ← τF(δ) approaches it
-    # only geometrically, so each step overshoots by 25 %: the iterates then pass the fixed point in
-    # finitely many steps whenever 1.25·τL < 1, and the check below is exact (no tolerance).
+    # a-priori box K = [lo − δ⁻, hi + δ⁺] ⊇ every trajectory piece of length ≤ τ from X' (module doc,
+    # "A-priori box"): per face, only the slab a trajectory must cross to leave through it counts.
+    Klo, Khi, F = _apriori_box(system, ca.Function("fz", [z], [system.f]), lower, upper, U.min(0), U.max(0),
+                               wl, wu, tau)
     lo0, hi0 = lower, upper
-    Ulo, Uhi = U.min(0), U.max(0)
-    delta = np.zeros(n)
-    fx = ca.Function("fz", [z], [system.f])
-    for _ in range(200):
-        Klo, Khi = lo0 - delta, hi0 + delta
-        try:
-            flo, fhi = enclose(fx, np.concatenate([Klo, Ulo, wl]), np.concatenate([Khi, Uhi, wu]),
-                               options=BoundOptions(splits=2, refine_rounds=2))
-        except DomainError as exc:
-            # K is X' widened by the distance a trajectory may travel in τ: say so, and what helps —
-            # advice to shrink X' alone would not (K grows with τ·sup|f| wherever X' is)
-            raise DomainError(
-                f"system {system.name!r}: f is not defined on the a-priori enclosure of the τ-flow, X' widened "
-                f"by δ = [{', '.join(f'{d:.3g}' for d in delta)}] (every state a trajectory from X' might reach "
-                f"within τ = {tau:.4g}; {str(exc).split(' — ')[0]}) — guard the expression where trajectories "
-                "cannot go (e.g. sqrt(fmax(h, 0)) for a level h ≥ 0), allow a smaller τ (TuningOptions.tau_range, "
-                "--tau lo:hi), or move X' away from where f is undefined",
-                operation=exc.operation, box=exc.box, proven=exc.proven) from None
-        F = np.maximum(np.abs(flo), np.abs(fhi))
-        if not np.all(np.isfinite(F)):
-            break
-        need = 1.01 * tau * F
-        if np.all(need <= delta):
-            break
-        delta = np.maximum(delta, 1.25 * need)
-    else:
-        F = np.full(n, np.inf)
-    if not np.all(np.isfinite(F)) or not np.all(need <= delta):
-        from designer.model import ModelError
-
-        raise ModelError(f"system {system.name!r}: no a-priori enclosure of the τ-flow found at τ = {tau:.4g} (f "
-                         "grows too fast on X' enlarged by τ·sup|f|) — use a smaller τ (--tau) or a smaller X'")
     p = system.p
     olo, ohi = _per_input_sup(F_all, Klo, Khi, U, wl, wu, options.bound_splits)
     Jxl, Jxh = olo[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1), ohi[:, :n * n].reshape(-1, n, n).transpose(0, 2, 1)
@@ -598,8 +646,6 @@ def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.nda
     Jwh = ohi[:, n * n:n * n + n * p].reshape(Mi, p, n).transpose(0, 2, 1)
     Dl, Dh = olo[:, n * n + n * p:n * n + n * p + n], ohi[:, n * n + n * p:n * n + n * p + n]
     if not all(np.all(np.isfinite(a)) for a in (Jxl, Jxh, Jwl, Jwh, Dl, Dh)):
-        from designer.model import ModelError
-
         raise ModelError(f"system {system.name!r}: unbounded Jacobian on the a-priori enclosure of the τ-flow — "
                          "use a smaller τ or X'")
     Mz = np.maximum(np.abs(Jxl), np.abs(Jxh))
@@ -619,8 +665,10 @@ def euler_setup(system: ControlSystem, U: np.ndarray, wl: np.ndarray, wu: np.nda
     # Euler centres must stay where a true flow of length h from them remains inside K.  Along
     # translation-invariant axes f does not depend on the coordinate, so K is unbounded there (and
     # the slice's representative sits at index 0 — a bound there would wrongly depend on it).
-    Kin_lo = np.where(relative, -np.inf, Klo + h * F)
-    Kin_hi = np.where(relative, np.inf, Khi - h * F)
+    # Any point of X' qualifies (K holds its flows of length ≤ τ ≥ h); beyond X' along axis k, a flow
+    # of length h needs the room h·F_k to the face (module doc, "A-priori box", last step).
+    Kin_lo = np.where(relative, -np.inf, np.minimum(lo0, Klo + h * F))
+    Kin_hi = np.where(relative, np.inf, np.maximum(hi0, Khi - h * F))
     # In the bisimulation relation the δ-ISS certificate (computed on X') compares the real and the
     # abstract trajectory over the whole period, so the abstract centre's enclosure must stay in X'
     # too (⊕ h·F between sub-steps); pairs that leave it are not allowed.

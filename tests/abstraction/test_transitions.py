@@ -170,8 +170,104 @@ def test_model_undefined_on_the_widened_enclosure_names_that_box_and_the_fixes()
     tank = ControlSystem("tank", h, u, ca.SX(0, 1), -ca.sqrt(h) + u, ([0.5], [2.0]), ([0.0], [1.0]))
     states, inputs = Grid.from_box([0.5], [2.0], 0.05), Grid.from_box([0.0], [1.0], 0.25)
     with pytest.raises(DomainError, match=r"'tank': f is not defined on the a-priori enclosure of the τ-flow, X' "
-                                          r"widened by δ = .*sqrt\(fmax\(h, 0\)\).*smaller τ"):
+                                          r"widened by δ⁻ = .*sqrt\(fmax\(h, 0\)\).*smaller τ"):
         abstract(tank, states, inputs, tau=2.0, options=AbstractionOptions(relation="growth"))
     # at a short τ the enclosure stays where sqrt is defined
     ab = abstract(tank, states, inputs, tau=0.05, options=AbstractionOptions(relation="growth"))
     assert ab.valid.any()
+
+
+def _apriori_models():
+    """Three models the a-priori box must hold: a stabilizing cubic drift (the uniform margin
+    δ ≥ τ·sup_K|f| has no solution there), an unstable coupled 2-D drift that pushes out of X' through
+    every face, and a slow 3-D chain (τ long against nothing, margins tiny)."""
+    import casadi as ca
+
+    from designer import ControlSystem
+
+    x, u, w = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("w")
+    cubic = ControlSystem("cubic", x, u, w, -x - 0.2 * x**3 + 0.4 * ca.tanh(x) + u + 0.2 * w,
+                          ([-2.0], [2.0]), ([-2.0], [2.0]))
+    x, u, w = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("w")
+    unstable = ControlSystem("unstable", x, u, w,
+                             ca.vertcat(x[1] + 0.3 * ca.sin(x[0]) + 0.5 * w,
+                                        0.5 * x[0] + 0.2 * x[1] + 0.1 * x[0] ** 2 + u),
+                             ([-1.0, -1.0], [1.0, 1.0]), ([-0.5], [0.5]))
+    x, u, w = ca.SX.sym("x", 3), ca.SX.sym("u"), ca.SX.sym("w")
+    slow = ControlSystem("slow", x, u, w,
+                         ca.vertcat(-0.01 * x[0] + 0.005 * u, 0.01 * (x[0] - x[1]) - 1e-3 * x[1] ** 3,
+                                    0.02 * ca.tanh(x[1] - x[2]) + 0.01 * w),
+                         ([0.0, 0.0, 0.0], [10.0, 10.0, 10.0]), ([-1.0], [1.0]))
+    return [(cubic, ([-3.0], [3.0]), 0.15), (unstable, ([-1.0], [1.0]), 0.3), (slow, ([-2.0], [2.0]), 20.0)]
+
+
+def _escapes(system, starts, U, wl, wu, t_end, lo, hi, rng, steps=400):
+    """RK4 from ``starts`` with each row's input fixed and a bang-bang w(·) in [wl, wu] switching at
+    random steps; True per row whose trajectory leaves [lo, hi] at any step."""
+    k, h = starts.shape[0], t_end / steps
+    X = starts.copy()
+    out = np.zeros(k, bool)
+    switch = rng.random((steps, k)) < 8 / steps
+    W = np.where(rng.random((k, wl.size)) < 0.5, wl, wu)
+    f = system.fn_batch
+    for j in range(steps):
+        W = np.where(switch[j][:, None], wl + wu - W, W)
+        k1 = f(X, U, W)
+        k2 = f(X + 0.5 * h * k1, U, W)
+        k3 = f(X + 0.5 * h * k2, U, W)
+        X = X + (h / 6) * (k1 + 2 * k2 + 2 * k3 + f(X + h * k3, U, W))
+        out |= np.any((X < lo) | (X > hi), axis=1)
+    return out
+
+
+def _extreme_starts(lo, hi, U_lo, U_hi, rng, k):
+    """``k`` starts in [lo, hi] (a third on faces, corners included) with inputs at random or extreme."""
+    n = lo.size
+    X = lo + (hi - lo) * rng.random((k, n))
+    face = rng.integers(0, n, k)
+    side = rng.random(k) < 0.5
+    third = np.arange(k) < k // 3
+    X[third, face[third]] = np.where(side[third], hi[face[third]], lo[face[third]])
+    U = np.where(rng.random((k, U_lo.size)) < 0.5, U_lo, U_hi)
+    U[k // 2:] = U_lo + (U_hi - U_lo) * rng.random((k - k // 2, U_lo.size))
+    return X, U
+
+
+@pytest.mark.parametrize("case", [0, 1, 2], ids=["cubic", "unstable-2d", "slow-3d"])
+def test_apriori_box_holds_every_tau_trajectory_and_its_core_every_substep_flow(case, rng):
+    """Falsification of the module doc's "A-priori box": from starts in X' (faces and corners among
+    them), any input and bang-bang neighbours, no trajectory leaves K within τ; from starts in the
+    Euler centres' box, none leaves K within a sub-step h.  The same trajectories do leave a box with
+    the margins cut to a third where f pushes outward, so the check can fail."""
+    from abstraction.transitions import euler_setup
+
+    system, (wl, wu), tau = _apriori_models()[case]
+    wl, wu = np.asarray(wl), np.asarray(wu)
+    lower, upper = system.X.lower, system.X.upper
+    U_grid = np.stack(np.meshgrid(*[np.linspace(a, b, 5) for a, b in zip(system.U.lower, system.U.upper)],
+                                  indexing="ij"), -1).reshape(-1, system.m)
+    es = euler_setup(system, U_grid, wl, wu, tau, lower, upper, AbstractionOptions(), np.zeros(system.n, bool))
+    assert np.all(es.K_lo < lower) and np.all(es.K_hi > upper)
+    X, U = _extreme_starts(lower, upper, system.U.lower, system.U.upper, rng, 6000)
+    assert not _escapes(system, X, U, wl, wu, tau, es.K_lo, es.K_hi, rng).any()
+    Xc, Uc = _extreme_starts(es.Kin_lo, es.Kin_hi, system.U.lower, system.U.upper, rng, 6000)
+    assert not _escapes(system, Xc, Uc, wl, wu, es.h, es.K_lo, es.K_hi, rng, steps=40).any()
+    if case == 1:   # pushes out through every face: a third of the margins is too little
+        cut_lo, cut_hi = lower - (lower - es.K_lo) / 3, upper + (es.K_hi - upper) / 3
+        assert _escapes(system, X, U, wl, wu, tau, cut_lo, cut_hi, rng).mean() > 0.01
+    if case == 0:   # stabilizing: the margins are the positive floor, far below τ·sup|f|
+        assert np.all(es.K_hi - upper < 1e-6) and np.all(lower - es.K_lo < 1e-6) and np.all(tau * es.F > 0.5)
+
+
+def test_apriori_box_refused_when_trajectories_can_escape_every_box():
+    """ẋ = x² + 1 + u from X' = [0, 1] blows up before τ = 2 (at π/4 from x = 1): no box holds the
+    τ-flow, and the error says that — not that f is undefined somewhere."""
+    import casadi as ca
+
+    from designer import ControlSystem, ModelError
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = ControlSystem("blowup", x, u, ca.SX(0, 1), x**2 + 1 + u, ([0.0], [1.0]), ([0.0], [0.5]))
+    with pytest.raises(ModelError, match=r"'blowup': no a-priori enclosure of the τ-flow found at τ = 2 .*smaller τ"):
+        abstract(s, Grid.from_box([0.0], [1.0], 0.05), Grid.from_box([0.0], [0.5], 0.25), tau=2.0,
+                 options=AbstractionOptions(relation="growth"))
