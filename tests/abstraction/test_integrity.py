@@ -8,8 +8,8 @@ from abstraction.integrity import array_digests, save_archive
 
 
 def test_archive_is_the_same_bytes_whenever_it_is_written_and_numpy_reads_it(tmp_path, monkeypatch, rng):
-    """Two saves of the same arrays an hour apart are byte-identical (members carry zip's epoch as their time, not the clock), and
-    ``np.load`` returns the arrays and the recorded digests."""
+    """Two saves of the same arrays an hour apart are byte-identical (members carry zip's epoch as
+    their time, not the clock), and ``np.load`` returns the arrays and the recorded digests."""
     import time
 
     arrays = {"choice": rng.integers(0, 7, (300, 4), dtype=np.int16), "winning": rng.random(300) < 0.5}
