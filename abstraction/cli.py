@@ -597,7 +597,10 @@ def verify_cmd(out: Path = typer.Argument(..., help="directory written by `dbsyn
                                             "compare the controllers' keys and re-simulate the closed loop"),
                runs: Optional[int] = typer.Option(None, help="closed-loop runs with --rebuild (default: as many as "
                                                   "the run had)"),
-               seed: int = typer.Option(1, help="random seed (with --rebuild, >= 0)")) -> None:
+               seed: int = typer.Option(1, help="random seed of the re-simulation's starts (with --rebuild, "
+                                        ">= 0); the default 1 draws other starts than `dbsynth run`'s default "
+                                        "0, an independent sample — give the run's seed to reproduce its "
+                                        "figures")) -> None:
     """Check a saved output: file and array digests, model and design keys (< 1 s); --rebuild re-checks all."""
     _check_ranges(runs=(runs, 1), seed=(seed, 0))
     summary, rep, ctrls = _verify_integrity(out)
