@@ -44,7 +44,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["HAVE_NUMBA", "cache_dir", "generate_field_source", "compile_function", "compile_system",
-           "run_post", "UnsupportedForCodegen"]
+           "run_post", "rk4_rows", "UnsupportedForCodegen"]
 
 from ._native import NativeKernel, num_threads
 
@@ -336,6 +336,53 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
             + "\n".join(x for x in L if x) + "\n")
 
 
+def _rk4_rows_kernel(prog, n: int, m: int, p: int) -> str:
+    """``rk4_rows(X, U, W, h, steps, out)``: ``steps`` RK4 steps of length h from every row of ``X (k, n)``
+    under that row's ``U (k, m)`` and ``W (k, p)``, held constant, into ``out (k, n)`` (may be X).  The
+    arithmetic of :func:`designer.integrate.rk4_step`, in its order, with the state in registers
+    (the numpy form makes ~10 passes over k rows per stage); serial, GIL released, allocates nothing."""
+    I12 = " " * 12
+    us = [f"U[i, {j}]" for j in range(m)]
+    ws = [f"W[i, {j}]" for j in range(p)]
+
+    def call(out: str, arg: list[str]) -> list[str]:
+        return _emit(prog, arg + us + ws, _vec(out, n), I12)
+
+    X = _vec("c", n)
+    L = ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
+    L += [f"        c{d} = X[i, {d}]" for d in range(n)]
+    L.append("        for s in range(steps):")
+    L += call("k1_", X)
+    L += call("k2_", [f"c{d} + hh * k1_{d}" for d in range(n)])
+    L += call("k3_", [f"c{d} + hh * k2_{d}" for d in range(n)])
+    L += call("k4_", [f"c{d} + h * k3_{d}" for d in range(n)])
+    L += [f"{I12}c{d} = c{d} + h6 * (k1_{d} + 2.0 * k2_{d} + 2.0 * k3_{d} + k4_{d})" for d in range(n)]
+    L += [f"        out[i, {d}] = c{d}" for d in range(n)]
+    return "\n\n@numba.njit(**_JIT)\ndef rk4_rows(X, U, W, h, steps, out):\n" + "\n".join(x for x in L if x) + "\n"
+
+
+def rk4_rows(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int,
+             out: np.ndarray | None = None) -> np.ndarray:
+    """``kern.rk4_rows`` over the rows of ``X (k, n)`` (``U (k, m)``, ``W (k, p)``), split into contiguous
+    ranges over :func:`num_threads` threads; returns ``out`` (a new array unless given)."""
+    X = np.ascontiguousarray(X, float)
+    U = np.ascontiguousarray(np.broadcast_to(U, (X.shape[0], U.shape[-1])), float)
+    W = np.ascontiguousarray(np.broadcast_to(W, (X.shape[0], W.shape[-1])), float)
+    out = np.empty_like(X) if out is None else out
+    k = X.shape[0]
+    T = max(1, min(num_threads(), k // 4096))
+    if T == 1:
+        kern.rk4_rows(X, U, W, float(h), int(steps), out)
+        return out
+    from concurrent.futures import ThreadPoolExecutor
+
+    cuts = np.linspace(0, k, T + 1).astype(int)
+    with ThreadPoolExecutor(T) as pool:
+        list(pool.map(lambda ab: kern.rk4_rows(X[ab[0]:ab[1]], U[ab[0]:ab[1]], W[ab[0]:ab[1]], float(h), int(steps),
+                                               out[ab[0]:ab[1]]), zip(cuts[:-1], cuts[1:])))
+    return out
+
+
 def run_post(kern, n_slices: int, step: int, args: tuple, lo_arr, hi_arr, valid) -> None:
     """Run ``kern.post`` over all slices in calls of ``step`` slices, each call split over
     :func:`abstraction._native.num_threads` threads (the kernel releases the GIL; the ranges are
@@ -431,6 +478,7 @@ class _SystemKernels:
     def __init__(self, key: str, source: str):
         self.key, self.source = key, source
         self.post = NativeKernel(lambda: self.module.post, key, "post")
+        self.rk4_rows = NativeKernel(lambda: self.module.rk4_rows, key, "rk4_rows")
 
     @property
     def module(self):
@@ -464,7 +512,8 @@ def compile_system(system, kind: str):
         return None
     if n_out != n:
         raise ValueError(f"system {system.name!r}: f has {n_out} outputs, expected {n}")
-    source = _PRELUDE + "\n\n" + src + _rows_kernel(prog, n + m + p, n) + _post_kernel(prog, kind, n, m, p)
+    source = (_PRELUDE + "\n\n" + src + _rows_kernel(prog, n + m + p, n) + _post_kernel(prog, kind, n, m, p)
+              + _rk4_rows_kernel(prog, n, m, p))
     key = _key(system.structural_key(), kind, source)
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)

@@ -329,3 +329,40 @@ def test_a_kernel_stored_in_a_numba_process_leaves_numba_working(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["11", "1", "True"], r.stdout
     assert list((tmp_path / "kernels").glob("*.json"))        # the object file was stored
+
+
+@pytest.mark.parametrize("which", ["cubic-2d", "trig-coupled", "no-coupling-3d"])
+def test_fused_rk4_rows_equal_the_numpy_rk4(which, rng):
+    """The static check's fused RK4 (``rk4_rows``, its own kernel in the generated module) against
+    :func:`designer.integrate.rk4` with the numpy field: the same bits for a polynomial field, within
+    1e-13 for sin/tanh (the C library against numpy's loops), with and without a coupling input; the
+    kernel may write in place and runs over thread ranges."""
+    from designer.integrate import rk4
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    if which == "cubic-2d":
+        w = ca.SX.sym("w")
+        f = ca.vertcat(x[1], -x[0] - 0.5 * x[1] - 0.3 * x[0] ** 3 + u + 0.2 * w)
+    elif which == "trig-coupled":
+        w = ca.SX.sym("w", 2)
+        f = ca.vertcat(x[1] + 0.1 * ca.tanh(w[1]), -2 * ca.sin(x[0]) - 1.5 * x[1] + u + 0.2 * w[0])
+    else:
+        x, w = ca.SX.sym("x", 3), ca.SX(0, 1)
+        f = ca.vertcat(-x[0] + u, x[0] * x[2] - x[1], -x[2] + x[0] ** 2)
+    n = int(x.numel())
+    s = ControlSystem(which, x, u, w, f, ([-2.0] * n, [2.0] * n), ([-1.0], [1.0]))
+    kern = cg.compile_system(s, "rk4")
+    k = 20_000
+    X = rng.uniform(-2, 2, (k, s.n))
+    U = rng.uniform(-1, 1, (k, s.m))
+    W = rng.uniform(-1, 1, (k, s.p))
+    want = rk4(s.fn_batch, X, U, W, 0.3, 25)
+    got = cg.rk4_rows(kern, X, U, W, 0.3 / 25, 25)
+    if which == "trig-coupled":
+        assert np.max(np.abs(got - want)) < 1e-13
+    else:
+        assert np.array_equal(got, want)
+    Y = X.copy()
+    for _ in range(25):                     # step by step, in place: what the tube check does
+        cg.rk4_rows(kern, Y, U, W, 0.3 / 25, 1, out=Y)
+    assert np.max(np.abs(Y - want)) < 1e-12
