@@ -560,6 +560,8 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
     P = X.shape[0]
     clear = np.full(P, np.inf)
     run = _rk4_runner(sysm)
+    form = box_form(region)    # a box minus boxes: the same margins in one pass (box_margin), not the recursion
+    room = (lambda Y: box_margin(form, Y, 0.0)) if form is not None else (lambda Y: margin(region, Y))
     for a in range(0, P, chunk):
         sl = slice(a, a + chunk)
         k = X[sl].shape[0]
@@ -567,11 +569,11 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
         Us = np.tile(U[sl], (len(offs), 1))
         for w in wpts:
             Ws = np.broadcast_to(w, (starts.shape[0], p))
-            low = margin(region, starts)
+            low = room(starts)
             Y = starts
             for _ in range(steps):            # one RK4 step of τ/steps at a time: the margin after each
                 Y = run(Y, Us, Ws, tau / steps, 1)
-                np.minimum(low, margin(region, Y), out=low)
+                np.minimum(low, room(Y), out=low)
             per = low.reshape(len(offs), k).min(0)
             clear[sl] = np.minimum(clear[sl], per)
     fail = clear < 0
