@@ -620,7 +620,8 @@ def _verify_integrity(out: Path):
 
     t0 = time.perf_counter()
     if not out.is_dir():
-        raise CliError(f"{out}: no such directory — give the --out directory of a `dbsynth run`")
+        what = "is a file, not a directory" if out.exists() else "no such directory"
+        raise CliError(f"{out}: {what} — give the --out directory of a `dbsynth run`")
     if not (out / MARKER).is_file():
         raise CliError(f"{out}: not a dbsynth output (no {MARKER} marker) — run `dbsynth run --out {out}` first")
     man = check_manifest(out)

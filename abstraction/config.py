@@ -83,7 +83,17 @@ def _coerce(cls, name: str, value, where: str):
             return value
         if origin is typing.Literal and value in typing.get_args(a):
             return value
-    raise ConfigError(f"{where}{name} = {value!r}: expected {t}".replace("typing.", ""))
+    raise ConfigError(f"{where}{name} = {value!r}: expected {_type_name(t)}")
+
+
+def _type_name(t) -> str:
+    """``int`` → "an integer", ``tuple[float, float]`` → "tuple[float, float]": words, not a Python repr."""
+    words = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+    if t in words:
+        return words[t]
+    if typing.get_origin(t) is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(t))
+    return str(t).replace("typing.", "")
 
 
 def _fields(cls, skip=()) -> set[str]:
@@ -152,9 +162,14 @@ def load_config(path: Path) -> dict:
         raise ConfigError(f"--config {path}: 'tuning' and 'certify' must be tables ([tuning], [certify])")
     _unknown(path, [(RunOptions, raw, "", ("tuning", "certify")), (TuningOptions, tuning, "[tuning] ", ()),
                     (CertifyOptions, certify, "[certify] ", ("lyapunov", "bounds", "P"))])
-    return {"run": _make(RunOptions, raw, f"{path}: ", skip=("tuning", "certify")),
-            "tuning": _make(TuningOptions, tuning, f"{path}: [tuning] "),
-            "certify": _make(CertifyOptions, certify, f"{path}: [certify] ", skip=("lyapunov", "bounds", "P"))}
+    out = {"run": _make(RunOptions, raw, f"{path}: ", skip=("tuning", "certify")),
+           "tuning": _make(TuningOptions, tuning, f"{path}: [tuning] "),
+           "certify": _make(CertifyOptions, certify, f"{path}: [certify] ", skip=("lyapunov", "bounds", "P"))}
+    try:   # the options' own range checks on the file's values alone: an error names the file
+        build_options(out, run={}, tuning={})
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return out
 
 
 def build_options(config: dict | None, *, run: dict, tuning: dict, certify: dict | None = None):

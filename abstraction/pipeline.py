@@ -344,8 +344,9 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
         why = f"; the paper's coupling mode is out too: {grid_reason}"
     lower = (", or lower RunOptions.min_domain_fraction (--min-domain)" if options.min_domain_fraction > 0 else "")
     raise DesignInfeasible(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
-                           f"after {attempt} retries ({last_error}){why} — check that the dynamics can reach and "
-                           "hold the target from the safe set; enlarge the target/safe sets, allow more inputs "
+                           f"after {attempt} retries ({last_error}){why} — check that the dynamics can stay in the "
+                           "safe set (and reach the target, where the spec has one); enlarge the target/safe sets, "
+                           "allow more inputs "
                            f"(TuningOptions.max_inputs, --max-inputs){lower}")
 
 

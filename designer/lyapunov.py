@@ -58,8 +58,10 @@ class CertificateNotFound(UserError, RuntimeError):
         self.name = name
         self.best_lambda = best_lambda
         msg = (f"subsystem {name!r}: no quadratic δ-ISS certificate, best λ = {best_lambda:.4g} ≤ 0 — "
-               "the open loop is not incrementally stable on X' (stabilize it, or shrink X'/U' if the "
-               "Jacobian enclosure is too loose)")
+               "no quadratic V(x, x') = (x − x')ᵀP(x − x') proves the open loop incrementally stable on X' (the "
+               "LMIs at the Jacobian enclosure's vertices are infeasible; a non-quadratic one might exist): "
+               "stabilize it, shrink X'/U' if the Jacobian enclosure is too loose, or use the growth relation "
+               "(--relation auto)")
         super().__init__(msg + (f"; {detail}" if detail else ""))
 
 

@@ -92,8 +92,12 @@ class Box:
         return Box(np.concatenate([self.lower, other.lower]), np.concatenate([self.upper, other.upper]))
 
     def __repr__(self) -> str:
-        parts = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(self.lower, self.upper))
-        return f"Box({parts})"
+        # the constructor's own form (lower corner, upper corner): per-axis intervals read like Box(lo, hi)
+        # of another box
+        def vec(v) -> str:
+            return "[" + ", ".join(f"{a:g}" for a in v) + "]"
+
+        return f"Box({vec(self.lower)}, {vec(self.upper)})"
 
 
 GRID_TOL = 1e-9

@@ -902,7 +902,10 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     if not crow:
         objv = float(sum(sizes[net.names[rows[gi]]]["transitions"] for gi in grow))
         results[coupling] = ((tau, (objv,) + results[coupling][0][1][1:]), scan)
-    alternatives = {m: results[m][0][1][0] for m in results}
+    # per coupling mode, all subsystems' predicted transitions: the program's objective covers the certified
+    # ones; the growth rows' grids do not depend on the mode (robust coupling either way), so they add alike
+    growth_total = float(sum(sizes[net.names[rows[gi]]]["transitions"] for gi in grow)) if crow else 0.0
+    alternatives = {m: results[m][0][1][0] + growth_total for m in results}
     alternatives.update({m: reasons[m] for m in reasons})
     unit = getattr(net, "time_unit", "s")
     edge, at_cap = _edge(tau, scanned, src, given, unit)

@@ -218,6 +218,7 @@ def workdir(tmp_path, monkeypatch, real_output):
     (w / "badexec.toml").write_text("executor = 0\n")
     (w / "typos.toml").write_text("runz = 3\n[tuning]\nmax_input = 11\ncupling = 'robust'\n")
     (w / "badrel.toml").write_text("[certify]\nrelation = 'sometimes'\n")
+    (w / "negruns.toml").write_text("runs = -3\n")
     (w / "emptydir").mkdir()
     monkeypatch.chdir(w)
     monkeypatch.syspath_prepend(str(w))
@@ -260,7 +261,10 @@ CASES = [
     ("config-not-toml", ["run", "--config", "notes.txt", "--out", "new"], 2, "not valid TOML", "new"),
     ("config-unknown-key", ["run", "--config", "typo.toml", "--out", "new"], 2, "[tuning] max_input: unknown option",
      "new"),
-    ("config-wrong-type", ["run", "--config", "wrongtype.toml", "--out", "new"], 2, "runs = 'many': expected", "new"),
+    ("config-wrong-type", ["run", "--config", "wrongtype.toml", "--out", "new"], 2,
+     "runs = 'many': expected an integer", "new"),
+    ("config-out-of-range", ["run", "--config", "negruns.toml", "--out", "new"], 2,
+     "negruns.toml: RunOptions.runs must be >= 1, got -3", "new"),
     # issue 8 §8: every unknown key of the file in one line; --relation and its config key
     ("config-unknown-keys", ["run", "--config", "typos.toml", "--out", "new"], 2,
      "unknown options runz, [tuning] max_input, [tuning] cupling — valid keys are (top level: cache", "new"),
@@ -285,6 +289,7 @@ CASES = [
     ("verify-report-edited", ["verify", "t_report"], 2, "report.json: content differs", "t_report"),
     ("verify-not-output", ["verify", "mymodels"], 2, "not a dbsynth output", "mymodels"),
     ("verify-no-dir", ["verify", "nowhere"], 2, "no such directory", "nowhere"),
+    ("verify-a-file", ["verify", "notes.txt"], 2, "notes.txt: is a file, not a directory", "notes.txt"),
     ("verify-rebuild-tampered", ["verify", "t_all", "--rebuild"], 2, "array 'choice' does not match", "t_all"),
     # §4 the user's model
     ("model-raises", ["run", f"{M}:raises", "--out", "new"], 2, "raised ValueError in the model's own code: the pump "

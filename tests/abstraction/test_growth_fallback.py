@@ -91,6 +91,9 @@ def test_mixed_network_certified_and_growth(mixed_run):
     d = res.design
     assert d.coupling == "robust" and "forced" in d.status
     assert d.stats["alternatives"].keys() == {"robust"}
+    # the reported total counts the growth subsystem too (the program's objective covers "b" only)
+    assert d.stats["alternatives"]["robust"] > d.sizes["a"]["transitions"] > 0
+    assert d.stats["alternatives"]["robust"] > d.stats["objective_transitions"]
     cl = res.closed_loop
     assert cl.ok, cl.status
     assert cl.static.ok, cl.static.status
