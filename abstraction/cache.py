@@ -65,7 +65,9 @@ _CODE = ("abstraction.closedloop", "abstraction.transitions", "abstraction.synth
          "designer.integrate",
          # the other spec types (issue 9): their abstract problems, solvers, automata and the LTL translation
          "abstraction.specs", "abstraction.games", "abstraction._game_kernels", "abstraction.automata",
-         "designer.ltl", "abstraction._codegen")
+         "designer.ltl", "abstraction._codegen",
+         # the static check stored beside the result (LocalSolution.check): its verdict is the check's code's
+         "abstraction.verification")
 
 
 class CacheError(UserError, ValueError):
@@ -145,12 +147,13 @@ def _allowed_classes() -> dict:
     from .specs import GameProblem, GameSpec
     from .synthesis import Controller
     from .transitions import Abstraction
+    from .verification import SubsystemCheck
 
     # game specs (non-ReachAvoid) carry their problem: masks, tube masks, the automaton, the labels and
     # the stay/phase region (a designer.spec set, stored by its fields like everything else)
     return {c.__name__: c for c in (LocalSolution, Grid, Abstraction, AbstractSpec, GameSpec, GameProblem,
                                     Controller, GameController, Automaton, Labelling, BoxSet, Ellipsoid, Polytope,
-                                    Complement, Intersection, Union)}
+                                    Complement, Intersection, Union, SubsystemCheck)}
 
 
 class _Unencodable(TypeError):
@@ -296,8 +299,11 @@ class ResultCache:
         try:
             body = {f.name: _encode(getattr(loc, f.name), f.name, arrays, classes)
                     for f in dataclasses.fields(loc) if f.name not in ("spec", "controller", "stats", "check")}
-            # the static check (a Dask task's LocalSolution.check) is not an input-determined result of
-            # the key alone (it also depends on the check's own code): a hit is checked again
+            # the static check of the controlled pairs (LocalSolution.check, run in the task) is determined by
+            # the key's inputs and the check's code (abstraction.verification is in _CODE): a hit need not
+            # check again — on a user's nonlinear network it was 56 of a cached re-run's 69 s
+            if getattr(loc, "check", None) is not None:
+                body["check"] = _encode(loc.check, "check", arrays, classes)
             body["stats"] = _encode({k: v for k, v in loc.stats.items() if k not in ("cache", "check_s")}, "stats",
                                     arrays, classes)
             ctrl = _encode(loc.controller, "controller", arrays, classes)

@@ -228,6 +228,8 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
     if check_at is not None and domain_fraction(loc) >= check_at:
         from .verification import check_solution
 
+        if progress:
+            progress(f"static check {name} ({ctrl.domain_size} states)", k, n)
         tc = time.perf_counter()
         loc = replace(loc, check=check_solution(network, design, loc))
         loc.stats["check_s"] = time.perf_counter() - tc
@@ -250,10 +252,11 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
     None/'serial', a worker count, 'auto', a scheduler address or a ``distributed.Client``); the
     controllers are the same whichever runs them.  ``cache``: a :class:`abstraction.cache.ResultCache`
     or a directory (None: no cache); a hit skips the subsystem's abstraction and synthesis.  ``stats``
-    counts ``cache`` hits/misses and names the executor.  ``check_at``: on a Dask executor, each task
+    counts ``cache`` hits/misses and names the executor.  ``check_at``: each task (serial or Dask)
     also runs the static check of its subsystem when its winning domain covers at least this fraction
-    of its safe set (:func:`_solve_local`; the serial path leaves it to :func:`simulate`, which then
-    wastes no check on a design the pipeline retries).
+    of its safe set (:func:`_solve_local`), and the cache keeps it with the result: a cached re-run
+    does not check again (:func:`abstraction.verification.static_check` uses ``LocalSolution.check``).
+    A design the pipeline retries for another subsystem's small domain wastes the checks already done.
     """
     from .executor import Job, choose_executor
 
@@ -283,7 +286,7 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
     hits = len(by_group)
     ex = choose_executor(executor, jobs)
     if ex.in_process:
-        jobs = [Job(j.key, j.args[:3] + (None, progress, hits + k, len(rows)), j.memory, j.pairs)
+        jobs = [Job(j.key, j.args[:4] + (progress, hits + k, len(rows)), j.memory, j.pairs)
                 for k, j in enumerate(jobs)]
     elif progress and jobs:
         progress(f"{len(jobs)} abstraction + synthesis tasks on {ex.label}", 0, 0)

@@ -260,8 +260,8 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
                    check: bool = False) -> tuple[Certification, Design, NetworkControllers, list[str]]:
     """Certify, tune and synthesize, retrying with a smaller τ cap when a domain comes out too small.
 
-    ``check``: the closed loop's static check will follow — Dask tasks then run it beside the synthesis
-    (:func:`abstraction.closedloop.synthesize_network`'s ``check_at``).  An explicit worker count's
+    ``check``: the closed loop's static check will follow — each synthesis task then runs it too, so that
+    the cache keeps it (:func:`abstraction.closedloop.synthesize_network`'s ``check_at``).  An explicit worker count's
     LocalCluster starts in the background once the specs pass, while this process certifies and tunes."""
     from .executor import local_workers, prestart
 

@@ -387,8 +387,8 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
 def stage_times(res: RunResult) -> dict[str, float]:
     """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
     test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
-    inside it (``static_check_in_tasks_s`` instead when Dask tasks ran the checks beside the synthesis:
-    their seconds summed over tasks, spent inside ``synthesis_s``'s wall time).  A stage that did not
+    inside it (``static_check_in_tasks_s`` instead when the synthesis tasks ran the checks — serial or on
+    Dask; their seconds summed over tasks, spent inside ``synthesis_s``'s wall time; none for a cache hit).  A stage that did not
     run is left out."""
     t: dict[str, float] = {}
     cs = res.certification.stats
@@ -407,6 +407,6 @@ def stage_times(res: RunResult) -> dict[str, float]:
         t["simulation_s"] = float(cl.stats["seconds"]) - float(static)
         if not ran or len(ran) < len(res.controllers.distinct):
             t["static_check_s"] = float(static)       # (the part) run here
-    if ran:   # run by the Dask tasks beside the synthesis: their seconds summed (inside synthesis_s's wall)
+    if ran:   # run by the synthesis tasks: their seconds summed (inside synthesis_s's wall)
         t["static_check_in_tasks_s"] = float(sum(ran))
     return t

@@ -295,3 +295,28 @@ def test_info_and_clear_touch_only_entries_and_report_what_stays(filled, tmp_pat
     monkeypatch.setattr(ResultCache, "_discard", real)
     assert copy.clear() == 1 and copy.info()["entries"] == 0
     assert (mine / "entry.json").is_file() and (copy.root / "notes.txt").read_text() == "mine"
+
+
+def test_a_cached_static_check_is_not_run_again(tmp_path, monkeypatch):
+    """With ``check_at`` the task's static check is kept in the entry: a hit carries the same verdict and
+    figures, and ``static_check`` uses it instead of checking again (here: checking again would fail)."""
+    from abstraction import verification
+
+    net, design = designed(3)
+    store = ResultCache(tmp_path / "c")
+    first = synthesize_network(net, design, cache=store, check_at=0.0)
+    assert all(loc.check is not None and loc.check.ok for loc in first.distinct)
+    again = synthesize_network(net, design, cache=store, check_at=0.0)
+    assert again.stats["cache"]["hits"] == 3
+    for a, b in zip(first.distinct, again.distinct):
+        assert b.check is not None and b.check.to_dict() == a.check.to_dict()
+        assert (a.check.clearance is None) == (b.check.clearance is None)
+        if a.check.clearance is not None:
+            assert np.array_equal(a.check.clearance, b.check.clearance)
+
+    def no_second_check(*args, **kwargs):
+        raise AssertionError("the static check ran again on a cache hit")
+
+    monkeypatch.setattr(verification, "_check_local", no_second_check)
+    st = verification.static_check(again)
+    assert st.ok and st.pairs_checked == sum(loc.check.pairs_checked for loc in first.distinct)
