@@ -388,8 +388,8 @@ def stage_times(res: RunResult) -> dict[str, float]:
     """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
     test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
     inside it (``static_check_in_tasks_s`` instead when the synthesis tasks ran the checks — serial or on
-    Dask; their seconds summed over tasks, spent inside ``synthesis_s``'s wall time; none for a cache hit).  A stage that did not
-    run is left out."""
+    Dask; their seconds summed over tasks, spent inside ``synthesis_s``'s wall time; none for a cache
+    hit).  A stage that did not run is left out."""
     t: dict[str, float] = {}
     cs = res.certification.stats
     t["certify_s"] = float(cs.get("seconds", 0.0)) - float(cs.get("smallgain_seconds", 0.0))
