@@ -386,10 +386,11 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
 
 def stage_times(res: RunResult) -> dict[str, float]:
     """Seconds per stage from the results' own timers: certification (SDPs and bounds), the small-gain
-    test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check
-    inside it (``static_check_in_tasks_s`` instead when the synthesis tasks ran the checks — serial or on
-    Dask; their seconds summed over tasks, spent inside ``synthesis_s``'s wall time; none for a cache
-    hit).  A stage that did not run is left out."""
+    test, tuning, synthesis (abstractions and games), the closed-loop simulation and the static check.
+    The synthesis tasks run the static check of their own subsystem (so that the cache keeps it): on the
+    serial executor its seconds are moved from ``synthesis_s`` to ``static_check_s`` (stages in series);
+    on Dask they are ``static_check_in_tasks_s``, summed over tasks and spent inside ``synthesis_s``'s
+    wall time.  A cache hit checks nothing again.  A stage that did not run is left out."""
     t: dict[str, float] = {}
     cs = res.certification.stats
     t["certify_s"] = float(cs.get("seconds", 0.0)) - float(cs.get("smallgain_seconds", 0.0))
@@ -397,16 +398,18 @@ def stage_times(res: RunResult) -> dict[str, float]:
         t["small_gain_s"] = float(cs["smallgain_seconds"])
     if "seconds" in res.design.stats:
         t["tune_s"] = float(res.design.stats["seconds"])
+    ran: list[float] = []
+    serial = False
     if res.controllers is not None and "seconds" in res.controllers.stats:
-        t["synthesis_s"] = float(res.controllers.stats["seconds"])
+        ran = [loc.stats["check_s"] for loc in res.controllers.distinct if "check_s" in loc.stats]
+        serial = res.controllers.stats.get("executor", "serial") == "serial"
+        t["synthesis_s"] = float(res.controllers.stats["seconds"]) - (float(sum(ran)) if serial else 0.0)
     cl = res.closed_loop
-    ran = [] if res.controllers is None else [loc.stats["check_s"] for loc in res.controllers.distinct
-                                               if "check_s" in loc.stats]
     if cl is not None:
-        static = cl.stats.get("static_s") or 0.0
-        t["simulation_s"] = float(cl.stats["seconds"]) - float(static)
-        if not ran or len(ran) < len(res.controllers.distinct):
-            t["static_check_s"] = float(static)       # (the part) run here
-    if ran:   # run by the synthesis tasks: their seconds summed (inside synthesis_s's wall)
+        static = float(cl.stats.get("static_s") or 0.0)
+        t["simulation_s"] = float(cl.stats["seconds"]) - static
+        if serial or not ran or len(ran) < len(res.controllers.distinct):
+            t["static_check_s"] = static + (float(sum(ran)) if serial else 0.0)
+    if ran and not serial:   # run by the Dask tasks beside the synthesis: their seconds summed (inside synthesis_s)
         t["static_check_in_tasks_s"] = float(sum(ran))
     return t
