@@ -606,7 +606,8 @@ def verify_cmd(out: Path = typer.Argument(..., help="directory written by `dbsyn
     summary, rep, ctrls = _verify_integrity(out)
     typer.echo(summary)
     if rebuild:
-        res = _verify_rebuild(out, rep, ctrls, runs, seed)
+        with _Progress() as cb:   # a bar on a terminal, timestamped lines otherwise, as `run` has
+            res = _verify_rebuild(out, rep, ctrls, runs, seed, cb)
         typer.echo(res.status)
         if not res.ok:
             raise typer.Exit(code=1)
@@ -670,7 +671,7 @@ def _load_recorded_model(meta: dict):
     return load_model(model, meta["pairs"])
 
 
-def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
+def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int, progress=None):
     import numpy as np
 
     from abstraction.closedloop import simulate, synthesize_network
@@ -680,6 +681,8 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
 
     meta, d = rep["meta"], rep["design"]
     net = _load_recorded_model(meta)
+    if progress:
+        progress("certify", 0, 1)
     cert = certify(net, options=CertifyOptions(relation=meta.get("relation", "auto")))
     groups = _groups(cert)
     par = d["subsystems"]
@@ -693,11 +696,12 @@ def _verify_rebuild(out: Path, rep: dict, ctrls: dict, runs: int, seed: int):
     sizes = {n: {"pairs": 0} for n in net.names}
     design = Design(tuple(net.names), float(d["tau"]), eps, om, eta, eb.eta, groups, cert,
                     {n: "" for n in net.names}, sizes, [], d["coupling"], {})
-    loaded = synthesize_network(net, design, controllers=ctrls)
+    loaded = synthesize_network(net, design, controllers=ctrls, progress=progress)
     if runs is None:
         runs = meta.get("runs")   # as many closed-loop runs as the recorded run had
     # lock-step processes on this machine's cores: the closed loop's result does not depend on their count
-    return simulate(loaded, seed=seed, processes=os.cpu_count() or 1, **({} if runs is None else {"runs": int(runs)}))
+    return simulate(loaded, seed=seed, processes=os.cpu_count() or 1, progress=progress,
+                    **({} if runs is None else {"runs": int(runs)}))
 
 
 cache_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Inspect or empty the result cache.")
