@@ -284,6 +284,8 @@ class ResultCache:
                                  loc.allowed) if game is None else problem_key(loc.abstraction, game))
         if ctrl.key != expect or loc.name != name or ctrl.name != loc.abstraction.name:
             raise IntegrityError(f"controller key {ctrl.key} does not match the cached abstraction ({expect})")
+        if loc.check is not None:   # stored with these parts (their digests and keys checked above)
+            loc = loc.with_check(loc.check)
         loc.stats["cache"] = "hit"
         return loc
 
@@ -302,8 +304,8 @@ class ResultCache:
             # the static check of the controlled pairs (LocalSolution.check, run in the task) is determined by
             # the key's inputs and the check's code (abstraction.verification is in _CODE): a hit need not
             # check again — on a user's nonlinear network it was 56 of a cached re-run's 69 s
-            if getattr(loc, "check", None) is not None:
-                body["check"] = _encode(loc.check, "check", arrays, classes)
+            if loc.valid_check is not None:    # a check that vouches for these parts only
+                body["check"] = _encode(loc.valid_check, "check", arrays, classes)
             body["stats"] = _encode({k: v for k, v in loc.stats.items() if k not in ("cache", "check_s")}, "stats",
                                     arrays, classes)
             ctrl = _encode(loc.controller, "controller", arrays, classes)

@@ -85,9 +85,29 @@ class LocalSolution:
     controller: Controller
     epsilon: float
     stats: dict = field(default_factory=dict)
-    # the static check of its pairs when a Dask task ran it beside the synthesis (where the abstraction
-    # already is: shipping it back to a worker later would cost more than the check); never cached
+    # the static check of its pairs when the synthesis task ran it (where the abstraction already is;
+    # cached with the result); see valid_check
     check: SubsystemCheck | None = field(default=None, repr=False)
+
+    def with_check(self, check: SubsystemCheck) -> LocalSolution:
+        """This solution with ``check`` attached, vouching for exactly its present parts (grids,
+        abstraction, masks, abstract spec, controller): :attr:`valid_check`."""
+        loc = replace(self, check=check)
+        object.__setattr__(loc, "_checked_parts", loc._parts())
+        return loc
+
+    def _parts(self) -> tuple:
+        return (self.grid, self.inputs, self.abstraction, self.allowed, self.abstract_spec, self.controller)
+
+    @property
+    def valid_check(self) -> SubsystemCheck | None:
+        """``check`` if it was attached by :meth:`with_check` to these very parts, else None: a
+        ``dataclasses.replace`` of any of them (a mutation test, a user's edit) copies the field but
+        not the mark, and the static check then runs again instead of vouching for parts it never saw."""
+        parts = getattr(self, "_checked_parts", None)
+        if self.check is None or parts is None or any(a is not b for a, b in zip(parts, self._parts())):
+            return None
+        return self.check
 
     @property
     def relation(self) -> str:
@@ -231,7 +251,7 @@ def _solve_local(network: Network, design: Design, i: int, memory_budget: int, c
         if progress:
             progress(f"static check {name} ({ctrl.domain_size} states)", k, n)
         tc = time.perf_counter()
-        loc = replace(loc, check=check_solution(network, design, loc))
+        loc = loc.with_check(check_solution(network, design, loc))
         loc.stats["check_s"] = time.perf_counter() - tc
     return loc
 
@@ -294,8 +314,12 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
     def finished(job, loc: LocalSolution) -> None:
         i = job.args[0]
         spec = network.specs.get(loc.name)
+        checked = loc.check
         if loc.spec is not spec:  # came back from a worker: the network's own spec object, not a copy
             loc = replace(loc, spec=spec)
+        if checked is not None and (ex.in_process or loc.valid_check is None):
+            # the task checked exactly the parts it returned (whatever the transport did to the mark)
+            loc = loc.with_check(checked)
         loc.stats["cache"] = "miss" if store is not None else "off"
         by_group[int(design.groups[i])] = loc
         if store is not None:

@@ -934,7 +934,7 @@ def static_check(ctrls, *, chunk: int = CHUNK, max_tube_substeps: int = MAX_TUBE
     subs = []
     distinct = ctrls.distinct
     for k_, loc in enumerate(distinct):
-        done = getattr(loc, "check", None)
+        done = loc.valid_check if hasattr(loc, "valid_check") else None   # checked on these very parts
         if done is not None and max_tube_substeps == MAX_TUBE_SUBSTEPS:   # what the task ran with
             subs.append(done)
             continue

@@ -320,3 +320,22 @@ def test_a_cached_static_check_is_not_run_again(tmp_path, monkeypatch):
     monkeypatch.setattr(verification, "_check_local", no_second_check)
     st = verification.static_check(again)
     assert st.ok and st.pairs_checked == sum(loc.check.pairs_checked for loc in first.distinct)
+
+
+def test_a_check_does_not_vouch_for_replaced_parts(tmp_path):
+    """A solution whose abstraction or controller is replaced (``dataclasses.replace``) keeps the
+    ``check`` field but not its validity: ``static_check`` checks it again, and the cache does not
+    store the stale check."""
+    net, design = designed(3)
+    ctrls = synthesize_network(net, design, check_at=0.0)
+    loc = ctrls.distinct[0]
+    assert loc.valid_check is loc.check and loc.check is not None
+    for part in ("abstraction", "controller"):
+        other = dataclasses.replace(loc, **{part: dataclasses.replace(getattr(loc, part))})
+        assert other.check is loc.check and other.valid_check is None
+    respec = dataclasses.replace(loc, spec=loc.spec)       # not a checked part: still invalid (no mark)
+    assert respec.valid_check is None and respec.with_check(loc.check).valid_check is loc.check
+    store = ResultCache(tmp_path / "c")
+    stale = dataclasses.replace(loc, controller=dataclasses.replace(loc.controller))
+    assert store.save("0" * 64, stale) and "check" not in json.loads(
+        (store.path("0" * 64) / "entry.json").read_text())["local"]
