@@ -317,7 +317,7 @@ def synthesize_network(network: Network, design: Design, *, progress: Progress |
         checked = loc.check
         if loc.spec is not spec:  # came back from a worker: the network's own spec object, not a copy
             loc = replace(loc, spec=spec)
-        if checked is not None and (ex.in_process or loc.valid_check is None):
+        if checked is not None and loc.valid_check is None:
             # the task checked exactly the parts it returned (whatever the transport did to the mark)
             loc = loc.with_check(checked)
         loc.stats["cache"] = "miss" if store is not None else "off"
