@@ -364,22 +364,16 @@ def _rk4_rows_kernel(prog, n: int, m: int, p: int) -> str:
 def rk4_rows(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int,
              out: np.ndarray | None = None) -> np.ndarray:
     """``kern.rk4_rows`` over the rows of ``X (k, n)`` (``U (k, m)``, ``W (k, p)``), split into contiguous
-    ranges over :func:`num_threads` threads; returns ``out`` (a new array unless given)."""
+    ranges of ≥ 4096 rows over :func:`num_threads` threads; returns ``out`` (a new array unless given)."""
+    from ._affine_kernels import parallel_rows
+
     X = np.ascontiguousarray(X, float)
     U = np.ascontiguousarray(np.broadcast_to(U, (X.shape[0], U.shape[-1])), float)
     W = np.ascontiguousarray(np.broadcast_to(W, (X.shape[0], W.shape[-1])), float)
     out = np.empty_like(X) if out is None else out
     k = X.shape[0]
-    T = max(1, min(num_threads(), k // 4096))
-    if T == 1:
-        kern.rk4_rows(X, U, W, float(h), int(steps), out)
-        return out
-    from concurrent.futures import ThreadPoolExecutor
-
-    cuts = np.linspace(0, k, T + 1).astype(int)
-    with ThreadPoolExecutor(T) as pool:
-        list(pool.map(lambda ab: kern.rk4_rows(X[ab[0]:ab[1]], U[ab[0]:ab[1]], W[ab[0]:ab[1]], float(h), int(steps),
-                                               out[ab[0]:ab[1]]), zip(cuts[:-1], cuts[1:])))
+    parallel_rows(lambda a, b: kern.rk4_rows(X[a:b], U[a:b], W[a:b], float(h), int(steps), out[a:b]), k,
+                  max(1, min(num_threads(), k // 4096)))
     return out
 
 

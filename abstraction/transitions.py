@@ -527,58 +527,46 @@ def _apriori_box(system: ControlSystem, fx: ca.Function, lower, upper, Ulo, Uhi,
     inequality itself, no tolerance."""
     n = lower.size
 
-    def bound(lo, hi):
-        return enclose(fx, np.concatenate([lo, Ulo, wl]), np.concatenate([hi, Uhi, wu]),
-                       options=BoundOptions(splits=2, refine_rounds=2))
+    # the boxes bounded per step: the 2n face slabs — K ∩ {x_k ≥ hi_k} (row 2k: how fast may x_k grow
+    # there?), K ∩ {x_k ≤ lo_k} (row 2k + 1) — and K itself (the last row, for sup_K |f|)
+    ks = np.arange(n)
 
-    # one batched interval evaluation per step: the 2n face slabs and K itself, each cut into s^n
-    # sub-boxes (≤ 256); where it cannot prove f defined (it does not refine), `enclose` per box does
+    def boxes(Klo, Khi):
+        B_lo, B_hi = np.tile(Klo, (2 * n + 1, 1)), np.tile(Khi, (2 * n + 1, 1))
+        B_lo[2 * ks, ks] = upper
+        B_hi[2 * ks + 1, ks] = lower
+        return B_lo, B_hi                                                     # (2n + 1, n)
+
+    # one batched interval evaluation per step, each box cut into s^n sub-boxes (≤ 256); where it cannot
+    # prove f defined (it does not refine), `enclose` per box does
     s = max(1, min(4, int(256 ** (1 / max(n, 1)) + 1e-9)))
     cut = np.linspace(0.0, 1.0, s + 1)
     sub = np.stack(np.meshgrid(*[np.arange(s)] * n, indexing="ij"), -1).reshape(-1, n)   # (s^n, n)
     rest_lo, rest_hi = np.concatenate([Ulo, wl]), np.concatenate([Uhi, wu])
 
-    def batched(Klo, Khi):
-        """(need_lo, need_hi, F) from one interval evaluation over the slabs and K."""
-        boxes_lo, boxes_hi = [], []
-        for k in range(n):
-            for face in (1, -1):
-                blo, bhi = Klo.copy(), Khi.copy()
-                if face > 0:
-                    blo[k] = upper[k]
-                else:
-                    bhi[k] = lower[k]
-                boxes_lo.append(blo)
-                boxes_hi.append(bhi)
-        boxes_lo.append(Klo)
-        boxes_hi.append(Khi)
-        B_lo, B_hi = np.array(boxes_lo), np.array(boxes_hi)                   # (2n + 1, n)
+    def batched(B_lo, B_hi):
         span = B_hi - B_lo
         lo_s = B_lo[:, None, :] + span[:, None, :] * cut[sub]                 # (2n + 1, s^n, n)
         hi_s = np.where(sub == s - 1, B_hi[:, None, :], B_lo[:, None, :] + span[:, None, :] * cut[sub + 1])
         m = lo_s.shape[0] * lo_s.shape[1]
         flo, fhi = interval_eval(fx, np.hstack([lo_s.reshape(m, n), np.broadcast_to(rest_lo, (m, rest_lo.size))]),
                                  np.hstack([hi_s.reshape(m, n), np.broadcast_to(rest_hi, (m, rest_hi.size))]))
-        flo = flo.reshape(2 * n + 1, -1, n).min(1)
-        fhi = fhi.reshape(2 * n + 1, -1, n).max(1)
-        ks = np.arange(n)
-        need_hi = 1.01 * tau * np.maximum(0.0, fhi[2 * ks, ks])
-        need_lo = 1.01 * tau * np.maximum(0.0, -flo[2 * ks + 1, ks])
-        return need_lo, need_hi, np.maximum(np.abs(flo[-1]), np.abs(fhi[-1]))
+        return flo.reshape(2 * n + 1, -1, n).min(1), fhi.reshape(2 * n + 1, -1, n).max(1)
 
-    def refined(Klo, Khi):
-        """The same from `enclose` per slab (refines where definedness is not yet proven)."""
-        need_lo, need_hi = np.empty(n), np.empty(n)
-        for k in range(n):
-            # the slab K ∩ {x_k ≥ hi_k}: how fast may x_k grow there?
-            slo = Klo.copy()
-            slo[k] = upper[k]
-            need_hi[k] = 1.01 * tau * max(0.0, bound(slo, Khi)[1][k])
-            shi = Khi.copy()
-            shi[k] = lower[k]
-            need_lo[k] = 1.01 * tau * max(0.0, -bound(Klo, shi)[0][k])
-        flo, fhi = bound(Klo, Khi)
-        return need_lo, need_hi, np.maximum(np.abs(flo), np.abs(fhi))
+    def refined(B_lo, B_hi):
+        out = [enclose(fx, np.concatenate([a, rest_lo]), np.concatenate([b, rest_hi]),
+                       options=BoundOptions(splits=2, refine_rounds=2)) for a, b in zip(B_lo, B_hi)]
+        return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+    def needs(Klo, Khi):
+        """(need_lo, need_hi, F): 1.01·τ·max(0, ∓f_k) on the slabs, and sup_K |f|."""
+        B_lo, B_hi = boxes(Klo, Khi)
+        try:
+            flo, fhi = batched(B_lo, B_hi)
+        except DomainError:
+            flo, fhi = refined(B_lo, B_hi)
+        return (1.01 * tau * np.maximum(0.0, -flo[2 * ks + 1, ks]), 1.01 * tau * np.maximum(0.0, fhi[2 * ks, ks]),
+                np.maximum(np.abs(flo[-1]), np.abs(fhi[-1])))
 
     width = np.maximum(upper - lower, 0.0)
     # δ must be > 0 on every face (the proof's contradiction needs it); 1e-9 of the box is nothing
@@ -588,10 +576,7 @@ def _apriori_box(system: ControlSystem, fx: ca.Function, lower, upper, Ulo, Uhi,
     for _ in range(200):
         Klo, Khi = lower - dlo, upper + dhi
         try:
-            try:
-                need_lo, need_hi, F = batched(Klo, Khi)
-            except DomainError:
-                need_lo, need_hi, F = refined(Klo, Khi)
+            need_lo, need_hi, F = needs(Klo, Khi)
         except DomainError as exc:
             # K is X' widened by the distance a trajectory may travel in τ: say so, and what helps —
             # advice to shrink X' alone would not (K grows with τ·sup f wherever X' is)

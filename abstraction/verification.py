@@ -505,12 +505,7 @@ def _rk4_runner(sysm):
     if kern is None:
         return lambda X, U, W, tau, steps: rk4(sysm.fn_batch, X, U, W, tau, steps)
 
-    def run(X, U, W, tau, steps):
-        k = X.shape[0]
-        W = np.zeros((k, 0)) if sysm.p == 0 else W
-        return rk4_rows(kern, X, U, W, tau / steps, steps)
-
-    return run
+    return lambda X, U, W, tau, steps: rk4_rows(kern, X, U, W, tau / steps, steps)
 
 
 def _sampled_posts(sysm, grid: Grid, growth: bool, X, U, wbox, tau):
@@ -568,7 +563,8 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
         starts = np.concatenate([X[sl] + o for o in offs])                     # (k·(2n+1), n)
         Us = np.tile(U[sl], (len(offs), 1))
         for w in wpts:
-            Ws = np.broadcast_to(w, (starts.shape[0], p))
+            # contiguous once, not copied by each of the steps' kernel calls
+            Ws = np.ascontiguousarray(np.broadcast_to(w, (starts.shape[0], p)), float)
             low = room(starts)
             Y = starts
             for _ in range(steps):            # one RK4 step of τ/steps at a time: the margin after each
