@@ -18,7 +18,12 @@ from numpy's SIMD loops there; they can differ in the last bit, which moves a bo
 ``(c ± r ± η − first)/spacing`` lies within ~1e−15 of the ±1e−9 tie threshold — and then either
 box is sound (the threshold itself is a tolerance).
 
-*Cache.*  The source is hashed from the model's structural key, the kernel kind and the source itself.
+*Constants are parameters.*  Every constant of f except a power's exponent is read from a vector
+``K`` passed to the kernel (:func:`_lift_constants`), so the source depends on the expression graph
+alone: the subsystems of a heterogeneous network that differ only in their coefficients share one
+compiled kernel instead of compiling one each (7 s per kernel on the 2-core machine).
+
+*Cache.*  The source is hashed with the kernel kind and the generator version.
 The post kernel is called through :class:`abstraction._native.NativeKernel`: its machine code is kept
 in ``$DBSYNTH_CACHE_DIR`` (default ``~/.cache/dbsynth/kernels``) as a shared library / object file, so a
 later process loads it without importing numba (whose import and first dispatch cost 3× the DC-DC work
@@ -52,7 +57,7 @@ from ._native import NativeKernel, num_threads
 # (abstraction._native)
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
-_GENERATOR_VERSION = "2"
+_GENERATOR_VERSION = "3"
 _OP_NAMES = {getattr(ca, k): k[3:].lower() for k in dir(ca) if k.startswith("OP_")}
 _WARNED: set[str] = set()
 _LOADED: dict[str, object] = {}
@@ -155,50 +160,105 @@ def _const(v: float) -> str:
 
 
 def _field_program(fn: ca.Function):
-    """``(program, n_in, n_out)``: the SX instruction list of ``fn`` (one input, one output) as
-    ``(kind, out_slot, payload…)`` tuples; raises :class:`UnsupportedForCodegen` naming the op."""
+    """``(program, n_in, n_out)``: the SX instruction list of ``fn`` (one input, one output) in SSA form
+    — every value its own local ``t<k>``, numbered in order of definition — as ``("i", k, input)``,
+    ``("e", k, template, operands)`` and ``("o", row, operand)`` tuples, an operand being ``("t", k)``
+    or a constant ``("c", value, is_exponent)`` inlined at its use; raises
+    :class:`UnsupportedForCodegen` naming the op.
+
+    Why SSA and constants at their uses: CasADi's work slots and its shared constant nodes (one node
+    for every 0.5 of a model) depend on the coefficients' values; so would a source printed from them.
+    Here the source depends on the operations alone, and :func:`_lift_constants` can make every
+    coefficient a parameter."""
     if fn.n_in() != 1 or fn.n_out() != 1:
         raise ValueError("the code generator expects one input and one output")
     if not fn.is_a("SXFunction"):
         fn = fn.expand()
     sp = fn.sparsity_out(0)
     rows = np.array(sp.row()) + np.repeat(np.arange(sp.size2()), np.diff(sp.colind())) * sp.size1()
-    prog = []
+    prog: list = []
+    slot: dict[int, tuple] = {}        # CasADi work slot -> the operand it holds now
+    count = 0
     for k in range(fn.n_instructions()):
         op = fn.instruction_id(k)
         i_in, i_out = fn.instruction_input(k), fn.instruction_output(k)
         if op == ca.OP_CONST:
-            prog.append(("c", i_out[0], _const(fn.instruction_constant(k))))
-        elif op == ca.OP_INPUT:
-            prog.append(("i", i_out[0], i_in[1]))
+            slot[i_out[0]] = ("c", float(fn.instruction_constant(k)), False)
         elif op == ca.OP_OUTPUT:
-            prog.append(("o", int(rows[i_out[1]]), i_in[0]))
-        elif op in _UNARY:
-            prog.append(("e", i_out[0], _UNARY[op].format(f"t{i_in[0]}")))
-        elif op in _BINARY:
-            prog.append(("e", i_out[0], _BINARY[op].format(f"t{i_in[0]}", f"t{i_in[1]}")))
+            prog.append(("o", int(rows[i_out[1]]), slot[i_in[0]]))
+        elif op == ca.OP_INPUT or op in _UNARY or op in _BINARY:
+            if op == ca.OP_INPUT:
+                prog.append(("i", count, i_in[1]))
+            else:
+                ops = [slot[i_in[0]]] if op in _UNARY else [slot[i_in[0]], slot[i_in[1]]]
+                if op in (ca.OP_POW, ca.OP_CONSTPOW) and ops[1][0] == "c":
+                    # an exponent stays a literal: x ** 3.0 is the model's structure, and LLVM turns
+                    # pow(x, 2.0) into x * x only for a literal (as np.power does)
+                    ops[1] = ("c", ops[1][1], True)
+                prog.append(("e", count, _UNARY[op] if op in _UNARY else _BINARY[op], ops))
+            slot[i_out[0]] = ("t", count)
+            count += 1
         else:
             raise UnsupportedForCodegen(_OP_NAMES.get(op, f"#{op}"))
     return prog, fn.nnz_in(0), fn.numel_out(0)
 
 
+def _lift_constants(prog) -> tuple[list, np.ndarray]:
+    """``(program, K)``: the program with every constant but the exponents read from the parameter
+    vector ``K`` (operand ``("p", j)``: the local ``kc<j>`` holds ``K[j]``, one per use), and K itself.
+
+    Why: a heterogeneous network's subsystems are mostly one model with other coefficients (rooms with
+    other walls, pendulums with other masses).  With the coefficients as literals each distinct
+    subsystem generated its own source and numba compiled it anew — 7 s per kernel, ≈ 14 s per
+    subsystem on the 2-core machine, hours for 10³ subsystems.  As parameters, the source depends on
+    the operations only, and one compiled kernel serves every subsystem of that shape.  The arithmetic
+    is unchanged: the same doubles enter the same operations in the same order (without fast-math,
+    LLVM folds a literal only where the result is exact, e.g. x·2 = x + x)."""
+    K: list[float] = []
+
+    def lift(o):
+        if o[0] == "c" and not o[2]:
+            K.append(o[1])
+            return ("p", len(K) - 1)
+        return o
+
+    out = []
+    for ins in prog:
+        if ins[0] == "e":
+            out.append(("e", ins[1], ins[2], [lift(o) for o in ins[3]]))
+        elif ins[0] == "o":
+            out.append(("o", ins[1], lift(ins[2])))
+        else:
+            out.append(ins)
+    return out, np.ascontiguousarray(K, float)
+
+
+def _unpack_constants(nk: int, indent: str = "    ") -> list[str]:
+    """The kernel's first statements: the parameters as locals (loaded once, kept in registers)."""
+    return [f"{indent}kc{j} = K[{j}]" for j in range(nk)]
+
+
+def _operand(o) -> str:
+    if o[0] == "t":
+        return f"t{o[1]}"
+    if o[0] == "p":
+        return f"kc{o[1]}"
+    return f"({_const(o[1])})"     # parenthesized: -2.0 ** t would be -(2.0 ** t)
+
+
 def _emit(prog, args: list[str], outs: list[str], indent: str) -> list[str]:
     """The field's statements, inlined: input j is the expression ``args[j]`` (evaluated once, as
-    the numpy engine evaluates its argument array once), output row k is assigned to ``outs[k]``.
-    Work slots are locals ``t<slot>``; an output is copied when it is produced (CasADi reuses slots)."""
+    the numpy engine evaluates its argument array once), output row k is assigned to ``outs[k]``."""
     lines = []
     done = set()
     for ins in prog:
-        kind, slot, pay = ins
-        if kind == "c":
-            lines.append(f"t{slot} = {pay}")
-        elif kind == "i":
-            lines.append(f"t{slot} = {args[pay]}")
-        elif kind == "o":
-            lines.append(f"{outs[slot]} = t{pay}")
-            done.add(slot)
+        if ins[0] == "i":
+            lines.append(f"t{ins[1]} = {args[ins[2]]}")
+        elif ins[0] == "o":
+            lines.append(f"{outs[ins[1]]} = {_operand(ins[2])}")
+            done.add(ins[1])
         else:
-            lines.append(f"t{slot} = {pay}")
+            lines.append(f"t{ins[1]} = " + ins[2].format(*map(_operand, ins[3])))
     lines += [f"{outs[k]} = 0.0" for k in range(len(outs)) if k not in done]  # structural zeros
     return [indent + line for line in lines]
 
@@ -217,15 +277,18 @@ def generate_field_source(fn: ca.Function, arg_names: list[str], name: str = "vf
     return "\n".join(src) + "\n", n_out
 
 
-def _rows_kernel(prog, n_in: int, n_out: int) -> str:
-    """``rows(Z, out)``: the field on every row of ``Z`` (for tests and point-wise use)."""
+def _rows_kernel(prog, n_in: int, n_out: int, nk: int | None = None) -> str:
+    """``rows(Z, out)``: the field on every row of ``Z`` (for tests and point-wise use); with ``nk``
+    (a program from :func:`_lift_constants`) ``rows(K, Z, out)``."""
     body = "\n".join(_emit(prog, [f"Z[i, {j}]" for j in range(n_in)], [f"out[i, {k}]" for k in range(n_out)],
                            " " * 8))
+    head = "def rows(Z, out):" if nk is None else "def rows(K, Z, out):"
+    unpack = "".join(line + "\n" for line in _unpack_constants(nk or 0))
     return f'''
 
 @numba.njit(parallel=True, **_JIT)
-def rows(Z, out):
-    for i in numba.prange(Z.shape[0]):
+{head}
+{unpack}    for i in numba.prange(Z.shape[0]):
 {body}
 '''
 
@@ -237,8 +300,9 @@ def _vec(prefix: str, n: int) -> list[str]:
 _BLOCK = 128
 
 
-def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
-    """The fused post kernel over the slices ``s0 … s0 + count − 1`` (all inputs of each).
+def _post_kernel(prog, kind: str, n: int, m: int, p: int, nk: int) -> str:
+    """The fused post kernel over the slices ``s0 … s0 + count − 1`` (all inputs of each); ``K``: the
+    ``nk`` constants of the program (:func:`_lift_constants`).
 
     The source point of slice s is ``first + spacing·multi`` with ``multi`` the C-order unravel of s
     over ``shp1`` (the grid shape with 1 on translation-invariant axes: those indices are 0, as in
@@ -265,7 +329,7 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
 
     # hF per axis as scalars: ``h * F`` on the array would allocate (the kernel must not: it runs
     # without numba's runtime, and abstraction._native refuses an object that allocates)
-    L = ["    M = U.shape[0]", "    hh = 0.5 * h", "    h6 = h / 6"]
+    L = _unpack_constants(nk) + ["    M = U.shape[0]", "    hh = 0.5 * h", "    h6 = h / 6"]
     if kind == "euler":
         L += [f"    hF{d} = h * F[{d}]" for d in range(n)]
     L += [
@@ -327,17 +391,17 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int) -> str:
         L.append(f"                lo_out[blk + i, j, {d}] = min(max(lo, imin), imax)")
         L.append(f"                hi_out[blk + i, j, {d}] = min(max(hi, imin), imax)")
     if kind == "rk4":
-        head = ("def post(s0, count, shp1, first, spacing, eta, U, wc, h, steps, ru, rel, imin, imax, "
+        head = ("def post(K, s0, count, shp1, first, spacing, eta, U, wc, h, steps, ru, rel, imin, imax, "
                 "lo_out, hi_out, ok_out, C, MI, OK):")
     else:
-        head = ("def post(s0, count, shp1, first, spacing, eta, U, wc, h, steps, radii, F, Kin_lo, Kin_hi, "
+        head = ("def post(K, s0, count, shp1, first, spacing, eta, U, wc, h, steps, radii, F, Kin_lo, Kin_hi, "
                 "X_lo, X_hi, bisim, rel, imin, imax, lo_out, hi_out, ok_out, C, MI, OK):")
     return (f"\nNDIM = {n}\nTOL = 1e-9\nBLOCK = {_BLOCK}\n\n\n@numba.njit(**_JIT)\n{head}\n"
             + "\n".join(x for x in L if x) + "\n")
 
 
-def _rk4_rows_kernel(prog, n: int, m: int, p: int) -> str:
-    """``rk4_rows(X, U, W, h, steps, out)``: ``steps`` RK4 steps of length h from every row of ``X (k, n)``
+def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
+    """``rk4_rows(K, X, U, W, h, steps, out)`` (``K``: the program's constants): ``steps`` RK4 steps of length h from every row of ``X (k, n)``
     under that row's ``U (k, m)`` and ``W (k, p)``, held constant, into ``out (k, n)`` (may be X).  The
     arithmetic of :func:`designer.integrate.rk4_step`, in its order, with the state in registers
     (the numpy form makes ~10 passes over k rows per stage); serial, GIL released, allocates nothing."""
@@ -349,7 +413,7 @@ def _rk4_rows_kernel(prog, n: int, m: int, p: int) -> str:
         return _emit(prog, arg + us + ws, _vec(out, n), I12)
 
     X = _vec("c", n)
-    L = ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
+    L = _unpack_constants(nk) + ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
     L += [f"        c{d} = X[i, {d}]" for d in range(n)]
     L.append("        for s in range(steps):")
     L += call("k1_", X)
@@ -358,7 +422,7 @@ def _rk4_rows_kernel(prog, n: int, m: int, p: int) -> str:
     L += call("k4_", [f"c{d} + h * k3_{d}" for d in range(n)])
     L += [f"{I12}c{d} = c{d} + h6 * (k1_{d} + 2.0 * k2_{d} + 2.0 * k3_{d} + k4_{d})" for d in range(n)]
     L += [f"        out[i, {d}] = c{d}" for d in range(n)]
-    return "\n\n@numba.njit(**_JIT)\ndef rk4_rows(X, U, W, h, steps, out):\n" + "\n".join(x for x in L if x) + "\n"
+    return "\n\n@numba.njit(**_JIT)\ndef rk4_rows(K, X, U, W, h, steps, out):\n" + "\n".join(x for x in L if x) + "\n"
 
 
 def rk4_rows(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int,
@@ -463,31 +527,57 @@ def compile_function(fn: ca.Function, structural: str = ""):
     return _load(_key(structural, "rows", source), source)
 
 
-class _SystemKernels:
-    """The compiled kernels of one system: ``post`` called through its cached object code
-    (:class:`abstraction._native.NativeKernel`); the generated module itself (``rows``, ``vf``, the numba
-    dispatchers) is imported only when an attribute other than ``post`` is asked for, on a cache miss,
-    or on a fallback."""
+class _WithConstants:
+    """A compiled kernel with the system's constants ``K`` as its first argument, bound."""
 
-    def __init__(self, key: str, source: str):
-        self.key, self.source = key, source
-        self.post = NativeKernel(lambda: self.module.post, key, "post")
-        self.rk4_rows = NativeKernel(lambda: self.module.rk4_rows, key, "rk4_rows")
+    __slots__ = ("kernel", "K")
+
+    def __init__(self, kernel, K: np.ndarray):
+        self.kernel, self.K = kernel, K
+
+    def __call__(self, *args):
+        return self.kernel(self.K, *args)
+
+
+_NATIVE: dict[tuple[str, str], NativeKernel] = {}   # one per generated source and kernel, shared by systems
+
+
+def _native_kernel(key: str, source: str, name: str) -> NativeKernel:
+    """The :class:`NativeKernel` ``name`` of the generated module ``(key, source)``, made once per process:
+    every system of that shape shares its loaded object code."""
+    nk = _NATIVE.get((key, name))
+    if nk is None:
+        nk = _NATIVE[(key, name)] = NativeKernel(lambda: getattr(_load(key, source), name), key, name)
+    return nk
+
+
+class _SystemKernels:
+    """The compiled kernels of one system, its constants bound: ``post`` and ``rk4_rows`` called
+    through their cached object code (:class:`abstraction._native.NativeKernel`), ``rows`` through
+    the generated module, which is imported only when asked for, on a cache miss, or on a fallback.
+
+    ``post`` comes from the module of the post's kind; ``rk4_rows`` from a module of its own, so the
+    'euler' abstraction and the 'rk4' static check of one shape compile it once."""
+
+    def __init__(self, key: str, source: str, rk4_key: str, rk4_source: str, K: np.ndarray):
+        self.key, self.source, self.K = key, source, K
+        self.post = _WithConstants(_native_kernel(key, source, "post"), K)
+        self.rk4_rows = _WithConstants(_native_kernel(rk4_key, rk4_source, "rk4_rows"), K)
 
     @property
     def module(self):
         return _load(self.key, self.source)
 
-    def __getattr__(self, name: str):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.module, name)
+    @property
+    def rows(self):
+        return _WithConstants(self.module.rows, self.K)
 
 
 def compile_system(system, kind: str):
-    """The fused post kernel of ``system`` (``kind``: ``'rk4'`` or ``'euler'``; an object with ``.post``
-    and, through the generated module, ``.rows``/``.vf``), or ``None`` (warned once, naming the
-    operation) when f has an operation without a compiled form."""
+    """The fused post kernel of ``system`` (``kind``: ``'rk4'`` or ``'euler'``; an object with ``.post``,
+    ``.rk4_rows`` and ``.rows``, the system's constants bound), or ``None`` (warned once, naming the
+    operation) when f has an operation without a compiled form.  Systems whose fields differ only in
+    their coefficients share the generated source and its compiled code (:func:`_lift_constants`)."""
     if kind not in ("rk4", "euler"):
         raise ValueError(f"kind must be 'rk4' or 'euler', got {kind!r}")
     if not HAVE_NUMBA:
@@ -496,24 +586,24 @@ def compile_system(system, kind: str):
     z = ca.vertcat(system.x, system.u, system.w)
     zs = ca.SX.sym("z", z.numel())
     fn = ca.Function("fz", [zs], [ca.densify(ca.substitute(system.f, z, zs))])
-    # argument names must not collide with the work slots w<k> and outputs o<k>
-    names = [f"ax{d}" for d in range(n)] + [f"au{d}" for d in range(m)] + [f"aw{d}" for d in range(p)]
     try:
         prog, _, n_out = _field_program(fn)
-        src, _ = generate_field_source(fn, names)
     except UnsupportedForCodegen as e:
         _warn_once(e.op, f"system {system.name!r}")
         return None
     if n_out != n:
         raise ValueError(f"system {system.name!r}: f has {n_out} outputs, expected {n}")
-    source = (_PRELUDE + "\n\n" + src + _rows_kernel(prog, n + m + p, n) + _post_kernel(prog, kind, n, m, p)
-              + _rk4_rows_kernel(prog, n, m, p))
-    key = _key(system.structural_key(), kind, source)
+    prog, K = _lift_constants(prog)
+    nk = K.size
+    source = _PRELUDE + _rows_kernel(prog, n + m + p, n, nk) + _post_kernel(prog, kind, n, m, p, nk)
+    rk4_source = _PRELUDE + _rk4_rows_kernel(prog, n, m, p, nk)
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)
         if not os.access(cache_dir(), os.W_OK):
             raise PermissionError(13, "Permission denied")
-        return _SystemKernels(key, source)
+        # the keys hash the sources alone: the constants are arguments, not code
+        return _SystemKernels(_key("system", kind, source), source, _key("system", "rk4_rows", rk4_source),
+                              rk4_source, K)
     except OSError as e:  # an unwritable cache dir costs speed, not the result
         _warn_once("cache-dir", "", f"kernel cache dir {cache_dir()} is not writable ({e.strerror}): the numpy "
                    "engine is used — set DBSYNTH_CACHE_DIR to a writable folder")

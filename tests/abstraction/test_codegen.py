@@ -366,3 +366,40 @@ def test_fused_rk4_rows_equal_the_numpy_rk4(which, rng):
     for _ in range(25):                     # step by step, in place: what the tube check does
         cg.rk4_rows(kern, Y, U, W, 0.3 / 25, 1, out=Y)
     assert np.max(np.abs(Y - want)) < 1e-12
+
+
+# --- one kernel per model shape ---------------------------------------------------------------------
+def _duffing(damp: float, cubic: float, gain: float, power: int = 3) -> ControlSystem:
+    x, u, w = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("w")
+    f = ca.vertcat(x[1] - 0.5 * x[0], -x[0] - damp * x[1] - cubic * x[0] ** power + gain * u + 0.2 * w)
+    return ControlSystem(f"duff_{damp}_{cubic}", x, u, w, f, ([-2, -2], [2, 2]), ([-1.5], [1.5]))
+
+
+def test_systems_differing_in_coefficients_share_one_compiled_kernel_and_keep_their_own_posts():
+    """A heterogeneous network (one model, other coefficients) compiles each kernel once; each system's
+    constants are bound to its own kernel object, so every system still gets exactly the numpy
+    engine's boxes — a kernel that kept the first system's coefficients would fail here."""
+    systems = [_duffing(0.5, 0.3, 1.1), _duffing(0.9, 0.05, 1.3), _duffing(1.4, 0.2, 0.8)]
+    kerns = [cg.compile_system(s, "euler") for s in systems]
+    assert len({k.key for k in kerns}) == 1 and len({k.post.kernel for k in kerns}) == 1
+    assert len({k.rk4_rows.kernel for k in kerns + [cg.compile_system(s, "rk4") for s in systems]}) == 1
+    assert len({k.K.tobytes() for k in kerns}) == 3
+    # the exponent stays in the source (x³ and x² are different shapes)
+    assert cg.compile_system(_duffing(0.5, 0.3, 1.1, power=2), "euler").key != kerns[0].key
+    states = Grid.from_box([-2, -2], [2, 2], 0.1)
+    inputs = Grid.from_box([-1.5], [1.5], 0.5)
+    posts = []
+    for s in systems:
+        out = {e: abstract(s, states, inputs, tau=0.2, w_lower=[-0.3], w_upper=[0.4],
+                           options=AbstractionOptions(relation="growth", engine=e)) for e in ("numpy", "numba")}
+        assert out["numba"].stats["engine"] == "numba"
+        np.testing.assert_array_equal(out["numpy"].lo, out["numba"].lo)
+        np.testing.assert_array_equal(out["numpy"].hi, out["numba"].hi)
+        posts.append(out["numba"].lo)
+    assert not np.array_equal(posts[0], posts[1])          # the coefficients matter, and were used
+    rng = np.random.default_rng(3)
+    X, U, W = rng.uniform(-2, 2, (5000, 2)), rng.uniform(-1.5, 1.5, (5000, 1)), rng.uniform(-1, 1, (5000, 1))
+    from designer.integrate import rk4
+
+    for s, k in zip(systems, kerns):
+        assert np.array_equal(cg.rk4_rows(k, X, U, W, 0.02, 10), rk4(s.fn_batch, X, U, W, 0.2, 10))
