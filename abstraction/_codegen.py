@@ -401,8 +401,9 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int, nk: int) -> str:
 
 
 def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
-    """``rk4_rows(K, X, U, W, h, steps, out)`` (``K``: the program's constants): ``steps`` RK4 steps of length h from every row of ``X (k, n)``
-    under that row's ``U (k, m)`` and ``W (k, p)``, held constant, into ``out (k, n)`` (may be X).  The
+    """``rk4_rows(K, X, U, W, h, steps, out)`` (``K``: the program's constants): ``steps`` RK4 steps of
+    length h from every row of ``X (k, n)`` under that row's ``U (k, m)`` and ``W (k, p)``, held
+    constant, into ``out (k, n)`` (may be X).  The
     arithmetic of :func:`designer.integrate.rk4_step`, in its order, with the state in registers
     (the numpy form makes ~10 passes over k rows per stage); serial, GIL released, allocates nothing."""
     I12 = " " * 12
