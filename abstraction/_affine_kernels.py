@@ -43,7 +43,7 @@ import importlib.util
 
 import numpy as np
 
-from ._native import NativeKernel, code_key, num_threads
+from ._native import NativeKernel, code_key, num_threads, thread_pool
 
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
@@ -230,11 +230,8 @@ def parallel_rows(job, rows: int, threads: int | None = None) -> list:
     T = max(1, min(num_threads() if threads is None else threads, rows))
     if T == 1:
         return [job(0, rows)]
-    from concurrent.futures import ThreadPoolExecutor
-
     cut = np.linspace(0, rows, T + 1).astype(np.int64)
-    with ThreadPoolExecutor(T) as pool:
-        return list(pool.map(job, cut[:-1].tolist(), cut[1:].tolist()))
+    return list(thread_pool(T).map(job, cut[:-1].tolist(), cut[1:].tolist()))
 
 
 def affine_post(XP, src, uterm, r, eta, first, spacing, rel, imin: int, imax: int, lo_out, hi_out,

@@ -49,9 +49,9 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["HAVE_NUMBA", "cache_dir", "generate_field_source", "compile_function", "compile_system",
-           "run_post", "rk4_rows", "UnsupportedForCodegen"]
+           "run_post", "rk4_rows", "rk4_margin", "UnsupportedForCodegen"]
 
-from ._native import NativeKernel, num_threads
+from ._native import NativeKernel, num_threads, thread_pool
 
 # numba compiles a kernel on a cache miss; a hit loads its object code without importing numba
 # (abstraction._native)
@@ -132,6 +132,25 @@ def _sign(a):
 @numba.njit(**_INL)
 def _finite(a):
     return a - a == 0.0
+
+
+@numba.njit(**_INL)
+def _nmin(a, b):
+    # np.minimum: a NaN operand wins
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a <= b else b
+
+
+@numba.njit(**_INL)
+def _nmax(a, b):
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a >= b else b
 '''
 
 
@@ -426,6 +445,73 @@ def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
     return "\n\n@numba.njit(**_JIT)\ndef rk4_rows(K, X, U, W, h, steps, out):\n" + "\n".join(x for x in L if x) + "\n"
 
 
+def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
+    """``rk4_margin(K, X, U, W, h, steps, lo, hi, HL, HH, low)``: the ``steps`` RK4 steps of
+    :func:`_rk4_rows_kernel` from every row of ``X``, and after each step (and at the start) the
+    state's margin in the region "box [lo, hi] minus the boxes [HL_b, HH_b]"; ``low (k,)`` gets the
+    smallest.  The margin is :func:`abstraction.verification.box_margin` with r = 0, the same
+    differences, min and max in its order (a NaN state — a trajectory that blew up — counts as −inf:
+    outside every region, and the minimum then stays −inf)."""
+    I12 = " " * 12
+    us = [f"U[i, {j}]" for j in range(m)]
+    ws = [f"W[i, {j}]" for j in range(p)]
+
+    def call(out: str, arg: list[str]) -> list[str]:
+        return _emit(prog, arg + us + ws, _vec(out, n), I12)
+
+    def room(ind: str) -> list[str]:
+        # box part: min over axes of min(x − lo, hi − x); each hole: max over axes of
+        # max(HL − x, x − HH); the margin: the min of all of them (NaN: −inf)
+        L = [f"{ind}mg = _nmin(c0 - lo[0], hi[0] - c0)"]
+        L += [f"{ind}mg = _nmin(mg, _nmin(c{d} - lo[{d}], hi[{d}] - c{d}))" for d in range(1, n)]
+        L += [f"{ind}for b in range(HL.shape[0]):",
+              f"{ind}    hm = _nmax(HL[b, 0] - c0, c0 - HH[b, 0])"]
+        L += [f"{ind}    hm = _nmax(hm, _nmax(HL[b, {d}] - c{d}, c{d} - HH[b, {d}]))" for d in range(1, n)]
+        L += [f"{ind}    mg = _nmin(mg, hm)",
+              f"{ind}if mg != mg:",
+              f"{ind}    mg = -np.inf",
+              f"{ind}if mg < best:",
+              f"{ind}    best = mg"]
+        return L
+
+    X = _vec("c", n)
+    L = _unpack_constants(nk) + ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
+    L += [f"        c{d} = X[i, {d}]" for d in range(n)]
+    L.append("        best = np.inf")
+    L += room("        ")
+    L.append("        for s in range(steps):")
+    L += call("k1_", X)
+    L += call("k2_", [f"c{d} + hh * k1_{d}" for d in range(n)])
+    L += call("k3_", [f"c{d} + hh * k2_{d}" for d in range(n)])
+    L += call("k4_", [f"c{d} + h * k3_{d}" for d in range(n)])
+    L += [f"{I12}c{d} = c{d} + h6 * (k1_{d} + 2.0 * k2_{d} + 2.0 * k3_{d} + k4_{d})" for d in range(n)]
+    L += room(I12)
+    L.append("        low[i] = best")
+    return ("\n\n@numba.njit(**_JIT)\ndef rk4_margin(K, X, U, W, h, steps, lo, hi, HL, HH, low):\n"
+            + "\n".join(x for x in L if x) + "\n")
+
+
+def rk4_margin(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int, form) -> np.ndarray:
+    """``kern.rk4_margin`` over the rows of ``X (k, n)``: the smallest margin, in the region of
+    :func:`abstraction.verification.box_form` ``form``, of the RK4 trajectory sampled at its start and
+    after each of ``steps`` steps of length h (threads as :func:`rk4_rows`)."""
+    from ._affine_kernels import parallel_rows
+
+    X = np.ascontiguousarray(X, float)
+    k, n = X.shape
+    U = np.ascontiguousarray(np.broadcast_to(U, (k, U.shape[-1])), float)
+    W = np.ascontiguousarray(np.broadcast_to(W, (k, W.shape[-1])), float)
+    lo, hi, holes = form
+    lo = np.ascontiguousarray(np.broadcast_to(lo, (n,)), float)
+    hi = np.ascontiguousarray(np.broadcast_to(hi, (n,)), float)
+    HL = np.ascontiguousarray(np.reshape([b[0] for b in holes], (len(holes), n)), float)
+    HH = np.ascontiguousarray(np.reshape([b[1] for b in holes], (len(holes), n)), float)
+    low = np.empty(k)
+    parallel_rows(lambda a, b: kern.rk4_margin(X[a:b], U[a:b], W[a:b], float(h), int(steps), lo, hi, HL, HH,
+                                               low[a:b]), k, max(1, min(num_threads(), k // 4096)))
+    return low
+
+
 def rk4_rows(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int,
              out: np.ndarray | None = None) -> np.ndarray:
     """``kern.rk4_rows`` over the rows of ``X (k, n)`` (``U (k, m)``, ``W (k, p)``), split into contiguous
@@ -453,22 +539,14 @@ def run_post(kern, n_slices: int, step: int, args: tuple, lo_arr, hi_arr, valid)
         kern.post(a, b - a, *args, lo_arr[a:b], hi_arr[a:b], valid[a:b],
                   np.empty((n, _BLOCK)), np.empty((n, _BLOCK), np.int64), np.empty(_BLOCK, np.bool_))
 
-    pool = None
-    if T > 1 and n_slices > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = ThreadPoolExecutor(T)
-    try:
-        for s in range(0, n_slices, step):
-            e = min(s + step, n_slices)
-            if pool is None:
-                job(s, e)
-            else:
-                cut = np.linspace(s, e, T + 1).astype(np.int64)
-                list(pool.map(job, cut[:-1], cut[1:]))
-    finally:
-        if pool is not None:
-            pool.shutdown()
+    pool = thread_pool(T) if T > 1 and n_slices > 1 else None
+    for s in range(0, n_slices, step):
+        e = min(s + step, n_slices)
+        if pool is None:
+            job(s, e)
+        else:
+            cut = np.linspace(s, e, T + 1).astype(np.int64)
+            list(pool.map(job, cut[:-1], cut[1:]))
 
 
 def _load(key: str, source: str):
@@ -564,6 +642,7 @@ class _SystemKernels:
         self.key, self.source, self.K = key, source, K
         self.post = _WithConstants(_native_kernel(key, source, "post"), K)
         self.rk4_rows = _WithConstants(_native_kernel(rk4_key, rk4_source, "rk4_rows"), K)
+        self.rk4_margin = _WithConstants(_native_kernel(rk4_key, rk4_source, "rk4_margin"), K)
 
     @property
     def module(self):
@@ -597,7 +676,7 @@ def compile_system(system, kind: str):
     prog, K = _lift_constants(prog)
     nk = K.size
     source = _PRELUDE + _rows_kernel(prog, n + m + p, n, nk) + _post_kernel(prog, kind, n, m, p, nk)
-    rk4_source = _PRELUDE + _rk4_rows_kernel(prog, n, m, p, nk)
+    rk4_source = _PRELUDE + _rk4_rows_kernel(prog, n, m, p, nk) + _rk4_margin_kernel(prog, n, m, p, nk)
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)
         if not os.access(cache_dir(), os.W_OK):

@@ -551,10 +551,9 @@ def _on_threads(job, T: int) -> list:
     """``[job(t) for t in range(T)]``, on T threads when T > 1 (the kernels release the GIL)."""
     if T == 1:
         return [job(0)]
-    from concurrent.futures import ThreadPoolExecutor
+    from ._native import thread_pool
 
-    with ThreadPoolExecutor(T) as pool:
-        return list(pool.map(job, range(T)))
+    return list(thread_pool(T).map(job, range(T)))
 
 
 def _prefix_axes_py(a, shape):

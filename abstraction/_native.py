@@ -80,6 +80,35 @@ def num_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+_POOLS: dict[int, object] = {}   # thread_pool(): one persistent pool per size, per process
+_POOLS_LOCK = threading.Lock()
+
+
+def _forget_pools() -> None:
+    # a forked child (the lock-step parts, the figures) inherits the pool objects but not their threads:
+    # work submitted to them would never run, so the child makes its own
+    _POOLS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
+
+
+def thread_pool(T: int):
+    """A persistent ``ThreadPoolExecutor`` of ``T`` threads for the kernels' row ranges.  Why not one per
+    call: the static check calls a kernel per RK4 sub-step — 1144 calls for two Duffing oscillators,
+    whose fresh pools started 2303 threads, 1.9 s of a 14 s check on the 2-core machine."""
+    pool = _POOLS.get(T)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with _POOLS_LOCK:
+            pool = _POOLS.get(T)
+            if pool is None:
+                pool = _POOLS[T] = ThreadPoolExecutor(T, thread_name_prefix=f"dbsynth-kernels-{T}")
+    return pool
+
+
 @contextlib.contextmanager
 def limit_threads(n: int):
     """Run the kernels on at most ``n`` threads inside the block (process-wide; nests).  A Dask task

@@ -429,20 +429,15 @@ def _read_npy(item) -> tuple[np.ndarray, str]:
     return data.view(dtype).reshape(shape), digest
 
 
-_POOL = None
-
 
 def _map_large(items: list, nbytes: int, fn=_read_npy) -> list:
     """``[fn(x) for x in items]``, on two threads when the entry is large (file reads, sha256 and
     writes release the GIL)."""
-    global _POOL
     if nbytes < 1 << 20 or len(items) < 2:
         return [fn(x) for x in items]
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+    from ._native import thread_pool
 
-        _POOL = ThreadPoolExecutor(2, thread_name_prefix="dbsynth-cache")
-    return list(_POOL.map(fn, items))
+    return list(thread_pool(2).map(fn, items))
 
 
 def _is_hex(name: str, n: int) -> bool:

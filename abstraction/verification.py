@@ -552,10 +552,16 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
         wpts = [0.5 * (W_lo + W_hi), W_lo, W_hi]
     else:
         wpts = [np.zeros(0)]
+    from ._codegen import compile_system, rk4_margin
+
     P = X.shape[0]
     clear = np.full(P, np.inf)
-    run = _rk4_runner(sysm)
     form = box_form(region)    # a box minus boxes: the same margins in one pass (box_margin), not the recursion
+    # compiled f and a box-form region: RK4 and the margin after each step fused in one kernel (the
+    # trajectory stays in registers; 32 kernel calls and 32 numpy margins per chunk before, 13 of a
+    # Duffing pair's 28 s); else one RK4 step at a time and the margin in numpy — the same numbers
+    kern = compile_system(sysm, "rk4") if form is not None else None
+    run = _rk4_runner(sysm) if kern is None else None
     room = (lambda Y: box_margin(form, Y, 0.0)) if form is not None else (lambda Y: margin(region, Y))
     for a in range(0, P, chunk):
         sl = slice(a, a + chunk)
@@ -565,11 +571,17 @@ def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.nda
         for w in wpts:
             # contiguous once, not copied by each of the steps' kernel calls
             Ws = np.ascontiguousarray(np.broadcast_to(w, (starts.shape[0], p)), float)
-            low = room(starts)
-            Y = starts
-            for _ in range(steps):            # one RK4 step of τ/steps at a time: the margin after each
-                Y = run(Y, Us, Ws, tau / steps, 1)
-                np.minimum(low, room(Y), out=low)
+            if kern is not None:
+                low = rk4_margin(kern, starts, Us, Ws, tau / steps, steps, form)
+            else:
+                low = room(starts)
+                Y = starts
+                for _ in range(steps):            # one RK4 step of τ/steps at a time: the margin after each
+                    Y = run(Y, Us, Ws, tau / steps, 1)
+                    np.minimum(low, room(Y), out=low)
+                # a trajectory that blew up (NaN) is outside every region: NaN < 0 is False, so it would
+                # have passed (np.minimum keeps the NaN, as the fused kernel's −inf is kept)
+                low[np.isnan(low)] = -np.inf
             per = low.reshape(len(offs), k).min(0)
             clear[sl] = np.minimum(clear[sl], per)
     fail = clear < 0

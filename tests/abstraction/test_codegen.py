@@ -403,3 +403,50 @@ def test_systems_differing_in_coefficients_share_one_compiled_kernel_and_keep_th
 
     for s, k in zip(systems, kerns):
         assert np.array_equal(cg.rk4_rows(k, X, U, W, 0.02, 10), rk4(s.fn_batch, X, U, W, 0.2, 10))
+
+
+@pytest.mark.parametrize("holes", [0, 1, 2])
+def test_fused_rk4_margin_equals_rk4_steps_and_box_margin(holes, rng):
+    """The static check's fused kernel (RK4 and the region margin after each step) against the numpy
+    RK4 engine stepped one step at a time and :func:`box_margin` after each step: the same numbers."""
+    from abstraction.verification import box_form, box_margin
+    from designer.integrate import rk4
+    from designer.spec import BoxSet
+
+    s = _duffing(0.7, 0.25, 1.2)
+    region = BoxSet([-1.9, -1.8], [1.9, 1.7])
+    for b in range(holes):
+        region = region & ~BoxSet([0.4 - b, -0.3], [0.9 - b, 0.3 + b])
+    form = box_form(region)
+    k = 20_000
+    X = rng.uniform(-2, 2, (k, 2))
+    U, W = rng.uniform(-1.5, 1.5, (k, 1)), rng.uniform(-2, 2, (k, 1))
+    got = cg.rk4_margin(cg.compile_system(s, "rk4"), X, U, W, 0.3 / 16, 16, form)
+    want = box_margin(form, X, 0.0)
+    Y = X
+    for _ in range(16):
+        Y = rk4(s.fn_batch, Y, U, W, 0.3 / 16, 1)
+        np.minimum(want, box_margin(form, Y, 0.0), out=want)
+    assert np.array_equal(got, want)
+    assert (got < 0).any() and (got > 0).any()     # both verdicts occur: the comparison is not vacuous
+
+
+def test_a_blown_up_trajectory_fails_the_sampled_tube_check(monkeypatch):
+    """ẋ = x² − x from x₀ = 4 blows up before t = 1: RK4 reaches inf, then inf − inf = NaN.  NaN < 0 is
+    False, so a NaN margin used to pass; both the fused kernel and the numpy path must fail the pair."""
+    from abstraction.verification import _sampled_tubes
+    from designer.spec import BoxSet
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = ControlSystem("blow", x, u, ca.SX(0, 1), x ** 2 - x + 0.0 * u, ([-5.0], [5.0]), ([-1.0], [1.0]))
+    X, U = np.array([[4.0], [-0.5]]), np.zeros((2, 1))
+
+    def check():
+        return _sampled_tubes(s, BoxSet([-5.0], [5.0]), X, U, np.array([0.0]), np.zeros(0), np.zeros(0), 1.0,
+                              steps=32)
+
+    fail, clear = check()                                   # the fused kernel
+    assert fail.tolist() == [True, False] and clear[0] == -np.inf
+    monkeypatch.setattr(cg, "compile_system", lambda *a: None)
+    fail, clear = check()                                   # numpy RK4, one step at a time
+    assert fail.tolist() == [True, False] and clear[0] == -np.inf
