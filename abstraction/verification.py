@@ -531,8 +531,16 @@ def _sampled_posts(sysm, grid: Grid, growth: bool, X, U, wbox, tau):
             hi = np.maximum(hi, Y)
     a = (lo - grid.eta - grid.first) / grid.spacing
     b = (hi + grid.eta - grid.first) / grid.spacing
+    # a successor that blew up (±inf, NaN) must fail the containment test: casting it to int64 is
+    # platform-defined (INT64_MIN on x86, where +inf then passed "hi ≥ b"), so it gets the widest box
+    big = np.iinfo(np.int64)
+    bad = ~(np.isfinite(a) & np.isfinite(b))
+    a = np.where(bad, 0.0, a)
+    b = np.where(bad, 0.0, b)
     # RK4 with 40 steps is accurate to far below 1e-6 of a cell: leave that much as numerical slack
-    return np.ceil(a + 1e-6).astype(np.int64), np.floor(b - 1e-6).astype(np.int64)
+    rl = np.where(bad, big.min, np.ceil(a + 1e-6).astype(np.int64))
+    rh = np.where(bad, big.max, np.floor(b - 1e-6).astype(np.int64))
+    return rl, rh
 
 
 def _sampled_tubes(sysm, region: Set, X: np.ndarray, U: np.ndarray, rho0: np.ndarray, W_lo, W_hi, tau: float,

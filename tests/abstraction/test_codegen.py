@@ -450,3 +450,24 @@ def test_a_blown_up_trajectory_fails_the_sampled_tube_check(monkeypatch):
     monkeypatch.setattr(cg, "compile_system", lambda *a: None)
     fail, clear = check()                                   # numpy RK4, one step at a time
     assert fail.tolist() == [True, False] and clear[0] == -np.inf
+
+
+def test_a_blown_up_successor_fails_the_sampled_post_check():
+    """A sampled RK4 successor at ±inf or NaN gets the widest index box, so no stored post contains it
+    (the int64 cast of inf was INT64_MIN on x86: ``hi ≥ b`` then held for a successor at +inf)."""
+    from abstraction.verification import _sampled_posts
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    for f in (x ** 2, x ** 2 - x):                          # → +inf, and → inf − inf = NaN
+        s = ControlSystem("blow", x, u, ca.SX(0, 1), f + 0.0 * u, ([-5.0], [5.0]), ([-1.0], [1.0]))
+        grid = Grid.from_box([-5.0], [5.0], 0.5)
+        rl, rh = _sampled_posts(s, grid, False, np.array([[4.0], [-0.5]]), np.zeros((2, 1)), (np.zeros(0),
+                                np.zeros(0)), 1.0)
+        lo, hi = np.zeros((2, 1), np.int64), np.full((2, 1), grid.shape[0] - 1, np.int64)   # the whole grid
+        contains = np.all((lo <= rl) & (hi >= rh), axis=1)
+        assert contains.tolist() == [False, True]
+    # the growth relation's corners: from the cell 0 ± 0.5 over τ = 3, x₀ = 0.5 blows up at t = 2 while
+    # x₀ = −0.5 stays finite — one successor at +inf beside finite ones
+    s = ControlSystem("blow", x, u, ca.SX(0, 1), x ** 2 + 0.0 * u, ([-5.0], [5.0]), ([-1.0], [1.0]))
+    rl, rh = _sampled_posts(s, grid, True, np.array([[0.0]]), np.zeros((1, 1)), (np.zeros(0), np.zeros(0)), 3.0)
+    assert not np.all((lo[:1] <= rl) & (hi[:1] >= rh))
