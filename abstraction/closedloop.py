@@ -747,6 +747,11 @@ class _Integrator:
             m = self.members[g]
             pts = xs[..., self.xcols[g]].reshape(-1, self.sysg[g].n)
             out[..., m] = margin(self.regions[g], pts).reshape(lead + (m.size,))
+        # a state that blew up (NaN) is outside every region: NaN ≤ 0 is False, so it would have counted
+        # as safe, with a NaN margin that the run's minimum then ignores or propagates
+        nan = np.isnan(out)
+        if nan.any():
+            out[nan] = -np.inf
         unsafe = np.zeros(lead + (self.N,), bool)
         sus = out <= 0                      # margin 0 is unsafe for an open complement only: ask the set
         if sus.any():

@@ -167,3 +167,21 @@ def test_exact_flow_cache_stays_within_what_the_plan_charges():
         K *= 2
     assert 0 < most <= bound <= C.EXACT_CACHE_BYTES + (C.exact_block(1 << 14, n) + 1) * n * 2 * n * 8
     assert exact_flow_bytes(SimpleNamespace(systems=[SimpleNamespace(n=2, is_affine=False)]), 20) == 0
+
+
+def test_a_blown_up_state_is_unsafe_in_the_closed_loop_margins():
+    """A NaN or ±inf state (a simulation that blew up) has margin −inf and is unsafe, for the box-form
+    and the generic margins alike (NaN ≤ 0 is False: it used to count as safe)."""
+    fast, gen, members = _integrators()
+    x0 = np.zeros((3, fast.ntot))
+    x0[:, 0:6:2] = 1.0                         # subsystems 0–2 at (1, 0): safe (right of the obstacle)
+    x0[0, 0] = np.nan                          # subsystem 0 (box form)
+    x0[1, 7] = np.inf                          # subsystem 3 (the ellipsoid: generic margin)
+    x0[2, 9] = np.nan                          # subsystem 4
+    for integ in (fast, gen):
+        with np.errstate(invalid="ignore"):    # NaN − lo: the strict numerics of conftest would raise
+            m, bad = integ.margins(x0)
+        # the box form's NaN margin becomes −inf; the generic (bisection) margin of an outside point is ≤ 0
+        assert m[0, 0] == -np.inf and m[1, 3] <= 0 and m[2, 4] <= 0
+        assert bad[0, 0] and bad[1, 3] and bad[2, 4]
+        assert bad.sum() == 3
