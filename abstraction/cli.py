@@ -158,7 +158,8 @@ class _Progress:
         self.bar = None
         self.tasks: dict[str, int] = {}
         self.last: dict[str, float] = {}
-        self.start: dict[str, float] = {}
+        self.start: dict[str, tuple[float, int]] = {}   # stage -> (time, step) of its first report
+        self.done: dict[str, int] = {}                 # stage -> steps reported done
 
     def __enter__(self):
         if self.tty:
@@ -212,14 +213,19 @@ class _Progress:
                 self.tasks[key] = self.bar.add_task(stage, total=n)
             self.bar.update(self.tasks[key], description=stage, completed=k + 1, total=n)
             return
-        first = self.start.get(stage) is None
+        # a stage seen again from its start (a retry builds every abstraction again under the same label)
+        # starts its clock again: the ETA of a stale start was minutes off (a user's trial: "1/9, ETA 1196 s")
+        first = self.start.get(stage) is None or k < self.done.get(stage, 0)
         if first:
-            self.start[stage] = now
+            self.start[stage] = (now, k)
+        self.done[stage] = k + 1
         done = k + 1 >= n
         if first or done or now - self.last.get(stage, 0) >= self.every:
             self.last[stage] = now
-            el = now - self.start[stage]
-            eta = f", ETA {el / (k + 1) * (n - k - 1):.0f} s" if 0 < k + 1 < n and el > 1 else ""
+            t0, k0 = self.start[stage]
+            el = now - t0
+            # the rate over the steps since the first report (its own step's time is unknown)
+            eta = f", ETA {el / (k - k0) * (n - k - 1):.0f} s" if k > k0 and k + 1 < n and el > 1 else ""
             stamp = time.strftime("%H:%M:%S", time.localtime(now))
             print(f"[{stamp}] {stage}: {k + 1}/{n}{eta}", file=sys.stderr, flush=True)
 

@@ -121,9 +121,13 @@ def _unknown(path, sections) -> None:
     moves = [f"{k} belongs in {home[k]}" for label, bad, _ in found for k in bad
              if k in home and home[k] != (label.strip() or "the top level")]
     move = f" ({'; '.join(moves)})" if moves else ""
+    tables = [lab.strip() for _c, _t, lab, _s in sections if lab.strip()]
     if len(found) == 1 and len(found[0][1]) == 1:
         label, bad, fields = found[0]
-        raise ConfigError(f"{path}: {label}{bad[0]}: unknown option{move} — valid keys are {', '.join(fields)}")
+        # at the top level, say that the tables exist too (a tuning option there is found by `home` above)
+        more = f" (and the tables {', '.join(tables)} for their options)" if not label.strip() and tables else ""
+        raise ConfigError(f"{path}: {label}{bad[0]}: unknown option{move} — valid keys are {', '.join(fields)}"
+                          f"{more}")
     keys = ", ".join(f"{label}{k}" for label, bad, _ in found for k in bad)
     valid = "; ".join(f"{label.strip() or 'top level'}: {', '.join(fields)}" for label, _, fields in found)
     raise ConfigError(f"{path}: unknown options {keys}{move} — valid keys are ({valid})")

@@ -116,9 +116,10 @@ def check_specs(network: Network) -> None:
         # the target must keep an interior inside the safe set ∩ X' whatever the design: say so before
         # certification and a cluster's start-up, not after (tuning found it, a user's trial)
         if hasattr(sp, "room") and not sp.room(X.lower, X.upper) > 0:
-            raise SpecError(f"spec of {n!r}: what it must keep has no interior point (∞-inradius 0: the "
-                            f"target ∩ the safe set ∩ X' = {BoxSet(X.lower, X.upper)!r}, or the safe set itself "
-                            "for a safety spec) — move the target into X' and the safe set, or enlarge them")
+            raise SpecError(f"spec of {n!r}: what it must keep has no interior point (the ∞-inradius of the target "
+                            f"∩ the safe set ∩ X' is 0 — for a safety spec, of the safe set ∩ X' — with X' = "
+                            f"{BoxSet(X.lower, X.upper)!r}) — move the target into X' and the safe set, or enlarge "
+                            "them")
 
 
 def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 256, seed: int = 0) -> tuple[int, int]:
@@ -203,6 +204,18 @@ def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptio
             design = tune(cert, options=topt)
         except DesignTooLarge as exc:
             too_big, why = exc.name, str(exc)
+        except DesignInfeasible as exc:
+            # the bisimulation's conditions (Cor. 1) leave no η for these subsystems at any τ: with 'auto'
+            # they take the growth-bound relation, which has none of those conditions, and the rest is
+            # tuned again (sound for any subset: designer.certify.demote_to_growth)
+            names = [n for n in exc.culprits if not cert[n].growth]
+            if options.certify.relation != "auto" or not names:
+                raise
+            cert = demote_to_growth(cert, names, options=options.certify,
+                                    reason="growth: no τ admits η > 0 for the bisimulation (Cor. 1)")
+            _note(log, progress, f"relation: {', '.join(map(repr, names))} moved to the growth-bound relation — "
+                                 f"{str(exc).split(' — ')[0]}")
+            continue
         else:
             log.append(f"tuned: {design.status}")
             plan = plan_memory(network, design, runs=options.runs, substeps=options.substeps)

@@ -82,7 +82,15 @@ TAU_UPPER = 1 / 2
 
 
 class DesignInfeasible(UserError, ValueError):
-    """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term."""
+    """No τ, ε, ω, η satisfy the conditions; the message names the subsystem and the killing term.
+
+    ``culprits``: the subsystems whose bisimulation conditions (Cor. 1) have no room at the most
+    favourable corner — those the growth-bound relation, which has no such condition, would free
+    (``CertifyOptions.relation='auto'`` moves them there: :func:`abstraction.pipeline.design_network`)."""
+
+    def __init__(self, message: str, culprits: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.culprits = tuple(culprits)
 
 
 class DesignTooLarge(DesignInfeasible):
@@ -694,8 +702,9 @@ def _constraints_hold(cons, rel: float = 1e-6) -> bool:
     return True
 
 
-def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
-    """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner.
+def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> tuple[str, str]:
+    """Which subsystem and term makes Cor. 1 infeasible at the most favourable corner: the message and
+    the subsystem's name.
 
     The corner: the smallest τ of the range, every ε at its cap, every ω at the input cap's minimum;
     the terms are :func:`designer.conditions.eta_bound`'s own.
@@ -735,7 +744,8 @@ def _diagnose(cert, groups, rows, opts, room, arrays, coupling) -> str:
     hint += (f"; or give {net.names[i]!r} the growth-bound relation, which needs no δ-ISS condition "
              "(CertifyOptions(relation='growth'), --relation growth)")
     return (f"no τ in [{lo:.4g}, {hi:.4g}] {unit} admits η > 0: subsystem {net.names[i]!r} has λαε = "
-            f"{eb.terms['lam_alpha_eps'][i]:.3g} {largest}, but {shown} — the term {term} is the largest ({hint})")
+            f"{eb.terms['lam_alpha_eps'][i]:.3g} {largest}, but {shown} — the term {term} is the largest ({hint})",
+            net.names[i])
 
 
 def _search_tau(cert, groups, rows, options, room, arrays, coupling):
@@ -832,7 +842,7 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
         modes: tuple[str, ...] = ("robust",)
     else:
         modes = ("grid", "robust") if options.coupling == "auto" else (options.coupling,)
-    results, reasons = {}, {}
+    results, reasons, culprits = {}, {}, {}
     for mode in modes:
         if not crow:  # nothing to tune by Cor. 1: τ at the scanned range's upper end (docstring)
             results[mode] = ((scanned[1], (0.0, np.zeros(0), np.zeros(0), np.zeros(0), {})), [])
@@ -842,14 +852,18 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
             continue
         best, scan = _search_tau(cert, groups_c, rows_c, options, room_c, arrays, mode)
         if best is None:
-            reasons[mode] = _diagnose(cert, groups_c, rows_c, options, room_c, arrays, mode)
+            reasons[mode], culprits[mode] = _diagnose(cert, groups_c, rows_c, options, room_c, arrays, mode)
         else:
             results[mode] = (best, scan)
     if not results:
         texts = list(dict.fromkeys(reasons.values()))
+        # the subsystems that Cor. 1 left without room in the modes it failed (grid mode may have failed by
+        # the small gain, which a growth subsystem leaves as well: it enters its neighbours as a bounded
+        # disturbance over its X', and the coupling becomes robust)
+        named = tuple(dict.fromkeys(culprits.values()))
         if len(texts) == 1:  # e.g. no coupling at all: both modes fail for the same reason
-            raise DesignInfeasible(texts[0])
-        raise DesignInfeasible("; ".join(f"[{m}] {r}" for m, r in reasons.items()))
+            raise DesignInfeasible(texts[0], named)
+        raise DesignInfeasible("; ".join(f"[{m}] {r}" for m, r in reasons.items()), named)
     coupling = min(results, key=lambda m: results[m][0][1][0])
     (tau, (objv, eps_c, om_c, eta_c, binding_c)), scan = results[coupling]
     tau = float(tau)

@@ -261,3 +261,34 @@ def test_cli_run_on_an_uncertified_model(tmp_path, monkeypatch):
     report = (tmp_path / "out" / "report.md").read_text()
     assert "| unst | growth | growth: no quadratic δ-ISS certificate, best λ = −0.5 |" in report
     assert "| subsystem | relation | states |" in report
+
+
+def _weakly_stable():
+    """ẋ = −0.002·x + u + 0.2·w: δ-ISS (λ = 0.002), so it is certified, but λαε is far below σ_u·ω for
+    any input grid the tuner may take: no τ admits η > 0 for its bisimulation (Cor. 1)."""
+    x, u, w = ca.SX.sym("xw"), ca.SX.sym("uw"), ca.SX.sym("ww")
+    return ControlSystem("weak", x, u, w, -0.002 * x + u + 0.2 * w, Box([-2.0], [2.0]), Box([-1.5], [1.5]))
+
+
+def test_auto_relation_moves_a_subsystem_without_bisimulation_room_to_growth():
+    """A user's trial: damped pendulums whose bisimulation had no room made `--relation auto` fail with
+    "no τ … admits η > 0 … or give 'p4' the growth-bound relation".  With 'auto' the named subsystem now
+    takes the growth relation (the rest keeps its certificates) and the run holds every spec; with
+    'bisimulation' the same network is refused with that line."""
+    from abstraction.pipeline import design_network
+    from designer import CertifyOptions
+    from designer.tuning import DesignInfeasible
+
+    a, b = _weakly_stable(), _stable("b")
+    net = Network((a, b), {"weak": (("b", 0),), "b": (("weak", 0),)},
+                  {"weak": ReachAvoid(BoxSet([0.2], [0.7]), BoxSet([-1.8], [1.8])),
+                   "b": ReachAvoid(BoxSet([-0.8], [0.0]), BoxSet([-1.9], [1.9]))})
+    with pytest.raises(DesignInfeasible, match=r"admits η > 0: subsystem 'weak'") as info:
+        design_network(net, options=RunOptions(tuning=SMALL, certify=CertifyOptions(relation="bisimulation")))
+    assert info.value.culprits == ("weak",)
+    res = run(net, options=RunOptions(runs=40, tuning=SMALL))
+    cert = res.certification
+    assert cert["weak"].growth and cert["weak"].reason.startswith("growth: no τ admits η > 0")
+    assert not cert["b"].growth and cert["b"].certificate is not None
+    assert any("'weak' moved to the growth-bound relation" in line for line in res.log)
+    assert res.closed_loop.ok

@@ -71,7 +71,9 @@ def test_cli_design_stops_after_tuning(tmp_path):
     ("nosuch.module:fn", "cannot import module 'nosuch.module'"),
     # badmodels:unstable (no δ-ISS certificate) is no longer a bad input: it gets the growth-bound relation
     # (issue 8 §5, tests/abstraction/test_growth_fallback.py); CertifyOptions(relation='bisimulation') refuses it
-    ("badmodels:tiny_target", "of the target's ∞-inradius 7.07e-07"),
+    # the bisimulation has no room for a 1e-6 target ('auto' then tries the growth relation, whose cells
+    # for it would not fit any memory): enlarge the target, says the one line
+    ("badmodels:tiny_target", "cells small enough for its target (η ≤ 3.54e-07)"),
     ("badmodels:strong", "small-gain fails"),
 ])
 def test_cli_bad_inputs_one_line_and_nothing_written(model, needle, tmp_path, monkeypatch):
@@ -120,3 +122,27 @@ def test_nonlinear_subsystem_end_to_end():
     res = run(net, options=RunOptions(runs=5, seed=2))
     assert not drv.is_affine and res.closed_loop.ok, res.closed_loop.status
     assert res.controllers.distinct[0].abstraction.params["method"].startswith("euler enclosure")
+
+
+def test_progress_eta_restarts_with_a_stage_seen_again(monkeypatch, capsys):
+    """A retry builds every abstraction again under the same stage label: its ETA is measured from the
+    new pass, at the rate of the steps since the pass's first report (a stale start made a user's
+    "inter-sample tubes p0: 1/9" say "ETA 1196 s" in a run that ended a minute later)."""
+    from abstraction import cli
+
+    clock = [1000.0]
+    monkeypatch.setattr(cli.time, "time", lambda: clock[0])
+    p = cli._Progress(every=0.0)
+    p.tty, p.bar = False, None
+
+    def step(k, n=10, dt=2.0):
+        clock[0] += dt
+        p("tubes r0", k, n)
+        return capsys.readouterr().err.strip().splitlines()[-1]
+
+    assert step(0).endswith("tubes r0: 1/10")                # no rate yet
+    assert step(1).endswith("2/10, ETA 16 s")                # 2 s per step, 8 to go
+    step(9)
+    clock[0] += 600.0                                        # minutes later: the retry
+    assert step(0).endswith("tubes r0: 1/10")                # a new pass: no ETA from the old start
+    assert step(1, dt=3.0).endswith("2/10, ETA 24 s")
