@@ -155,6 +155,23 @@ def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 25
     return int(ok.reshape(k, M).any(1).sum()), k
 
 
+def _domain_state(loc) -> tuple[float, float]:
+    """(winning fraction of the safe set, mean post width in cells over axes and valid pairs) of a
+    distinct subsystem's solution — what a retry at a smaller τ should improve; (0, inf) unknown."""
+    if loc is None:
+        return 0.0, float("inf")
+    ab = loc.abstraction
+    ok = ab.valid
+    w = float((ab.hi.astype(np.int64) - ab.lo.astype(np.int64) + 1)[ok].mean()) if ok.any() else float("inf")
+    return domain_fraction(loc), w
+
+
+def _progressed(prev: dict, now: dict) -> bool:
+    """Did the last retry help: a too-small domain of the attempt before grew, or its posts got ≥ 5 %
+    narrower (a domain can stay empty while its posts shrink towards fitting)?"""
+    return any(n in prev and (f > prev[n][0] or w < 0.95 * prev[n][1]) for n, (f, w) in now.items())
+
+
 def diagnose_domain(loc) -> str:
     """Why a distinct subsystem's winning domain is small, with the numbers (one phrase).
 
@@ -288,6 +305,10 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
     topt = options.tuning
     last_error: Exception | None = None
     empty_spec: EmptySpecError | None = None
+    prev: dict[str, tuple[float, float]] | None = None   # the last attempt's too-small domains
+    first: tuple[str, set] | None = None                 # the first attempt's (text, names), for the final line
+    stalled = ""
+    last_names: set = set()
     for attempt in range(options.retries + 1):
         if progress:
             progress("tune", attempt, options.retries + 1)
@@ -310,10 +331,14 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
         except EmptyDomain as exc:
             loc = getattr(exc, "solution", None)
             small = [f"{exc.name} (empty" + (f"; {diagnose_domain(loc)})" if loc is not None else ")")]
+            now = {exc.name: _domain_state(loc)}
         else:
             small, more = [], []
+            now = {}
             for loc in ctrls.distinct:
                 frac = domain_fraction(loc)
+                if frac < options.min_domain_fraction:
+                    now[loc.name] = _domain_state(loc)
                 if frac < options.min_domain_fraction and len(small) >= _DIAGNOSED:
                     # the diagnosis samples the real system (RK4 over 256 starts × every input): 0.3 s per
                     # subsystem, 42 of 144 s with 300 distinct rooms; past the first few only name them
@@ -335,6 +360,18 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
                              + (f", … ({len(more) - _LISTED} not shown)" if len(more) > _LISTED else ""))
         if not small:
             return cert, design, ctrls, log
+        first = first or (", ".join(small), set(now))
+        last_names = set(now)
+        if prev is not None and not _progressed(prev, now):
+            # lowering τ enlarged no too-small domain and narrowed none of their posts: another, smaller τ
+            # would rebuild every abstraction for nothing (a user's 3-D actuator: five such rounds, 40 s each)
+            stalled = ("; stopped retrying: the last lowering of τ enlarged no winning domain that was too small "
+                       "and narrowed none of their posts (" + ", ".join(
+                           f"{n} {prev[n][0]:.1%} → {f:.1%}, posts {prev[n][1]:.1f} → {w:.1f} cells wide"
+                           if n in prev else f"{n} {f:.1%}, newly too small" for n, (f, w) in now.items()) + ")")
+            last_error = ValueError(f"winning domains too small: {', '.join(small)}")
+            break
+        prev = now
         lo = design.stats["tau_range"][0]  # the range this tuning scanned (derived or given, capped)
         new_hi = max(lo, design.tau * options.tau_shrink)
         unit = network.time_unit
@@ -356,9 +393,12 @@ def design_network(network: Network, *, options: RunOptions = RunOptions(), prog
     if isinstance(grid_reason, str):
         why = f"; the paper's coupling mode is out too: {grid_reason}"
     lower = (", or lower RunOptions.min_domain_fraction (--min-domain)" if options.min_domain_fraction > 0 else "")
+    if first and first[1] != last_names:   # the retries moved the problem: say where it began
+        why += f"; at the first τ: {first[0]}"
     raise DesignInfeasible(f"no design with winning domains ≥ {options.min_domain_fraction:.0%} of the safe sets "
-                           f"after {attempt} retries ({last_error}){why} — check that the dynamics can stay in the "
-                           "safe set (and reach the target, where the spec has one); enlarge the target/safe sets, "
+                           f"after {attempt} retries ({last_error}){stalled}{why} — check that the dynamics can "
+                           "stay in the safe set (and reach the target, where the spec has one); enlarge the "
+                           "target/safe sets, "
                            "allow more inputs "
                            f"(TuningOptions.max_inputs, --max-inputs){lower}")
 

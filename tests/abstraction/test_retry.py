@@ -91,3 +91,25 @@ def test_an_empty_domain_is_diagnosed_too():
     net = Network((s,), {"unstable": ()}, {"unstable": ReachAvoid(BoxSet([1.4], [1.6]), BoxSet([-2.0], [2.0]))})
     with pytest.raises(UserError, match=r"unstable \(empty; only \d+% of the safe set's cells can stay inside it"):
         run(net, options=RunOptions(runs=4, retries=1))
+
+
+def test_retries_stop_when_lowering_tau_no_longer_helps():
+    """The same empty domain: each retry at a smaller τ narrows the posts less (2.6 → 2.3 → 2.2 → 2.1
+    cells); once a retry neither enlarges a too-small domain nor narrows its posts by 5 %, another one
+    would rebuild everything for nothing (a user's 3-D actuator: five futile rounds of 40 s).  The final
+    line says so, with the numbers, before the retries run out."""
+    import casadi as ca
+
+    from designer import BoxSet, ControlSystem, Network, ReachAvoid
+    from designer.errors import UserError
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = ControlSystem("unstable", x, u, ca.SX(0, 1), x + u, ([-2.0], [2.0]), ([-0.1], [0.1]))
+    net = Network((s,), {"unstable": ()}, {"unstable": ReachAvoid(BoxSet([1.4], [1.6]), BoxSet([-2.0], [2.0]))})
+    notes = []
+    with pytest.raises(UserError, match=r"after (\d) retries .*stopped retrying: the last lowering of τ enlarged no "
+                                        r"winning domain.*unstable 0\.0% → 0\.0%, posts \d\.\d → \d\.\d cells") as e:
+        run(net, options=RunOptions(runs=4, retries=8),
+            progress=lambda stage, k, n: notes.append(stage) if n == 0 else None)
+    retries = sum(m.startswith("retry:") for m in notes)
+    assert 1 <= retries < 8 and f"after {retries} retries" in str(e.value)
