@@ -372,7 +372,11 @@ def write_outputs(res: RunResult, out: Path, *, meta: dict, processes: int = 1) 
         times += f" (closed loop in {cl.stats['processes']} lock-step processes)"
     if cl is not None and cl.stats.get("processes_lost"):
         times += " (a lock-step process was lost: the closed loop ran again in one process)"
-    md += [f"- {line}" for line in res.log] + ["", "Times: " + times]
+    # a user read design_s as certification and tuning alone: it is everything up to the closed loop
+    legend = ("design_s is everything before the closed loop (certification, small gain, tuning, the "
+              "abstractions, synthesis and, where the tasks run it, the static check — every retry included); "
+              "total_s = design_s + simulate_s; the stages after total_s are its parts, report_s comes after")
+    md += [f"- {line}" for line in res.log] + ["", "Times: " + times, "", legend]
     (out / "report.md").write_text("\n".join(md) + "\n")
     report = {"meta": meta, "certification": res.certification.to_dict(), "design": res.design.to_dict(),
               "paper_hand_choice": hc,
