@@ -133,24 +133,6 @@ def _sign(a):
 def _finite(a):
     return a - a == 0.0
 
-
-@numba.njit(**_INL)
-def _nmin(a, b):
-    # np.minimum: a NaN operand wins
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a <= b else b
-
-
-@numba.njit(**_INL)
-def _nmax(a, b):
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a >= b else b
 '''
 
 
@@ -450,8 +432,8 @@ def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
     :func:`_rk4_rows_kernel` from every row of ``X``, and after each step (and at the start) the
     state's margin in the region "box [lo, hi] minus the boxes [HL_b, HH_b]"; ``low (k,)`` gets the
     smallest.  The margin is :func:`abstraction.verification.box_margin` with r = 0, the same
-    differences, min and max in its order (a NaN state — a trajectory that blew up — counts as −inf:
-    outside every region, and the minimum then stays −inf)."""
+    differences, min and max in its order (a state that is not finite — a trajectory that blew up —
+    counts as −inf: outside every region, and the minimum then stays −inf)."""
     I12 = " " * 12
     us = [f"U[i, {j}]" for j in range(m)]
     ws = [f"W[i, {j}]" for j in range(p)]
@@ -460,16 +442,19 @@ def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
         return _emit(prog, arg + us + ws, _vec(out, n), I12)
 
     def room(ind: str) -> list[str]:
-        # box part: min over axes of min(x − lo, hi − x); each hole: max over axes of
-        # max(HL − x, x − HH); the margin: the min of all of them (NaN: −inf)
-        L = [f"{ind}mg = _nmin(c0 - lo[0], hi[0] - c0)"]
-        L += [f"{ind}mg = _nmin(mg, _nmin(c{d} - lo[{d}], hi[{d}] - c{d}))" for d in range(1, n)]
-        L += [f"{ind}for b in range(HL.shape[0]):",
-              f"{ind}    hm = _nmax(HL[b, 0] - c0, c0 - HH[b, 0])"]
-        L += [f"{ind}    hm = _nmax(hm, _nmax(HL[b, {d}] - c{d}, c{d} - HH[b, {d}]))" for d in range(1, n)]
-        L += [f"{ind}    mg = _nmin(mg, hm)",
-              f"{ind}if mg != mg:",
-              f"{ind}    mg = -np.inf",
+        # a state that is not finite is outside (box_margin gives −inf or NaN there, the caller's −inf);
+        # else box part: min over axes of min(x − lo, hi − x); each hole: max over axes of
+        # max(HL − x, x − HH); the margin: the min of all of them (no NaN can arise from finite x)
+        fin = " and ".join(f"_finite(c{d})" for d in range(n))
+        L = [f"{ind}if not ({fin}):",
+             f"{ind}    mg = -np.inf",
+             f"{ind}else:",
+             f"{ind}    mg = min(c0 - lo[0], hi[0] - c0)"]
+        L += [f"{ind}    mg = min(mg, min(c{d} - lo[{d}], hi[{d}] - c{d}))" for d in range(1, n)]
+        L += [f"{ind}    for b in range(HL.shape[0]):",
+              f"{ind}        hm = max(HL[b, 0] - c0, c0 - HH[b, 0])"]
+        L += [f"{ind}        hm = max(hm, max(HL[b, {d}] - c{d}, c{d} - HH[b, {d}]))" for d in range(1, n)]
+        L += [f"{ind}        mg = min(mg, hm)",
               f"{ind}if mg < best:",
               f"{ind}    best = mg"]
         return L
