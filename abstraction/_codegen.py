@@ -401,12 +401,12 @@ def _post_kernel(prog, kind: str, n: int, m: int, p: int, nk: int) -> str:
             + "\n".join(x for x in L if x) + "\n")
 
 
-def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
-    """``rk4_rows(K, X, U, W, h, steps, out)`` (``K``: the program's constants): ``steps`` RK4 steps of
-    length h from every row of ``X (k, n)`` under that row's ``U (k, m)`` and ``W (k, p)``, held
-    constant, into ``out (k, n)`` (may be X).  The
-    arithmetic of :func:`designer.integrate.rk4_step`, in its order, with the state in registers
-    (the numpy form makes ~10 passes over k rows per stage); serial, GIL released, allocates nothing."""
+def _rk4_loop(prog, n: int, m: int, p: int, nk: int, head: str, start: list[str], each, finish: list[str]) -> str:
+    """A kernel ``head`` running ``steps`` RK4 steps of length h from every row of ``X (k, n)`` under that
+    row's ``U (k, m)`` and ``W (k, p)``, held constant — the arithmetic of
+    :func:`designer.integrate.rk4_step`, in its order, with the state in registers ``c<d>`` — with the
+    statements ``start`` before the steps, ``each(indent)`` after every step and ``finish`` after the last
+    (indented for the row loop); serial, GIL released, allocates nothing."""
     I12 = " " * 12
     us = [f"U[i, {j}]" for j in range(m)]
     ws = [f"W[i, {j}]" for j in range(p)]
@@ -417,14 +417,26 @@ def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
     X = _vec("c", n)
     L = _unpack_constants(nk) + ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
     L += [f"        c{d} = X[i, {d}]" for d in range(n)]
+    L += start
     L.append("        for s in range(steps):")
     L += call("k1_", X)
     L += call("k2_", [f"c{d} + hh * k1_{d}" for d in range(n)])
     L += call("k3_", [f"c{d} + hh * k2_{d}" for d in range(n)])
     L += call("k4_", [f"c{d} + h * k3_{d}" for d in range(n)])
     L += [f"{I12}c{d} = c{d} + h6 * (k1_{d} + 2.0 * k2_{d} + 2.0 * k3_{d} + k4_{d})" for d in range(n)]
-    L += [f"        out[i, {d}] = c{d}" for d in range(n)]
-    return "\n\n@numba.njit(**_JIT)\ndef rk4_rows(K, X, U, W, h, steps, out):\n" + "\n".join(x for x in L if x) + "\n"
+    L += each(I12)
+    L += finish
+    return f"\n\n@numba.njit(**_JIT)\n{head}\n" + "\n".join(x for x in L if x) + "\n"
+
+
+def _rk4_rows_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
+    """``rk4_rows(K, X, U, W, h, steps, out)`` (``K``: the program's constants): ``steps`` RK4 steps of
+    length h from every row of ``X (k, n)`` under that row's ``U (k, m)`` and ``W (k, p)``, held
+    constant, into ``out (k, n)`` (may be X).  The
+    arithmetic of :func:`designer.integrate.rk4_step`, in its order, with the state in registers
+    (the numpy form makes ~10 passes over k rows per stage); serial, GIL released, allocates nothing."""
+    return _rk4_loop(prog, n, m, p, nk, "def rk4_rows(K, X, U, W, h, steps, out):", [], lambda ind: [],
+                     [f"        out[i, {d}] = c{d}" for d in range(n)])
 
 
 def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
@@ -434,12 +446,6 @@ def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
     smallest.  The margin is :func:`abstraction.verification.box_margin` with r = 0, the same
     differences, min and max in its order (a state that is not finite — a trajectory that blew up —
     counts as −inf: outside every region, and the minimum then stays −inf)."""
-    I12 = " " * 12
-    us = [f"U[i, {j}]" for j in range(m)]
-    ws = [f"W[i, {j}]" for j in range(p)]
-
-    def call(out: str, arg: list[str]) -> list[str]:
-        return _emit(prog, arg + us + ws, _vec(out, n), I12)
 
     def room(ind: str) -> list[str]:
         # a state that is not finite is outside (box_margin gives −inf or NaN there, the caller's −inf);
@@ -459,21 +465,8 @@ def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
               f"{ind}    best = mg"]
         return L
 
-    X = _vec("c", n)
-    L = _unpack_constants(nk) + ["    hh = 0.5 * h", "    h6 = h / 6", "    for i in range(X.shape[0]):"]
-    L += [f"        c{d} = X[i, {d}]" for d in range(n)]
-    L.append("        best = np.inf")
-    L += room("        ")
-    L.append("        for s in range(steps):")
-    L += call("k1_", X)
-    L += call("k2_", [f"c{d} + hh * k1_{d}" for d in range(n)])
-    L += call("k3_", [f"c{d} + hh * k2_{d}" for d in range(n)])
-    L += call("k4_", [f"c{d} + h * k3_{d}" for d in range(n)])
-    L += [f"{I12}c{d} = c{d} + h6 * (k1_{d} + 2.0 * k2_{d} + 2.0 * k3_{d} + k4_{d})" for d in range(n)]
-    L += room(I12)
-    L.append("        low[i] = best")
-    return ("\n\n@numba.njit(**_JIT)\ndef rk4_margin(K, X, U, W, h, steps, lo, hi, HL, HH, low):\n"
-            + "\n".join(x for x in L if x) + "\n")
+    return _rk4_loop(prog, n, m, p, nk, "def rk4_margin(K, X, U, W, h, steps, lo, hi, HL, HH, low):",
+                     ["        best = np.inf"] + room("        "), room, ["        low[i] = best"])
 
 
 def rk4_margin(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int, form) -> np.ndarray:
