@@ -469,6 +469,16 @@ def _rk4_margin_kernel(prog, n: int, m: int, p: int, nk: int) -> str:
                      ["        best = np.inf"] + room("        "), room, ["        low[i] = best"])
 
 
+def _field_rows_kernel(prog, n_in: int, n_out: int, nk: int) -> str:
+    """``field_rows(KM, Z, out)``: the field on every row of ``Z (k, n_in)`` into ``out (k, n_out)``,
+    row i with the constants ``KM[i] (nk,)`` — so one call evaluates every subsystem of one shape, each
+    with its own coefficients (the closed loop's vector field); serial, GIL released, allocates nothing."""
+    body = _emit(prog, [f"Z[i, {j}]" for j in range(n_in)], [f"out[i, {k}]" for k in range(n_out)], " " * 8)
+    unpack = [f"        kc{j} = KM[i, {j}]" for j in range(nk)]
+    return ("\n\n@numba.njit(**_JIT)\ndef field_rows(KM, Z, out):\n    for i in range(Z.shape[0]):\n"
+            + "\n".join(unpack + body) + "\n")
+
+
 def rk4_margin(kern, X: np.ndarray, U: np.ndarray, W: np.ndarray, h: float, steps: int, form) -> np.ndarray:
     """``kern.rk4_margin`` over the rows of ``X (k, n)``: the smallest margin, in the region of
     :func:`abstraction.verification.box_form` ``form``, of the RK4 trajectory sampled at its start and
@@ -621,6 +631,9 @@ class _SystemKernels:
         self.post = _WithConstants(_native_kernel(key, source, "post"), K)
         self.rk4_rows = _WithConstants(_native_kernel(rk4_key, rk4_source, "rk4_rows"), K)
         self.rk4_margin = _WithConstants(_native_kernel(rk4_key, rk4_source, "rk4_margin"), K)
+        # the constants per row, not bound: one call serves every system of this shape
+        self.shape_key = rk4_key
+        self.field_rows = _native_kernel(rk4_key, rk4_source, "field_rows")
 
     @property
     def module(self):
@@ -654,7 +667,8 @@ def compile_system(system, kind: str):
     prog, K = _lift_constants(prog)
     nk = K.size
     source = _PRELUDE + _rows_kernel(prog, n + m + p, n, nk) + _post_kernel(prog, kind, n, m, p, nk)
-    rk4_source = _PRELUDE + _rk4_rows_kernel(prog, n, m, p, nk) + _rk4_margin_kernel(prog, n, m, p, nk)
+    rk4_source = (_PRELUDE + _rk4_rows_kernel(prog, n, m, p, nk) + _rk4_margin_kernel(prog, n, m, p, nk)
+                  + _field_rows_kernel(prog, n + m + p, n, nk))
     try:
         cache_dir().mkdir(parents=True, exist_ok=True)
         if not os.access(cache_dir(), os.W_OK):

@@ -798,6 +798,27 @@ class _Integrator:
                 rows.append(np.broadcast_to(xc[:, :, None], (m.size, s.n, s.p)).ravel())
                 cols.append(np.broadcast_to(wc[:, None, :], (m.size, s.n, s.p)).ravel())
                 vals.append(np.broadcast_to(Ei[None], (m.size, s.n, s.p)).ravel())
+        # nonlinear classes of one shape (the same expression graph, other coefficients: one compiled kernel,
+        # abstraction._codegen) are evaluated in one call, each row with its class's constants; a class
+        # without a compiled form keeps its numpy kernel.  A ring of 6 distinct pendulums made 6 numpy
+        # evaluations of 120 rows per RK4 stage (≈ 10⁵ calls a run), now one of 720 rows.
+        from ._codegen import compile_system
+
+        self._np_classes, self._shapes, self._km = [], [], {}
+        by: dict[str, list] = {}
+        for g in self.nonlin:
+            kern = compile_system(self.sysg[g], "rk4")
+            if kern is None:
+                self._np_classes.append(g)
+            else:
+                by.setdefault(kern.shape_key, []).append((g, kern))
+        for lst in by.values():
+            gs = [g for g, _ in lst]
+            s = self.sysg[gs[0]]
+            KM = np.concatenate([np.broadcast_to(k.K, (self.members[g].size, k.K.size)) for g, k in lst])
+            widx = np.concatenate([self.wcols[g] for g in gs]) if s.p else None
+            self._shapes.append((gs, lst[0][1].field_rows, np.concatenate([self.xcols[g] for g in gs]), widx,
+                                 np.ascontiguousarray(KM, float), s.n, s.m, s.p))
         cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
         # duplicates (a neighbour listed twice) are summed, as f sums the E columns
         self.A_sp = coo_matrix((cat(vals), (cat(rows).astype(np.int64), cat(cols).astype(np.int64))),
@@ -824,7 +845,21 @@ class _Integrator:
         R = xv.shape[0]
         dx = np.empty((R, self.ntot))
         np.add((self.A_sp @ xv.T).T, self._drift_any(u), out=dx)
-        for g in self.nonlin:
+        for k, (gs, kernel, xidx, widx, KM, n, m, p) in enumerate(self._shapes):
+            Mt = xidx.shape[0]
+            Z = np.empty((R, Mt, n + m + p))
+            Z[..., :n] = xv[:, xidx]
+            Z[..., n:n + m] = (u[gs[0]].reshape(R, Mt, m) if len(gs) == 1 else
+                               np.concatenate([u[g].reshape(R, self.members[g].size, m) for g in gs], axis=1))
+            if p:
+                Z[..., n + m:] = xv[:, widx]
+            KR = self._km.get((k, R))
+            if KR is None:     # the constants of every row: the classes' own, for each of the R runs
+                KR = self._km[(k, R)] = np.ascontiguousarray(np.tile(KM, (R, 1)))
+            out = np.empty((R * Mt, n))
+            kernel(KR, Z.reshape(R * Mt, -1), out)
+            dx[:, xidx] = out.reshape(R, Mt, n)
+        for g in self._np_classes:
             s, m = self.sysg[g], self.members[g]
             k = R * m.size
             Z = np.empty((R, m.size, s.n + s.m + s.p))

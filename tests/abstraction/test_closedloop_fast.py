@@ -16,9 +16,9 @@ from designer import Box, ControlSystem, Network
 from designer.spec import BoxSet, Complement, Ellipsoid, Intersection, Polytope
 
 
-def _mixed_network():
-    """Three identical affine subsystems (one class) and two identical pendula (one nonlinear class),
-    coupled in a ring so every class sees the others' states."""
+def _mixed_network(gains=(2.0, 2.0)):
+    """Three identical affine subsystems (one class) and two pendula (one nonlinear class; with other
+    ``gains``, two classes of one shape), coupled in a ring so every class sees the others' states."""
     A = ca.DM([[-1.0, 1.0], [-1.0, -1.0]])
     X, U = Box([-2.0, -2.0], [2.0, 2.0]), Box([-3.0], [3.0])
     systems = []
@@ -27,7 +27,7 @@ def _mixed_network():
         systems.append(ControlSystem(f"a{k}", x, u, w, A @ x + ca.vertcat(0.3 * w[1], u + 0.2 * w[0]), X, U))
     for k in range(2):
         x, u, w = ca.SX.sym(f"xp{k}", 2), ca.SX.sym(f"up{k}"), ca.SX.sym(f"wp{k}")
-        f = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 1.5 * x[1] + u + 0.2 * w)
+        f = ca.vertcat(x[1], -gains[k] * ca.sin(x[0]) - 1.5 * x[1] + u + 0.2 * w)
         systems.append(ControlSystem(f"p{k}", x, u, w, f, X, U))
     names = [s.name for s in systems]
     coup = {f"a{k}": ((names[(k + 1) % 5], 1), (names[(k + 4) % 5], 0)) for k in range(3)}
@@ -35,10 +35,10 @@ def _mixed_network():
     return Network(tuple(systems), coup)
 
 
-def _integrators(**kw):
-    net = _mixed_network()
-    groups = np.array([0, 0, 0, 1, 1])
-    members = [np.flatnonzero(groups == g) for g in range(2)]
+def _integrators(gains=(2.0, 2.0), **kw):
+    net = _mixed_network(gains)
+    groups = np.array([0, 0, 0, 1, 1] if gains[0] == gains[1] else [0, 0, 0, 1, 2])
+    members = [np.flatnonzero(groups == g) for g in range(groups.max() + 1)]
     sysg = [net.systems[m[0]] for m in members]
     offsets, widx = _layout(net)
     xcols = [offsets[m][:, None] + np.arange(2)[None] for m in members]
@@ -48,6 +48,7 @@ def _integrators(**kw):
     design = SimpleNamespace(tau=0.2, groups=groups, certification={n: SimpleNamespace(chi=chi) for n in net.names})
     regions = [Intersection((BoxSet([-1.5, -1.5], [1.5, 1.5]), Complement(BoxSet([-0.6, -1.0], [0.2, 1.0])))),
                Ellipsoid.ball([0.0, 0.0], 1.4)]                    # box form, and the generic margin
+    regions += regions[1:] * (len(members) - 2)
     args = (net, design, members, sysg, xcols, wcols, regions, int(offsets[-1]))
     return (_Integrator(*args, "rk4", vector_field="fast", **kw),
             _Integrator(*args, "rk4", vector_field="generic", **kw), members)
@@ -185,3 +186,33 @@ def test_a_blown_up_state_is_unsafe_in_the_closed_loop_margins():
         assert m[0, 0] == -np.inf and m[1, 3] <= 0 and m[2, 4] <= 0
         assert bad[0, 0] and bad[1, 3] and bad[2, 4]
         assert bad.sum() == 3
+
+
+def test_nonlinear_classes_of_one_shape_are_one_compiled_call():
+    """Two pendula with other gains are two classes of one shape: the fast field evaluates both in one
+    compiled call, each row with its own class's constants — the generic per-class field gives the same
+    derivatives (a kernel that mixed up the rows' constants would not), and the same periods."""
+    fast, gen, members = _integrators(gains=(2.0, 3.1))
+    assert fast.nonlin == [1, 2] and len(fast._shapes) == 1 and fast._shapes[0][0] == [1, 2]
+    rng = np.random.default_rng(5)
+    R = 6
+    x0 = rng.uniform(-1.6, 1.6, (R, fast.ntot))
+    u = [rng.uniform(-3, 3, (R, m.size, 1)) for m in members]
+
+    def generic_field(xv, uu):
+        dx = np.empty_like(xv)
+        for g, m in enumerate(members):
+            s = gen.sysg[g]
+            Xg = xv[:, gen.xcols[g]].reshape(-1, 2)
+            Wg = xv[:, gen.wcols[g]].reshape(Xg.shape[0], s.p)
+            dx[:, gen.xcols[g]] = s.fn_batch(Xg, uu[g].reshape(-1, 1), Wg).reshape(R, m.size, -1)
+        return dx
+
+    want = generic_field(x0, u)
+    assert np.allclose(fast.field(x0, u), want, rtol=0, atol=1e-12)
+    assert not np.allclose(want[:, 7], want[:, 9])        # the two gains differ where it shows: ẋ₂ of p0, p1
+    m_f, _ = fast.margins(x0)
+    out_f = fast.period(x0, u, 12, m_f, fast.field, np.arange(2))
+    out_g = gen.period(x0, u, 12, gen.margins(x0)[0], generic_field, np.arange(2))
+    for a, b in zip(out_f, out_g):
+        assert np.allclose(a, b, rtol=0, atol=1e-9)
