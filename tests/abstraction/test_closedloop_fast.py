@@ -54,6 +54,19 @@ def _integrators(gains=(2.0, 2.0), **kw):
             _Integrator(*args, "rk4", vector_field="generic", **kw), members)
 
 
+def _generic_field(gen, members, R):
+    """The network's ẋ class by class through each system's own ``fn_batch`` (the reference)."""
+    def field(xv, uu):
+        dx = np.empty_like(xv)
+        for g, m in enumerate(members):
+            s = gen.sysg[g]
+            Xg = xv[:, gen.xcols[g]].reshape(-1, 2)
+            Wg = xv[:, gen.wcols[g]].reshape(Xg.shape[0], s.p)
+            dx[:, gen.xcols[g]] = s.fn_batch(Xg, uu[g].reshape(-1, 1), Wg).reshape(R, m.size, -1)
+        return dx
+    return field
+
+
 def test_fast_field_gives_the_generic_trajectories_on_a_mixed_network():
     fast, gen, members = _integrators()
     assert fast.fast and not gen.fast and fast.nonlin == [1] and fast.generic == [1]
@@ -62,14 +75,7 @@ def test_fast_field_gives_the_generic_trajectories_on_a_mixed_network():
     x0 = rng.uniform(-1.6, 1.6, (R, fast.ntot))
     u = [rng.uniform(-3, 3, (R, m.size, 1)) for m in members]
     # the field itself, against the generic per-class evaluation
-    def generic_field(xv, uu):
-        dx = np.empty_like(xv)
-        for g, m in enumerate(members):
-            s = gen.sysg[g]
-            Xg = xv[:, gen.xcols[g]].reshape(-1, 2)
-            Wg = xv[:, gen.wcols[g]].reshape(Xg.shape[0], s.p)
-            dx[:, gen.xcols[g]] = s.fn_batch(Xg, uu[g].reshape(-1, 1), Wg).reshape(R, m.size, -1)
-        return dx
+    generic_field = _generic_field(gen, members, R)
 
     assert np.allclose(fast.field(x0, u), generic_field(x0, u), rtol=0, atol=1e-12)
     m_f, bad_f = fast.margins(x0)
@@ -198,16 +204,7 @@ def test_nonlinear_classes_of_one_shape_are_one_compiled_call():
     R = 6
     x0 = rng.uniform(-1.6, 1.6, (R, fast.ntot))
     u = [rng.uniform(-3, 3, (R, m.size, 1)) for m in members]
-
-    def generic_field(xv, uu):
-        dx = np.empty_like(xv)
-        for g, m in enumerate(members):
-            s = gen.sysg[g]
-            Xg = xv[:, gen.xcols[g]].reshape(-1, 2)
-            Wg = xv[:, gen.wcols[g]].reshape(Xg.shape[0], s.p)
-            dx[:, gen.xcols[g]] = s.fn_batch(Xg, uu[g].reshape(-1, 1), Wg).reshape(R, m.size, -1)
-        return dx
-
+    generic_field = _generic_field(gen, members, R)
     want = generic_field(x0, u)
     assert np.allclose(fast.field(x0, u), want, rtol=0, atol=1e-12)
     assert not np.allclose(want[:, 7], want[:, 9])        # the two gains differ where it shows: ẋ₂ of p0, p1
