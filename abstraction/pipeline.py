@@ -167,9 +167,10 @@ def _domain_state(loc) -> tuple[float, float]:
 
 
 def _progressed(prev: dict, now: dict) -> bool:
-    """Did the last retry help: a too-small domain of the attempt before grew, or its posts got ≥ 5 %
-    narrower (a domain can stay empty while its posts shrink towards fitting)?"""
-    return any(n in prev and (f > prev[n][0] or w < 0.95 * prev[n][1]) for n, (f, w) in now.items())
+    """Did the last retry help: a too-small domain of the attempt before is large enough now, or grew,
+    or its posts got ≥ 5 % narrower (a domain can stay empty while its posts shrink towards fitting)?"""
+    return (any(n not in now for n in prev)
+            or any(n in prev and (f > prev[n][0] or w < 0.95 * prev[n][1]) for n, (f, w) in now.items()))
 
 
 def diagnose_domain(loc) -> str:

@@ -113,3 +113,14 @@ def test_retries_stop_when_lowering_tau_no_longer_helps():
             progress=lambda stage, k, n: notes.append(stage) if n == 0 else None)
     retries = sum(m.startswith("retry:") for m in notes)
     assert 1 <= retries < 8 and f"after {retries} retries" in str(e.value)
+
+
+def test_what_counts_as_progress_between_retries():
+    from abstraction.pipeline import _progressed
+
+    prev = {"p4": (0.085, 3.0)}
+    assert _progressed(prev, {"p0": (0.0, 2.2)})               # p4 is large enough now: try once more
+    assert _progressed(prev, {"p4": (0.09, 3.0)})              # p4 grew
+    assert _progressed(prev, {"p4": (0.085, 2.8)})             # its posts got ≥ 5 % narrower
+    assert not _progressed(prev, {"p4": (0.085, 2.9)})         # 3 % narrower, the same domain: stop
+    assert not _progressed(prev, {"p4": (0.05, 3.0), "p2": (0.0, 2.0)})   # worse, and another one too small
