@@ -411,7 +411,10 @@ class ClosedLoopResult:
                     kinds[info.get("kind")] = kinds.get(info.get("kind"), 0) + 1
                 text += (f"; … {len(checks) - len(shown)} more (" + ", ".join(f"{v} {k}" for k, v in kinds.items())
                          + ")")
-            out += f"; spec checks: {text}, spec violations {self.spec_violations}"
+            # reach-avoid subsystems are judged by the unreached/late counts above, not by a monitor (a user
+            # read the list as leaving them unchecked)
+            out += (f"; monitors of the other specs (reach-avoid: unreached and late above): {text}, spec "
+                    f"violations {self.spec_violations}")
         if self.static is not None:
             out += "; " + self.static.status
         return out
