@@ -20,7 +20,17 @@ def _bisimulation_peak(net) -> int:
     return plan_memory(net, d, runs=12).peak
 
 
-def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth():
+@pytest.fixture
+def steady_rss(monkeypatch):
+    """A fixed resident set for the memory plans: a plan's baseline is the RSS when it is made, and in a
+    full test run it moved by more than the 8 MiB the budgets below leave (a clean clone's run once made
+    the bisimulation design fit, so nothing was moved to growth)."""
+    import abstraction.memory as mem
+
+    monkeypatch.setattr(mem, "current_rss", lambda: 300 << 20)
+
+
+def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth(steady_rss):
     net = cascade(1)
     budget = _bisimulation_peak(net) - (8 << 20)     # just too small for the bisimulation design
     res = run(net, options=RunOptions(memory_budget=budget, runs=12, tuning=TAU))
@@ -32,7 +42,7 @@ def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth():
     assert res.closed_loop.ok, res.closed_loop.status
 
 
-def test_no_fallback_when_the_relation_is_forced():
+def test_no_fallback_when_the_relation_is_forced(steady_rss):
     net = cascade(1)
     budget = _bisimulation_peak(net) - (8 << 20)
     opts = RunOptions(memory_budget=budget, tuning=TAU, certify=CertifyOptions(relation="bisimulation"))
