@@ -155,15 +155,22 @@ def real_system_can_stay(sysm, spec, W, tau: float, inputs, *, samples: int = 25
     return int(ok.reshape(k, M).any(1).sum()), k
 
 
+def _post_widths(ab) -> np.ndarray | None:
+    """``(n,)``: the mean width in cells, per axis, of the valid pairs' posts (None without one): the
+    masked boxes only, widened to int32 (not the whole int16 arrays to int64 first)."""
+    ok = ab.valid
+    if not ok.any():
+        return None
+    return (ab.hi[ok].astype(np.int32) - ab.lo[ok] + 1).mean(0)
+
+
 def _domain_state(loc) -> tuple[float, float]:
     """(winning fraction of the safe set, mean post width in cells over axes and valid pairs) of a
     distinct subsystem's solution — what a retry at a smaller τ should improve; (0, inf) unknown."""
     if loc is None:
         return 0.0, float("inf")
-    ab = loc.abstraction
-    ok = ab.valid
-    w = float((ab.hi.astype(np.int64) - ab.lo.astype(np.int64) + 1)[ok].mean()) if ok.any() else float("inf")
-    return domain_fraction(loc), w
+    w = _post_widths(loc.abstraction)
+    return domain_fraction(loc), float("inf") if w is None else float(w.mean())
 
 
 def _progressed(prev: dict, now: dict) -> bool:
@@ -189,9 +196,8 @@ def diagnose_domain(loc) -> str:
     tube = float(np.asarray(loc.allowed)[safe].mean()) if safe.any() else 0.0
     inv_frac = float(inv.sum()) / n_safe
     reach_frac = ctrl.domain_size / max(1, int(inv.sum()))
-    ok = ab.valid
-    width = (ab.hi.astype(np.int64) - ab.lo.astype(np.int64) + 1)[ok] if ok.any() else np.ones((1, ab.states.dim))
-    mean_w = np.round(width.mean(0), 1).tolist()
+    width = _post_widths(ab)
+    mean_w = np.round(np.ones(ab.states.dim) if width is None else width, 1).tolist()
     if tube < 0.5 and tube <= inv_frac:
         return (f"the inter-sample tube keeps only {tube:.0%} of the pairs on the safe set's cells: τ (and ε) "
                 "too large for the dense-time guarantee")
