@@ -48,6 +48,7 @@ from designer.tuning import Design, require_grid_convention
 
 from ._lockstep import PartLost, run_lockstep
 from ._lockstep import shared_array as _shared
+from ._refine import RefineBatch
 from .grid import Grid
 from .intersample import intersample_allowed
 from .spec import AbstractSpec, abstract_spec
@@ -478,9 +479,14 @@ SIM_PAIR_BUDGET = 4_000_000
 MIN_RUNS = 24  # _mix(24): every rule, every (pool, offset) pair of _mix(120), 18 of its 27 (rule, pool, offset)
 
 
-def _cell_margins(region, grid: Grid) -> np.ndarray:
-    """Every cell centre's ∞-margin to the unsafe set (S,): the safety phase's successor score."""
-    return margin(region, grid.points())
+def _cell_margins(region, grid: Grid, chunk: int = 1 << 16) -> np.ndarray:
+    """Every cell centre's ∞-margin to the unsafe set (S,): the safety phase's successor score.  In
+    chunks of cells: :func:`margin` of the whole grid at once held ≈ 40 floats per cell of temporaries
+    (a bisected region: 380 MiB on the one-pair cascade, the closed loop's peak)."""
+    out = np.empty(grid.size)
+    for a in range(0, grid.size, chunk):
+        out[a:a + chunk] = margin(region, grid.points(np.arange(a, min(a + chunk, grid.size))))
+    return out
 
 
 def simulated_runs(runs: int, N: int) -> int:
@@ -512,6 +518,7 @@ def simulated_runs(runs: int, N: int) -> int:
 SIM_FORK_GROUP_STEPS = 1000
 SIM_FORK_STATES = 1 << 20
 SIM_FORK_NONLINEAR = False   # split nonlinear networks too (the tests do: the result must not change)
+REFINE_COMPILED = True       # the refinement in abstraction._refine (False: the numpy path for every group)
 
 
 def _sim_parts(members: list, runs: int, T: int, processes: int, affine: bool = True) -> list[list[int]]:
@@ -1312,11 +1319,21 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             dx[:, xcols[g]] = sysg[g].fn_batch(Xg, u[g].reshape(-1, sysg[g].m), Wg).reshape(R_, m.size, -1)
         return dx
 
+    # the grid point of every state column from the abstract states (k, N), for the whole network at once:
+    # column c is axis k of subsystem i, multi-index (q̂_i // stride_c) % shape_c (C order)
+    c_sub, c_stride, c_shape = np.zeros(ntot, np.int64), np.zeros(ntot, np.int64), np.ones(ntot, np.int64)
+    c_first, c_spacing = np.zeros(ntot), np.zeros(ntot)
+    for g, m in enumerate(members):
+        gr = loc[g].grid
+        shp = np.array(gr.shape, np.int64)
+        c_sub[xcols[g]] = m[:, None]
+        c_stride[xcols[g]] = np.concatenate([np.cumprod(shp[::-1])[::-1][1:], [1]])[None]
+        c_shape[xcols[g]], c_first[xcols[g]], c_spacing[xcols[g]] = shp[None], gr.first[None], gr.spacing[None]
+
     def abstract_coords(qh_):
-        out = np.zeros((qh_.shape[0], ntot))
-        for g, m in enumerate(members):
-            out[:, xcols[g]] = loc[g].grid.points(qh_[:, m].ravel()).reshape(qh_.shape[0], m.size, -1)
-        return out
+        """The recorded columns' grid points of the abstract states ``qh_ (k, N)``: ``(k, rec_cols)``."""
+        cs = rec_cols
+        return c_first[cs] + c_spacing[cs] * ((qh_[:, c_sub[cs]] // c_stride[cs]) % c_shape[cs])
 
     integ = _Integrator(net, design, members, sysg, xcols, wcols, regions, ntot, integrator,
                         vector_field=vector_field)
@@ -1354,6 +1371,21 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         # fresh generators from fixed seed sequences: a redone loop draws alike
         mem_ = {g: start_group(g, np.random.default_rng(streams[g][0])) for g in mine}
         grng = {g: np.random.default_rng(streams[g][1]) for g in mine}
+        # the groups refined in one compiled call per period (abstraction._refine), per state dimension
+        # and post dtype; the others (LTL/DBA letters of the real state, parity) on the numpy path below
+        batches = []
+        if REFINE_COMPILED:
+            by: dict = {}
+            for g in mine:
+                if RefineBatch.eligible(pol[g]):
+                    by.setdefault((sysg[g].n, loc[g].abstraction.lo.dtype.str), []).append(g)
+            batches = [RefineBatch(gs, members, runs, loc, cert, aeps, rho0s, growth, pol, offsets, window_cap)
+                       for gs in by.values()]
+            for bt in batches:
+                for g in bt.groups:
+                    bt.set_memory(g, mem_[g])
+        numpy_groups = [g for g in mine if not any(g in bt.groups for bt in batches)]
+        n_sampled = [0]                                # batch rows whose candidates were sampled
         sync()                                         # every group's starts are in QH, X0 and STEPS0
         longest = int(STEPS0.max())
         T = horizon(longest)
@@ -1379,13 +1411,16 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 reach[:, m] = sub
 
         m_now, bad0 = integ.margins(x)
+        # every group's input points, looked up per period (Grid.points' unravel per group and period was
+        # 0.3 s of a 16-subsystem loop)
+        utab = [loc[g].inputs.points() for g in range(G)]
         out = {}
         if lead:
             dense = np.zeros((keep.size, T * substeps + 1, rec_cols.size))
             samples = np.zeros((keep.size, T + 1, rec_cols.size))
             abstract_tr = np.zeros((keep.size, T + 1, rec_cols.size))
             samples[:, 0] = x[keep][:, rec_cols]
-            abstract_tr[:, 0] = abstract_coords(QH[0][keep])[:, rec_cols]
+            abstract_tr[:, 0] = abstract_coords(QH[0][keep])
             dense[:, 0] = x[keep][:, rec_cols]
             safe_viol = int(bad0.sum())
             bad_run |= bad0.any(axis=1)
@@ -1395,9 +1430,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         check_reach(x, 0)
         label = "simulation" if len(parts) == 1 else f"simulation ({len(parts)} lock-step processes)"
 
-        def set_inputs(b: int) -> None:
-            """This part's groups' inputs at the abstract states QH[b] into UIDX[b]."""
-            for g in mine:
+        def set_inputs(b: int, groups) -> None:
+            """The inputs of ``groups`` at the abstract states QH[b] into UIDX[b]."""
+            for g in groups:
                 m = members[g]
                 ui = pol[g].inputs(QH[b][:, m].ravel(), mem_[g]).reshape(runs, m.size)
                 gone = ui < 0                          # outside the domain: a soundness bug, counted once
@@ -1406,14 +1441,13 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 dead[:, m] = sub
                 UIDX[b][:, m] = np.where(gone, 0, ui)
 
-        set_inputs(0)
+        set_inputs(0, mine)
         sync()                                         # every group's first inputs are in UIDX[0]
         for k in range(T):
             if lead and progress:
                 progress(label, k, T)
             b, nb = k % nbuf, (k + 1) % nbuf
-            u = [loc[g].inputs.points(UIDX[b][:, members[g]].ravel()).reshape(runs, members[g].size, -1)
-                 for g in range(G)]
+            u = [utab[g][UIDX[b][:, members[g]]] for g in range(G)]   # (runs, members, m) per group
             x_start = x
             x, m_min, ratio, lower, unsafe, subs = integ.period(x_start, u, substeps, m_now, deriv,
                                                                 keep if lead else None, resolution=resolution)
@@ -1452,7 +1486,34 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             m_now, _ = integ.margins(x)
             # refinement: move every q̂_i to a related stored successor chosen by the run's rule (a group
             # reads and writes its own columns of QH only)
-            for g in mine:
+            last = k + 1 >= T
+
+            def sampled(g, rows, bt, b=b, nb=nb, x=x, last=last, bad_run=bad_run):
+                """Batch rows whose candidate box exceeds window_cap: the numpy path, the group's stream."""
+                r_, i_ = bt.row_run[rows], bt.row_sub[rows]
+                q1 = x[r_[:, None], offsets[i_][:, None] + np.arange(sysg[g].n)]
+                lo, hi, ok = loc[g].abstraction.post_box(QH[b][r_, i_], UIDX[b][r_, i_])
+                w = pol[g].width
+                nq, rel = _related_successors(loc[g].grid, cert[g], aeps[g], rho0s[g], q1, lo, hi, rule_of[r_],
+                                              pol[g].score, bt.mem[rows, :w], grng[g], window_cap)
+                viol = rel > 1 + 1e-9
+                bad_run[r_[viol]] = True
+                bt.mem[rows, :w], gone = pol[g].step(nq, bt.mem[rows, :w], q1)
+                d = ~ok | gone
+                if not last:
+                    ui = pol[g].inputs(nq, bt.mem[rows, :w])
+                    d |= ui < 0
+                    UIDX[nb][r_, i_] = np.where(ui < 0, 0, ui)
+                dead[r_, i_] |= d
+                QH[nb][r_, i_] = nq
+                n_sampled[0] += rows.size
+                return float(rel.max()), int(viol.sum())
+
+            for bt in batches:
+                r_b, v_b = bt.refine(x, QH, UIDX, b, nb, dead, bad_run, rule_of, not last, sampled)
+                max_ratio = max(max_ratio, r_b)
+                rel_viol += v_b
+            for g in numpy_groups:
                 m = members[g]
                 s, grid, ab = sysg[g], loc[g].grid, loc[g].abstraction
                 q1 = x[:, xcols[g]].reshape(-1, s.n)
@@ -1476,12 +1537,12 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 sub |= gone.reshape(runs, m.size)
                 dead[:, m] = sub
                 QH[nb][:, m] = nq.reshape(runs, m.size)
-            if k + 1 < T:                              # the next period's inputs (none after the last)
-                set_inputs(nb)
+            if not last:                               # the next period's inputs (none after the last)
+                set_inputs(nb, numpy_groups)
             sync()                                     # every group's new abstract state and inputs are in
             if lead:                                   # QH[nb] and UIDX[nb]
                 samples[:, k + 1] = x[keep][:, rec_cols]
-                abstract_tr[:, k + 1] = abstract_coords(QH[nb][keep])[:, rec_cols]
+                abstract_tr[:, k + 1] = abstract_coords(QH[nb][keep])
             check_reach(x, k + 1)
         # the other spec types: progress and violations from their monitors (abstraction.specs.SpecMonitor)
         timed = np.ones((runs, N), bool)      # columns whose progress has a step bound (not recurrence)
@@ -1500,7 +1561,8 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
                 bad_run |= mon.bad.reshape(runs, m.size).any(axis=1)
         cols = np.concatenate([members[g] for g in mine]) if mine else np.zeros(0, np.int64)
         out.update(cols=cols, dead=dead[:, cols], reach=reach[:, cols], timed=timed[:, cols], checks=checks,
-                   spec_viol=spec_viol, rel_viol=rel_viol, max_ratio=max_ratio, bad_run=bad_run)
+                   spec_viol=spec_viol, rel_viol=rel_viol, max_ratio=max_ratio, bad_run=bad_run,
+                   compiled=sum(len(bt.groups) for bt in batches), sampled=n_sampled[0])
         if lead:
             out.update(T=T, longest=longest, dense=dense, samples=samples, abstract=abstract_tr, safe_viol=safe_viol,
                        m_min_all=m_min_all, lower_all=lower_all, worst_res=worst_res, refined=refined,
@@ -1548,6 +1610,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
              "subsystems": N, "states": ntot, "longest_reach": longest, "resolution": worst_res,
              "violating_runs": int(bad_run.sum()), "refined_periods": refined, "max_substeps_used": max_k,
              "interpolated_subintervals": integ.interpolated,
+             # distinct subsystems refined by the compiled step (abstraction._refine), and its rows whose
+             # candidate box exceeded window_cap (sampled on the numpy path)
+             "refined_compiled": sum(o["compiled"] for o in outs), "sampled_rows": sum(o["sampled"] for o in outs),
              "exact_flow": integ.exact, "processes": len(parts), "processes_lost": lost,
              "mix": {"random": random_runs,
                      "rules": {r: int(np.sum(rule_of == k)) for k, r in enumerate(RULES)},

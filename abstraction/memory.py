@@ -224,9 +224,14 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
     n_all = sum(s.n for s in network.systems)
     n_max = max((s.n for s in network.systems), default=1)
     r_sim = simulated_runs(runs, N)
+    # the compiled refinement (abstraction._refine) copies each distinct subsystem's per-cell controller
+    # tables once (TABLE_BYTES_PER_STATE) and gathers each row's post (≈ 4n + 9 bytes per (run, subsystem))
+    from ._refine import TABLE_BYTES_PER_STATE
+
+    tables = sum(z["states"] for z in subs.values()) * TABLE_BYTES_PER_STATE + r_sim * N * (4 * n_max + 9)
     stages["simulation"] = (base + runtime + kept + r_sim * (n_all * 8 * 24 + N * 8 * 16)
                             + min(r_sim * N * 64, 1 << 19) * (24 * n_max + 40)
-                            + exact_flow_bytes(network, substeps))
+                            + exact_flow_bytes(network, substeps) + tables)
     biggest = max((z["states"] for z in subs.values()), default=0)
     # the static check holds, per controlled pair (≤ 2 per state: reach and safety phase), the pair's
     # states, inputs, decoded post box and verdicts (≈ 48n + 64 bytes), plus one chunk's flow work

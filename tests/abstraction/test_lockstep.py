@@ -183,16 +183,19 @@ def test_a_killed_part_is_redone_in_this_process(which, tmp_path, monkeypatch):
     monkeypatch.setattr(closedloop, "SIM_FORK_GROUP_STEPS", 0)
     monkeypatch.setattr(closedloop, "SIM_FORK_NONLINEAR", True)
     lead, calls = os.getpid(), [0]
-    real = closedloop._related_successors
 
-    def dying(*a, **k):
-        calls[0] += 1
-        if os.getpid() != lead and calls[0] == 7:
-            os.kill(os.getpid(), signal.SIGKILL)
-        return real(*a, **k)
+    def dying(real):
+        def call(*a, **k):
+            calls[0] += 1
+            if os.getpid() != lead and calls[0] == 7:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return real(*a, **k)
+        return call
 
     ref = simulate(ctrls, runs=12, processes=1)
-    monkeypatch.setattr(closedloop, "_related_successors", dying)
+    # the refinement step of a period, on either path (the compiled batch, the numpy one)
+    monkeypatch.setattr(closedloop, "_related_successors", dying(closedloop._related_successors))
+    monkeypatch.setattr(closedloop.RefineBatch, "refine", dying(closedloop.RefineBatch.refine))
     lines = []
     before = _children()
     got = simulate(ctrls, runs=12, processes=2, progress=lambda stage, k, n: lines.append(stage))
