@@ -506,15 +506,17 @@ def simulated_runs(runs: int, N: int) -> int:
 
 
 # The closed loop in lock-step processes (simulate(processes=...), abstraction._lockstep): each
-# process refines its share of the distinct subsystems and integrates the whole network itself.  The
-# refinement is interpreter-bound, ≈ 1 ms per (period, distinct subsystem) whatever the runs (16
-# distinct 2-D subsystems over 134 periods: 3 s of the 4.2 s loop, 120 runs or 30 alike), so the split
-# is by subsystem, not by run; below SIM_FORK_GROUP_STEPS (periods × distinct subsystems) a fork and its
-# barrier per period do not pay.  Only affine networks split: there a period's integration is a
-# few matrix products, while a nonlinear network's RK4 periods (fn_batch at every sub-step, refined
-# where fast) dominate and would run in every process (a user's 8 distinct pendulums: 57–127 s with
-# 2 processes against 59–65 s with one).  Each process holds the whole state (runs × states floats
-# and the integrator's temporaries): above SIM_FORK_STATES one process simulates.
+# process refines its share of the distinct subsystems and integrates the whole network itself.  What
+# splits is per distinct subsystem whatever the runs — the starts (≈ 7 ms each: pools, the adversarial
+# lookahead), the spec monitors, the numpy path's refinement (≈ 0.6 ms per period) — so the split is by
+# subsystem, not by run; below SIM_FORK_GROUP_STEPS (periods × distinct subsystems) a fork and its
+# barrier per period do not pay (16 distinct 2-D subsystems over 214 periods, with the compiled
+# refinement of abstraction._refine: 1.8–2.4 s in one process, 1.4–1.6 s in two).  Only affine
+# networks split: there a period's integration is a few matrix products, while a nonlinear network's
+# RK4 periods (fn_batch at every sub-step, refined where fast) dominate and would run in every process
+# (a user's 8 distinct pendulums: 57–127 s with 2 processes against 59–65 s with one).  Each process
+# holds the whole state (runs × states floats and the integrator's temporaries): above SIM_FORK_STATES
+# one process simulates.
 SIM_FORK_GROUP_STEPS = 1000
 SIM_FORK_STATES = 1 << 20
 SIM_FORK_NONLINEAR = False   # split nonlinear networks too (the tests do: the result must not change)
@@ -564,8 +566,9 @@ def _to_edge(v: np.ndarray, fallback: np.ndarray, cert, edge: float) -> np.ndarr
 
 
 def _lookahead_margin(sysm, region, X, U, W_lo, W_hi, tau, steps: int = 10) -> np.ndarray:
-    """Smallest ∞-margin along one period of the subsystem alone (RK4, constant u), the worst over a
-    constant w at the centre and at the corners of W' (all in one batch)."""
+    """Smallest ∞-margin along one period of the subsystem alone (constant u; at ``steps`` sub-samples of
+    the exact flow for affine f, else of RK4), the worst over a constant w at the centre and at the
+    corners of W' (all in one batch).  A heuristic (it ranks adversarial starts), not a bound."""
     p, k = sysm.p, X.shape[0]
     ws = [0.5 * (W_lo + W_hi)]
     if p:
@@ -575,6 +578,19 @@ def _lookahead_margin(sysm, region, X, U, W_lo, W_hi, tau, steps: int = 10) -> n
     Y = np.tile(X, (nw, 1))
     U = np.tile(U, (nw, 1))
     W = np.repeat(np.array(ws).reshape(nw, p), k, axis=0)
+    if sysm.is_affine:
+        # the exact flow at the same sub-samples, every one at once: x(jh) = Φ(jh)x₀ + Γ(jh)(Bu + Ew + c)
+        # (rows :n of the augmented flow's powers).  The RK4 steps were ≈ 100 array calls per press, the
+        # starts' largest cost for networks of many distinct small subsystems (1.7 of 5 s, 300 rooms)
+        A, B, E, c = sysm.affine_matrices
+        n = sysm.n
+        aug = np.zeros((2 * n, 2 * n))
+        aug[:n, :n], aug[:n, n:] = A, np.eye(n)
+        F = _top_powers(expm(aug * (tau / steps)), n, steps)                  # (steps, n, 2n)
+        b = U @ B.T + c + (W @ E.T if p else 0.0)
+        Z = np.einsum("jab,kb->jka", F[:, :, :n], Y) + np.einsum("jab,kb->jka", F[:, :, n:], b)
+        worst = np.minimum(margin(region, Y), margin(region, Z.reshape(-1, n)).reshape(steps, -1).min(axis=0))
+        return worst.reshape(nw, k).min(axis=0)
     worst = margin(region, Y)
 
     def track(Z):
@@ -975,10 +991,12 @@ class _Integrator:
         mv = np.empty((M + 1, rr.size))
         mv[0], mv[M] = m0[rr, ii], m1[rr, ii]
         bad_v = np.zeros(need.shape, bool)
-        for g in range(len(self.members)):
-            sel = np.flatnonzero(self.group_of[ii] == g)
-            if not sel.size:
-                continue
+        # the groups with refined sub-intervals only, each once (a scan of every group per call was 1.9 s
+        # of the 1000-room loop, most of them with nothing to refine)
+        gi = self.group_of[ii]
+        order = np.argsort(gi, kind="stable")
+        present, starts = np.unique(gi[order], return_index=True)
+        for g, sel in zip(present, np.split(order, starts[1:])):
             n = self.sysg[g].n
             cols = self.offsets[ii[sel]][:, None] + np.arange(n)[None]
             r = rr[sel][:, None]

@@ -213,3 +213,27 @@ def test_nonlinear_classes_of_one_shape_are_one_compiled_call():
     out_g = gen.period(x0, u, 12, gen.margins(x0)[0], generic_field, np.arange(2))
     for a, b in zip(out_f, out_g):
         assert np.allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_lookahead_of_an_affine_subsystem_is_its_exact_flow():
+    """The starts' lookahead (closedloop._lookahead_margin) of an affine subsystem samples the exact flow;
+    against RK4 at 100× finer steps of the same subsystem (the generic path, is_affine hidden) its
+    margins agree to RK4's error, and a margin that misses a sub-sample (the start only) is visibly off."""
+    from abstraction.closedloop import _lookahead_margin
+
+    s = _mixed_network().systems[0]
+    region = Intersection((BoxSet([-2.0, -2.0], [2.0, 2.0]), Complement(BoxSet([-0.6, -1.0], [0.2, 1.0]))))
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.8, 1.8, (40, 2))
+    U = rng.uniform(-3.0, 3.0, (40, 1))
+    lo, hi = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    got = _lookahead_margin(s, region, X, U, lo, hi, 0.4)
+    generic = SimpleNamespace(n=s.n, p=s.p, is_affine=False, fn_batch=s.fn_batch)
+    fine = _lookahead_margin(generic, region, X, U, lo, hi, 0.4, steps=1000)
+    # the fine RK4 sees 100 samples between each of ours: ours may only be larger (fewer samples), by
+    # at most the flow's speed × half a sub-step
+    speed = np.abs(s.fn_batch(X, U, np.zeros((40, 2)))).max()
+    assert np.all(got >= fine - 1e-9) and np.all(got - fine <= 0.5 * 0.04 * 3 * speed)
+    exact_at_samples = _lookahead_margin(generic, region, X, U, lo, hi, 0.4, steps=10)
+    assert np.allclose(got, exact_at_samples, atol=1e-6)        # RK4 at h = 0.04 is close to the exact flow
+    assert not np.allclose(got, margin(region, X), atol=1e-3)    # and the flow moved the states
