@@ -50,44 +50,58 @@ KIND_GAME_REACH = 1    # GamePolicy of a 'reach' controller: letter = the abstra
 KIND_GAME = 2          # GamePolicy of the other kinds without atoms: constant letter 0
 
 
-def _post_index_py(qh, ui, row_run, row_sub, row_grp, shape, sstride, M, fi):
-    """``fi[row]`` = the flat (slice, input) index of each row's abstract state and input: the row of
-    its abstraction's ``lo/hi.reshape(-1, n)`` and ``valid.reshape(-1)`` (``sstride``: the slice's C
-    strides on the absolute axes, 0 on the translation-invariant ones)."""
-    n = shape.shape[1]
-    for row in range(row_run.size):
-        r, i, g = row_run[row], row_sub[row], row_grp[row]
+def _post_index_py(qh, ui, mcat, gi, fi, ctl):
+    """``fi[row − r0]`` = the flat (slice, input) index of the rows ``[r0, r1)`` (``ctl[0:3]`` = r0, r1,
+    the group of r0): the row of the subsystem's ``lo/hi.reshape(-1, n)`` and ``valid.reshape(-1)``."""
+    n = (gi.shape[1] - 17) // 3
+    c = 3 * n
+    r0, r1, g = ctl[0], ctl[1], ctl[2]
+    for row in range(r0, r1):
+        while row >= gi[g, c + 15]:
+            g += 1
+        k_ = row - gi[g, c + 14]                 # rows are (run, member) per group
+        r, i = k_ // gi[g, c + 12], mcat[gi[g, c + 13] + k_ % gi[g, c + 12]]
         rem = qh[r, i]
         sl = 0
         for k in range(n - 1, -1, -1):
-            d = shape[g, k]
-            sl += (rem % d) * sstride[g, k]
+            d = gi[g, k]
+            sl += (rem % d) * gi[g, 2 * n + k]
             rem //= d
-        fi[row] = sl * M[g] + ui[r, i]
+        fi[row - r0] = sl * gi[g, c + 16] + ui[r, i]
 
 
-def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI, VAL, gf, P, gi,
-                    steps, choice, cellb, cm, small, mem, window_cap, do_inputs, sample, rel_out, stats, buf_i, buf_f):
-    """One refinement step of every row (see the module docstring).  ``sample[row]``: left to the
-    caller; ``rel_out[row]``: the relation ratio (bisimulation: V/(αε) of the nearest candidate; growth:
-    the ∞-distance to the cell over η); ``stats``: (largest ratio, violations) accumulated over the
-    rows done here.  ``buf_i (7, n)``, ``buf_f (2, n)``: scratch.  ``QH``, ``UI`` ``(buffers, runs, N)``: the
-    abstract states and inputs, period buffer ``kb`` read, ``knb`` written; ``rows (3, R)``: each row's
-    run, subsystem and batch group.  Per group g: ``gf[g]`` = first, spacing, η, ρ₀ (n each), αε;
-    ``gi[g]`` = grid shape, translation-invariant axes (n each), growth, kind, modes, Q, K, L, S, then the
-    offsets of its tables in steps, choice, cellb, cm, small.  (Packed: a kernel of more than 30
-    arguments makes CPython call it through a tuple, which the compiled wrapper cannot.)
+def _refine_rows_py(x, QH, UI, dead, bad_run, rule, mcat, xoff, LO, HI, VAL, gf, P, gi, steps, choice, cellb,
+                    cm, small, mem, ctl, sample, rel_out, stats, buf_i, buf_f):
+    """One refinement step of the batch rows ``[r0, r1)`` (see the module docstring).
 
-    Per-subsystem tables (offsets per batch group g): reach-avoid — ``cellb`` invariant, winning,
-    target (3·S), ``steps`` (S), ``choice`` choice, safe choice (2·S), ``cm`` the cells' margins (S);
-    a game controller — ``cellb`` targets (K·S), ``steps``/``choice`` (S·Q·K), ``small`` the memory
-    table (Q·L) then accepting (K·Q)."""
+    ``ctl`` = (r0, r1, the group of r0, period buffer read, buffer written, window cap, whether to set
+    the next inputs).  Rows are (run, member) per group, group after group; ``LO, HI, VAL, sample,
+    rel_out`` hold the chunk's rows (index row − r0), ``mem (R, 2)`` the whole batch's controller memory.
+    ``QH``, ``UI`` ``(buffers, runs, N)``: the abstract states and inputs.  ``sample[row − r0]``: left to
+    the caller; ``rel_out``: the relation ratio (bisimulation: V/(αε) of the nearest candidate; growth:
+    the ∞-distance to the cell over η); ``stats``: (largest ratio, violations), accumulated.
+    ``buf_i (7, n)``, ``buf_f (2, n)``: scratch.
+
+    Per group g, ``gf[g]`` = first, spacing, η, ρ₀ (n each), αε; ``gi[g]`` = grid shape, translation-
+    invariant axes, slice strides (n each), then at 3n: growth, kind, modes, Q, K, L, S, the offsets of
+    its tables in steps, choice, cellb, cm, small, its member count, their offset in ``mcat`` (the
+    concatenated member indices), its first row, its row end, its input count.  (Packed: a kernel of
+    more than 30 arguments makes CPython call it through a tuple, which the compiled wrapper cannot.)
+    Tables: reach-avoid — ``cellb`` invariant, winning, target (3·S), ``steps`` (S), ``choice`` choice,
+    safe choice (2·S), ``cm`` the cells' margins (S); a game controller — ``cellb`` targets (K·S),
+    ``steps``/``choice`` (S·Q·K), ``small`` the memory table (Q·L) then accepting (K·Q)."""
     n = P.shape[1]
+    c = 3 * n
+    r0, r1, g, kb, knb, window_cap, do_inputs = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4], ctl[5], ctl[6]
     lo, hi, cur, base, best_c, clo, wid = buf_i[0], buf_i[1], buf_i[2], buf_i[3], buf_i[4], buf_i[5], buf_i[6]
     q1, e = buf_f[0], buf_f[1]
-    for row in range(rows.shape[1]):
-        r, i, g = rows[0, row], rows[1, row], rows[2, row]
-        sample[row] = False
+    for row in range(r0, r1):
+        while row >= gi[g, c + 15]:
+            g += 1
+        k_ = row - gi[g, c + 14]                 # rows are (run, member) per group
+        r, i = k_ // gi[g, c + 12], mcat[gi[g, c + 13] + k_ % gi[g, c + 12]]
+        w_ = row - r0                            # the row in this chunk's buffers
+        sample[w_] = False
         c0 = xoff[i]
         finite = True
         for k in range(n):
@@ -95,34 +109,34 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
             if not np.isfinite(q1[k]):
                 finite = False
         # the stored post, absolute (translation-invariant axes are offsets from the source's index)
-        ok = VAL[row] != 0
+        ok = VAL[w_] != 0
         rem = QH[kb, r, i]
         for k in range(n - 1, -1, -1):
             d = gi[g, k]
             cur[k] = rem % d
             rem //= d
         for k in range(n):
-            lo[k] = LO[row, k]
-            hi[k] = HI[row, k]
+            lo[k] = LO[w_, k]
+            hi[k] = HI[w_, k]
             if gi[g, n + k]:
                 lo[k] += cur[k]
                 hi[k] += cur[k]
             if lo[k] < 0 or hi[k] > gi[g, k] - 1:
                 ok = False
         rr = rule[r]
-        S = gi[g, 2 * n + 6]
-        if gi[g, 2 * n]:
+        S = gi[g, c + 6]
+        if gi[g, c]:
             # feedback refinement: the cell that contains q', which must be a cell of the post
             ratio = 0.0
             viol = not ok
             for k in range(n):
-                c = np.int64(np.rint((q1[k] - gf[g, k]) / gf[g, n + k])) if finite else lo[k]
-                c = min(max(c, 0), gi[g, k] - 1)
-                best_c[k] = c
-                dk = np.abs(q1[k] - (gf[g, k] + gf[g, n + k] * c)) / gf[g, 2 * n + k]
+                cell = np.int64(np.rint((q1[k] - gf[g, k]) / gf[g, n + k])) if finite else lo[k]
+                cell = min(max(cell, 0), gi[g, k] - 1)
+                best_c[k] = cell
+                dk = np.abs(q1[k] - (gf[g, k] + gf[g, n + k] * cell)) / gf[g, 2 * n + k]
                 if dk > ratio:
                     ratio = dk
-                if c < lo[k] or c > hi[k]:
+                if cell < lo[k] or cell > hi[k]:
                     viol = True
             if not finite:
                 ratio = np.inf
@@ -131,8 +145,8 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
         else:
             # the post point nearest q' on the grid (q' rounded, clipped to the post) and its V
             for k in range(n):
-                c = np.int64(np.rint((q1[k] - gf[g, k]) / gf[g, n + k])) if finite else lo[k]
-                base[k] = min(max(c, lo[k]), hi[k])
+                cell = np.int64(np.rint((q1[k] - gf[g, k]) / gf[g, n + k])) if finite else lo[k]
+                base[k] = min(max(cell, lo[k]), hi[k])
                 e[k] = q1[k] - (gf[g, k] + gf[g, n + k] * base[k])
             s = 0.0
             for a in range(n):
@@ -152,7 +166,7 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
                 wid[k] = max(min(b_, hi[k]) - clo[k] + 1, 0)
                 count *= wid[k]
             if count > window_cap:
-                sample[row] = True           # the caller samples this row's candidates (its own stream)
+                sample[w_] = True           # the caller samples this row's candidates (its own stream)
                 continue
             best_v = np.inf
             best_s = -np.inf
@@ -181,17 +195,17 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
                 if rr != 0 and v <= ae * (1 + 1e-9):
                     if rr == 1:                  # the farthest related point
                         sc = v
-                    elif gi[g, 2 * n + 1] == KIND_REACH_AVOID:
+                    elif gi[g, c + 1] == KIND_REACH_AVOID:
                         if mem[row, 0] > 0:      # the safety phase: closest to the unsafe set
-                            inv_c = cellb[gi[g, 2 * n + 9] + flat] != 0
-                            sc = (-cm[gi[g, 2 * n + 10] + flat] if inv_c else 1e9) + v * 1e-9
+                            inv_c = cellb[gi[g, c + 9] + flat] != 0
+                            sc = (-cm[gi[g, c + 10] + flat] if inv_c else 1e9) + v * 1e-9
                         else:                    # most steps to go, then largest V
-                            stv = steps[gi[g, 2 * n + 7] + flat]
+                            stv = steps[gi[g, c + 7] + flat]
                             sc = (1e9 if stv < 0 else np.float64(stv)) + v / ae * 1e-3
                     else:
-                        lt = np.int64(cellb[gi[g, 2 * n + 9] + flat]) if gi[g, 2 * n + 1] == KIND_GAME_REACH else 0
-                        q2 = np.int64(small[gi[g, 2 * n + 11] + mem[row, 0] * gi[g, 2 * n + 5] + lt])
-                        stv = steps[gi[g, 2 * n + 7] + (flat * gi[g, 2 * n + 3] + q2) * gi[g, 2 * n + 4] + mem[row, 1]]
+                        lt = np.int64(cellb[gi[g, c + 9] + flat]) if gi[g, c + 1] == KIND_GAME_REACH else 0
+                        q2 = np.int64(small[gi[g, c + 11] + mem[row, 0] * gi[g, c + 5] + lt])
+                        stv = steps[gi[g, c + 7] + (flat * gi[g, c + 3] + q2) * gi[g, c + 4] + mem[row, 1]]
                         sc = (1e9 if stv < 0 else np.float64(stv)) + v / ae * 1e-3
                     if not have_rel or sc > best_s:
                         best_s = sc
@@ -207,7 +221,7 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
                 best_v = v0
             ratio = best_v / ae if finite else np.inf
             viol = ratio > 1 + 1e-9
-        rel_out[row] = ratio
+        rel_out[w_] = ratio
         if ratio > stats[0]:
             stats[0] = ratio
         if viol:
@@ -220,8 +234,8 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
             dead[r, i] = True
         # the controller's memory step, then the next period's input
         u = 0
-        if gi[g, 2 * n + 1] == KIND_REACH_AVOID:
-            o = gi[g, 2 * n + 9]
+        if gi[g, c + 1] == KIND_REACH_AVOID:
+            o = gi[g, c + 9]
             inv = cellb[o + nq] != 0
             win = cellb[o + S + nq] != 0
             tgt = cellb[o + 2 * S + nq] != 0
@@ -230,24 +244,24 @@ def _refine_rows_py(x, QH, UI, kb, knb, dead, bad_run, rule, rows, xoff, LO, HI,
                 dead[r, i] = True
             mem[row, 0] = 1 if (ph or (tgt and inv)) else 0
             if do_inputs:
-                u = choice[gi[g, 2 * n + 8] + S + nq] if mem[row, 0] > 0 else choice[gi[g, 2 * n + 8] + nq]
+                u = choice[gi[g, c + 8] + S + nq] if mem[row, 0] > 0 else choice[gi[g, c + 8] + nq]
         else:
-            Q, K = gi[g, 2 * n + 3], gi[g, 2 * n + 4]
-            lt = np.int64(cellb[gi[g, 2 * n + 9] + nq]) if gi[g, 2 * n + 1] == KIND_GAME_REACH else 0
-            q2 = np.int64(small[gi[g, 2 * n + 11] + mem[row, 0] * gi[g, 2 * n + 5] + lt])
+            Q, K = gi[g, c + 3], gi[g, c + 4]
+            lt = np.int64(cellb[gi[g, c + 9] + nq]) if gi[g, c + 1] == KIND_GAME_REACH else 0
+            q2 = np.int64(small[gi[g, c + 11] + mem[row, 0] * gi[g, c + 5] + lt])
             j = mem[row, 1]
             active = True
-            acc = gi[g, 2 * n + 11] + Q * gi[g, 2 * n + 5]
-            for _ in range(gi[g, 2 * n + 2]):
-                active = active and cellb[gi[g, 2 * n + 9] + j * S + nq] != 0 and small[acc + j * Q + q2] != 0
+            acc = gi[g, c + 11] + Q * gi[g, c + 5]
+            for _ in range(gi[g, c + 2]):
+                active = active and cellb[gi[g, c + 9] + j * S + nq] != 0 and small[acc + j * Q + q2] != 0
                 if active:
-                    j = (j + 1) % gi[g, 2 * n + 2]
+                    j = (j + 1) % gi[g, c + 2]
             mem[row, 0] = q2
             mem[row, 1] = j
-            if steps[gi[g, 2 * n + 7] + (nq * Q + q2) * K + j] < 0:
+            if steps[gi[g, c + 7] + (nq * Q + q2) * K + j] < 0:
                 dead[r, i] = True
             if do_inputs:
-                u = choice[gi[g, 2 * n + 8] + (nq * Q + q2) * K + j]
+                u = choice[gi[g, c + 8] + (nq * Q + q2) * K + j]
         QH[knb, r, i] = nq
         if do_inputs:
             if u < 0:                        # outside the domain: a soundness bug, counted by the caller
@@ -296,14 +310,18 @@ _MAX_MODES = 4
 TABLE_BYTES_PER_STATE = 48
 
 
+CHUNK_ROWS = 1 << 18   # rows per kernel call: the per-row buffers stay ≈ 7 MiB for any network
+
+
 class RefineBatch:
     """The refinement of the distinct subsystems ``groups`` (one state dimension, one post dtype) as
-    one :func:`refine_rows` call per period; rows are (run, member) per group, group after group.
+    :func:`refine_rows` calls of ≤ ``CHUNK_ROWS`` rows per period; rows are (run, member) per group,
+    group after group.
 
-    ``mem``: the controllers' memory per row ``(R, 2)`` (this batch owns it from the first sample on).
-    The per-cell tables are concatenated once (:data:`TABLE_BYTES_PER_STATE` per state); the post
-    boxes stay in each abstraction and are gathered per period (:func:`post_index`, one ``np.take``
-    per subsystem and array)."""
+    ``mem``: the controllers' memory per row ``(R, 2)`` int32 (this batch owns it from the first sample
+    on; 8 bytes per row, what the numpy path kept).  The per-cell tables are concatenated once
+    (:data:`TABLE_BYTES_PER_STATE` per state); the post boxes stay in each abstraction and are gathered
+    per chunk (:func:`post_index`, one ``np.take`` per subsystem and array)."""
 
     def __init__(self, groups, members, runs: int, loc, cert, aeps, rho0s, growth, pol, offsets,
                  window_cap: int):
@@ -312,39 +330,31 @@ class RefineBatch:
         n = loc[self.groups[0]].grid.dim
         self.n, self.runs, self.window_cap = n, runs, int(window_cap)
         self.members, self.loc, self.cert, self.pol, self.aeps, self.rho0s = members, loc, cert, pol, aeps, rho0s
-        sizes = [runs * members[g].size for g in self.groups]
-        self.seg = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        msize = np.array([members[g].size for g in self.groups], np.int64)
+        self.seg = np.concatenate([[0], np.cumsum(runs * msize)]).astype(np.int64)
         R = int(self.seg[-1])
-        self.row_run = np.concatenate([np.repeat(np.arange(runs), members[g].size) for g in self.groups])
-        self.row_sub = np.concatenate([np.tile(members[g], runs) for g in self.groups]).astype(np.int64)
-        self.row_grp = np.repeat(np.arange(G), sizes).astype(np.int64)
+        self.mcat = np.concatenate([members[g] for g in self.groups]).astype(np.int64)
+        moff = np.concatenate([[0], np.cumsum(msize)[:-1]]).astype(np.int64)
+        self.msize, self.moff = msize, moff
         self.xoff = np.ascontiguousarray(offsets, np.int64)
-        f64 = lambda rows: np.ascontiguousarray(np.array(rows, float).reshape(G, -1))  # noqa: E731
         grids = [loc[g].grid for g in self.groups]
         abs_ = [loc[g].abstraction for g in self.groups]
-        self.first, self.spacing, self.eta = (f64([gr.first for gr in grids]), f64([gr.spacing for gr in grids]),
-                                              f64([gr.eta for gr in grids]))
-        self.shape = np.array([gr.shape for gr in grids], np.int64).reshape(G, n)
-        self.relative = np.array([ab.relative for ab in abs_], bool).reshape(G, n)
-        self.sstride = np.zeros((G, n), np.int64)
+        shape = np.array([gr.shape for gr in grids], np.int64).reshape(G, n)
+        relative = np.array([ab.relative for ab in abs_], bool).reshape(G, n)
+        sstride = np.zeros((G, n), np.int64)
         for j, ab in enumerate(abs_):
-            dep = np.flatnonzero(~ab.relative)
             stride = 1
-            for k in dep[::-1]:
-                self.sstride[j, k] = stride
-                stride *= self.shape[j, k]
-        self.M = np.array([ab.n_inputs for ab in abs_], np.int64)
+            for k in np.flatnonzero(~ab.relative)[::-1]:
+                sstride[j, k] = stride
+                stride *= shape[j, k]
+        f64 = lambda rows: np.array(rows, float).reshape(G, -1)  # noqa: E731
         self.P = np.ascontiguousarray(np.array([cert[g].P for g in self.groups], float).reshape(G, n, n))
-        self.ae = np.array([aeps[g] for g in self.groups], float)
-        self.rho0 = f64([rho0s[g] for g in self.groups])
-        self.growth = np.array([growth[g] for g in self.groups], bool)
+        self.gf = np.ascontiguousarray(np.hstack([f64([gr.first for gr in grids]), f64([gr.spacing for gr in grids]),
+                                                  f64([gr.eta for gr in grids]), f64([rho0s[g] for g in self.groups]),
+                                                  f64([aeps[g] for g in self.groups])]))
         self.lo = [np.ascontiguousarray(ab.lo).reshape(-1, n) for ab in abs_]
         self.hi = [np.ascontiguousarray(ab.hi).reshape(-1, n) for ab in abs_]
         self.valid = [np.ascontiguousarray(ab.valid).reshape(-1) for ab in abs_]
-        self.LO = np.empty((R, n), self.lo[0].dtype)
-        self.HI = np.empty((R, n), self.hi[0].dtype)
-        self.VAL = np.empty(R, bool)
-        self.fi = np.empty(R, np.int64)
         # the controllers' per-cell tables, concatenated (offsets per group)
         kinds, nm, gQ, gK, gL, gS = [], [], [], [], [], []
         steps, choice, cellb, cm, small = [], [], [], [], []
@@ -383,19 +393,23 @@ class RefineBatch:
         # a leading pad element: every buffer is non-empty; offsets shift by one
         self.steps, self.choice = cat(steps, np.int32), cat(choice, np.int32)
         self.cellb, self.cm, self.small = cat(cellb, np.uint8), cat(cm, float), cat(small, np.int32)
-        self.off = {k: np.array(v, np.int64) + 1 for k, v in offs.items()}
-        self.kind = np.array(kinds, np.int64)
-        self.gQ, self.gK, self.gL, self.gS, self.n_modes = (np.array(v, np.int64) for v in (gQ, gK, gL, gS, nm))
-        self.rows = np.ascontiguousarray(np.stack([self.row_run, self.row_sub, self.row_grp]), np.int64)
-        self.gf = np.ascontiguousarray(np.hstack([self.first, self.spacing, self.eta, self.rho0, self.ae[:, None]]))
+        off = [np.array(offs[k], np.int64) + 1 for k in ("st", "ch", "cb", "cm", "sm")]
+        M = np.array([ab.n_inputs for ab in abs_], np.int64)
         self.gi = np.ascontiguousarray(np.hstack([
-            self.shape, self.relative.astype(np.int64),
-            np.stack([self.growth.astype(np.int64), self.kind, self.n_modes, self.gQ, self.gK, self.gL, self.gS,
-                      *(self.off[k] for k in ("st", "ch", "cb", "cm", "sm"))], axis=1)]))
-        self.mem = np.zeros((R, 2), np.int64)
-        self.sample = np.zeros(R, bool)
-        self.rel = np.zeros(R)
+            shape, relative.astype(np.int64), sstride,
+            np.stack([np.array([growth[g] for g in self.groups], np.int64), np.array(kinds, np.int64),
+                      *(np.array(v, np.int64) for v in (nm, gQ, gK, gL, gS)), *off, msize, moff,
+                      self.seg[:-1], self.seg[1:], M], axis=1)]))
+        self.mem = np.zeros((R, 2), np.int32)
+        ch = min(R, CHUNK_ROWS)
+        self.LO = np.empty((ch, n), self.lo[0].dtype)
+        self.HI = np.empty((ch, n), self.hi[0].dtype)
+        self.VAL = np.empty(ch, bool)
+        self.fi = np.empty(ch, np.int64)
+        self.sample = np.zeros(ch, bool)
+        self.rel = np.zeros(ch)
         self.stats = np.zeros(2)
+        self.ctl = np.zeros(7, np.int64)
         self.buf_i = np.zeros((7, n), np.int64)
         self.buf_f = np.zeros((2, n))
 
@@ -403,33 +417,50 @@ class RefineBatch:
     def eligible(pol) -> bool:
         return _policy_kind(pol) is not None
 
+    def rows_of(self, j: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(run, subsystem) of the batch rows ``rows`` of batch group ``j``."""
+        k = rows - self.seg[j]
+        return k // self.msize[j], self.mcat[self.moff[j] + k % self.msize[j]]
+
     def set_memory(self, g: int, mem_g: np.ndarray) -> None:
         """Group ``g``'s memory at the first sample (its policy's ``start``, rows (run, member))."""
         j = self.groups.index(g)
-        a, b = self.seg[j], self.seg[j + 1]
-        self.mem[a:b, :mem_g.shape[1]] = mem_g
+        self.mem[self.seg[j]:self.seg[j + 1], :mem_g.shape[1]] = mem_g
 
     def refine(self, x, QH, UI, b: int, nb: int, dead, bad_run, rule, do_inputs: bool, sampled) -> tuple[float, int]:
         """Every row's refinement step from period buffer ``b`` of ``QH``, ``UI`` ``(buffers, runs, N)``
-        into ``nb`` (see :func:`refine_rows`); rows flagged for sampling go to ``sampled(g, rows, self)``
-        (the numpy path, the group's own stream).  Returns (largest relation ratio, violations) of the
-        rows done here."""
-        post_index(QH[b], UI[b], self.row_run, self.row_sub, self.row_grp, self.shape, self.sstride, self.M, self.fi)
-        for j in range(len(self.groups)):
-            a, e = self.seg[j], self.seg[j + 1]
-            idx = self.fi[a:e]
-            np.take(self.lo[j], idx, axis=0, out=self.LO[a:e], mode="clip")
-            np.take(self.hi[j], idx, axis=0, out=self.HI[a:e], mode="clip")
-            np.take(self.valid[j], idx, out=self.VAL[a:e], mode="clip")
+        into ``nb`` (see :func:`refine_rows`); rows flagged for sampling go to ``sampled(g, j, rows, self)``
+        (the numpy path, group ``g``'s own stream; ``j`` its index here).  Returns (largest relation
+        ratio, violations) of the rows done here."""
         self.stats[:] = 0.0
-        refine_rows(x, QH, UI, int(b), int(nb), dead, bad_run, rule, self.rows, self.xoff, self.LO, self.HI, self.VAL,
-                    self.gf, self.P, self.gi, self.steps, self.choice, self.cellb, self.cm, self.small, self.mem,
-                    self.window_cap, int(do_inputs), self.sample, self.rel, self.stats, self.buf_i, self.buf_f)
+        R, ch = int(self.seg[-1]), self.LO.shape[0]
+        ctl = self.ctl
+        ctl[3:] = (b, nb, self.window_cap, int(do_inputs))
+        flagged = []
+        for r0 in range(0, R, ch):
+            r1 = min(R, r0 + ch)
+            j0 = int(np.searchsorted(self.seg, r0, side="right")) - 1
+            ctl[0], ctl[1], ctl[2] = r0, r1, j0
+            fi = self.fi[:r1 - r0]
+            post_index(QH[b], UI[b], self.mcat, self.gi, fi, ctl)
+            for j in range(j0, len(self.groups)):           # the groups this chunk covers
+                a, e = max(r0, self.seg[j]), min(r1, self.seg[j + 1])
+                if a >= e:
+                    break
+                sl = slice(a - r0, e - r0)
+                np.take(self.lo[j], fi[sl], axis=0, out=self.LO[sl], mode="clip")
+                np.take(self.hi[j], fi[sl], axis=0, out=self.HI[sl], mode="clip")
+                np.take(self.valid[j], fi[sl], out=self.VAL[sl], mode="clip")
+            refine_rows(x, QH, UI, dead, bad_run, rule, self.mcat, self.xoff, self.LO, self.HI, self.VAL, self.gf,
+                        self.P, self.gi, self.steps, self.choice, self.cellb, self.cm, self.small, self.mem, ctl,
+                        self.sample, self.rel, self.stats, self.buf_i, self.buf_f)
+            if self.sample[:r1 - r0].any():
+                flagged.append(r0 + np.flatnonzero(self.sample[:r1 - r0]))
         ratio, viol = float(self.stats[0]), int(self.stats[1])
-        if self.sample.any():
-            rows = np.flatnonzero(self.sample)
-            for j in np.unique(self.row_grp[rows]):
-                mine = rows[self.row_grp[rows] == j]
-                r2, v2 = sampled(self.groups[j], mine, self)
+        if flagged:
+            rows = np.concatenate(flagged)
+            grp = np.searchsorted(self.seg, rows, side="right") - 1
+            for j in np.unique(grp):
+                r2, v2 = sampled(self.groups[j], j, rows[grp == j], self)
                 ratio, viol = max(ratio, r2), viol + v2
         return ratio, viol

@@ -1506,9 +1506,9 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             # reads and writes its own columns of QH only)
             last = k + 1 >= T
 
-            def sampled(g, rows, bt, b=b, nb=nb, x=x, last=last, bad_run=bad_run):
+            def sampled(g, j, rows, bt, b=b, nb=nb, x=x, last=last, bad_run=bad_run):
                 """Batch rows whose candidate box exceeds window_cap: the numpy path, the group's stream."""
-                r_, i_ = bt.row_run[rows], bt.row_sub[rows]
+                r_, i_ = bt.rows_of(j, rows)
                 q1 = x[r_[:, None], offsets[i_][:, None] + np.arange(sysg[g].n)]
                 lo, hi, ok = loc[g].abstraction.post_box(QH[b][r_, i_], UIDX[b][r_, i_])
                 w = pol[g].width

@@ -225,10 +225,12 @@ def plan_memory(network, design, *, baseline: int | None = None, runs: int = 120
     n_max = max((s.n for s in network.systems), default=1)
     r_sim = simulated_runs(runs, N)
     # the compiled refinement (abstraction._refine) copies each distinct subsystem's per-cell controller
-    # tables once (TABLE_BYTES_PER_STATE) and gathers each row's post (≈ 4n + 9 bytes per (run, subsystem))
-    from ._refine import TABLE_BYTES_PER_STATE
+    # tables once (TABLE_BYTES_PER_STATE), keeps the controllers' memory (8 bytes per (run, subsystem))
+    # and gathers the posts in chunks of CHUNK_ROWS rows (≈ 4n + 26 bytes each: boxes, indices, verdicts)
+    from ._refine import CHUNK_ROWS, TABLE_BYTES_PER_STATE
 
-    tables = sum(z["states"] for z in subs.values()) * TABLE_BYTES_PER_STATE + r_sim * N * (4 * n_max + 9)
+    tables = (sum(z["states"] for z in subs.values()) * TABLE_BYTES_PER_STATE + r_sim * N * 8
+              + min(r_sim * N, CHUNK_ROWS) * (4 * n_max + 26))
     stages["simulation"] = (base + runtime + kept + r_sim * (n_all * 8 * 24 + N * 8 * 16)
                             + min(r_sim * N * 64, 1 << 19) * (24 * n_max + 40)
                             + exact_flow_bytes(network, substeps) + tables)

@@ -109,3 +109,20 @@ def test_a_non_finite_state_is_a_relation_violation():
     ratio, viol = bt.refine(x, QH, UI, 0, 1, dead, bad, rule, True, None)
     assert viol == 1 and ratio == np.inf and bad.tolist() == [False, False, True, False]
     assert np.isinf(bt.rel[2]) and np.all(bt.rel[np.arange(bt.rel.size) != 2] < 1e-9)   # the rows are (run, subsystem)
+
+
+@pytest.mark.parametrize("which", ["reach-avoid", "patrol"])
+def test_chunks_that_split_a_subsystem_change_nothing(which, monkeypatch):
+    """Rows go to the kernel in chunks of CHUNK_ROWS (bounded buffers for 10⁶ subsystems); chunks of 7 rows
+    end inside a subsystem's rows and start mid-run: the result is the numpy path's."""
+    from abstraction import _refine
+
+    ctrls = CASES[which]()
+    monkeypatch.setattr(closedloop, "REFINE_COMPILED", False)
+    ref = simulate(ctrls, runs=12)
+    monkeypatch.setattr(closedloop, "REFINE_COMPILED", True)
+    monkeypatch.setattr(_refine, "CHUNK_ROWS", 7)
+    got = simulate(ctrls, runs=12)
+    assert got.stats["refined_compiled"] > 0
+    got.stats.pop("refined_compiled"), ref.stats.pop("refined_compiled")
+    _same(ref, got)
