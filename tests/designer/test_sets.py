@@ -1,6 +1,7 @@
 """Set.contains_box / intersects_box (the tube checks' fast path) against the ball tests and brute force."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -79,3 +80,35 @@ def test_separable_grid_masks_equal_the_point_tests(seed, n):
     assert (S & E).ball_mask_on_axes([g.axis_points(k) for k in range(n)], 0.1, True) is None
     np.testing.assert_array_equal(cell_mask(g, S & E, mode="inside", radius=0.1),
                                   (S & E).contains_ball(pts, 0.1))
+
+
+def _vertex_test(E, x, r):
+    """The reference: every one of the box's 2ⁿ vertices satisfies (v − c)ᵀQ(v − c) ≤ 1, all at once."""
+    n = E.dim
+    bits = (np.arange(2**n)[:, None] >> np.arange(n)) & 1
+    V = np.where(bits == 1, 1.0, -1.0)[None] * r[:, None, :]
+    return np.all(E._q(x[:, None, :] + V) <= 1.0, axis=1)
+
+
+@pytest.mark.parametrize("Q", [np.eye(3) / 0.36, np.diag([2.0, 5.0, 0.5]),
+                               np.array([[3.0, 0.5, 0.1], [0.5, 2.0, 0.3], [0.1, 0.3, 4.0]])])
+def test_ellipsoid_box_test_equals_the_vertex_test_at_the_boundary(Q):
+    """Ellipsoid.contains_ball (a separable pass for diagonal Q, vertex blocks otherwise) gives the vertex
+    test's answer on random boxes and on boxes whose farthest vertex lies on the surface to the last bits
+    (q = 1 ± a few ulp), where a separable sum in another order could round the other way."""
+    E = Ellipsoid(np.array([0.1, -0.2, 0.05]), Q)
+    rng = np.random.default_rng(11)
+    k = 20000
+    x = rng.uniform(-1.0, 1.0, (k, 3))
+    r = rng.uniform(0.0, 0.3, (k, 3))
+    # boxes with a vertex on the surface: a random surface point v, the box [v − 2r, v] or [v, v + 2r]
+    d = rng.standard_normal((k, 3))
+    d /= np.sqrt(np.einsum("ki,ij,kj->k", d, E.Q, d))[:, None]
+    v = E.center + d
+    side = np.sign(d)                                   # the box lies on the centre's side of v
+    rb = rng.uniform(0.0, 0.05, (k, 3))
+    xb = v - side * rb
+    for xx, rr in ((x, r), (xb, rb), (np.nextafter(xb, xb + side), rb)):
+        want = _vertex_test(E, xx, rr)
+        assert np.array_equal(E.contains_ball(xx, rr), want)
+    assert 0 < want.sum() < k                           # both answers occur on the surface
