@@ -391,13 +391,18 @@ class ClosedLoopResult:
         mix = st.get("mix", {})
         rules = "/".join(str(v) for v in mix.get("rules", {}).values())
         res = st.get("resolution", 0.0)
+        # the relation's ratio: V/(αε) for the bisimulation, the ∞-distance to the cell over η for the growth
+        # relation (a user read "max V/(αε)" on an all-growth network as meaningless)
+        rels = set(st.get("relations", {}).values()) or {"bisimulation"}
+        ratio_name = ("V/(αε)" if rels == {"bisimulation"} else "‖x − x̂‖∞/η" if rels == {"growth"} else
+                      "relation ratio (V/(αε); growth: ‖x − x̂‖∞/η)")
         out = (f"closed loop: {verdict} — {R} runs × {N} subsystems ({mix.get('random', R)} random, "
                f"{R - mix.get('random', R)} adversarial starts; successor rules nearest/farthest/worst {rules}; "
                f"{st.get('steps', 0)} steps ≥ max(2× the longest reach bound {st.get('longest_reach', 0)}, "
                f"{MIN_SAFETY_STEPS})), "
                f"relation violations {self.relation_violations}, safety violations (dense time) "
                f"{self.safety_violations}, unreached {self.unreached}, late {self.late}, domain violations "
-               f"{self.domain_violations}, max V/(αε) = {self.max_relation_ratio:.4f}, min distance to unsafe "
+               f"{self.domain_violations}, max {ratio_name} = {self.max_relation_ratio:.4f}, min distance to unsafe "
                f"{self.min_margin:.4f} ({self.margin_at}; ≥ {self.margin_lower:.4f} between sub-samples, "
                f"speed·h ≤ {res:.3g}·margin)")
         if st.get("specs"):

@@ -238,7 +238,7 @@ def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptio
             cert = demote_to_growth(cert, names, options=options.certify,
                                     reason="growth: no τ admits η > 0 for the bisimulation (Cor. 1)")
             _note(log, progress, f"relation: {', '.join(map(repr, names))} moved to the growth-bound relation — "
-                                 f"{str(exc).split(' — ')[0]}")
+                                 f"{str(exc).split(' — ')[0]}; {cert.smallgain.status}")
             continue
         else:
             log.append(f"tuned: {design.status}")
@@ -269,7 +269,8 @@ def _tune_within_budget(network: Network, cert: Certification, topt: TuningOptio
                                 reason="growth: the bisimulation's grids (η from Cor. 1) do not fit the memory "
                                        "budget")
         _note(log, progress, f"relation: {too_big!r} moved to the growth-bound relation — with its δ-ISS "
-                             f"certificate the grids would not fit --memory-budget ({why.split(' — ')[0]})")
+                             f"certificate the grids would not fit --memory-budget ({why.split(' — ')[0]}); "
+                             f"{cert.smallgain.status}")
 
 
 def _certify(network: Network, options: RunOptions, progress: Progress | None) -> Certification:
@@ -456,9 +457,10 @@ def _run(network: Network, *, options: RunOptions, progress: Progress | None, ve
         cert = _certify(network, options, progress)
         if progress:
             progress("tune", 0, 1)
-        design = tune(cert, options=options.tuning)
-        log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}",
-               f"tuned: {design.status}"]
+        log = [f"certified {len(network)} subsystems ({cert.stats['distinct']} distinct); {cert.smallgain.status}"]
+        # the design a run would build first: the same memory plan and, with relation 'auto', the same moves
+        # to the growth relation (a plain tune() refused with "22 GiB > memory_budget" what `run` did)
+        cert, design = _tune_within_budget(network, cert, options.tuning, options, log, progress, 0)
         return RunResult(cert, design, None, None, log, {"design_s": time.perf_counter() - t0})
     from .executor import close_local, local_processes, local_workers
 

@@ -74,6 +74,7 @@ def test_single_unstable_system_end_to_end():
     assert loc.relation == "growth" and loc.abstraction.relation == "growth"
     cl = res.closed_loop
     assert cl.ok, cl.status
+    assert "max ‖x − x̂‖∞/η = " in cl.status and "V/(αε)" not in cl.status   # the growth relation's own ratio
     assert cl.static is not None and cl.static.ok and cl.static.pairs_checked > 0
     assert cl.max_relation_ratio <= 1.0                # every real state lay in its cell
     assert cl.stats["relations"] == {"unst": "growth"}

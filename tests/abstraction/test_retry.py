@@ -42,6 +42,19 @@ def test_bisimulation_too_fine_moves_the_largest_subsystem_to_growth(steady_rss)
     assert res.closed_loop.ok, res.closed_loop.status
 
 
+def test_design_alone_makes_the_same_move_as_the_run(steady_rss):
+    """`dbsynth design` (stop_after='tune') tunes within the same memory plan as `run`: a design that a
+    run would build after moving the largest subsystem to growth is that design, not a refusal."""
+    net = cascade(1)
+    budget = _bisimulation_peak(net) - (8 << 20)
+    res = run(net, options=RunOptions(memory_budget=budget, runs=12, tuning=TAU), stop_after="tune")
+    assert res.controllers is None and res.design.relation("s2_1") == "growth"
+    assert [n for n in res.certification.network.names if res.certification[n].growth] == ["s2_1"]
+    moved = [line for line in res.log if "moved to the growth-bound relation" in line]
+    # the move says what the small gain of the certified rest is now (the log had only the first one)
+    assert moved and moved[0].endswith(res.certification.smallgain.status)
+
+
 def test_no_fallback_when_the_relation_is_forced(steady_rss):
     net = cascade(1)
     budget = _bisimulation_peak(net) - (8 << 20)
