@@ -192,7 +192,15 @@ def diagnose_domain(loc) -> str:
     asp, ctrl, ab = loc.abstract_spec, loc.controller, loc.abstraction
     safe = np.asarray(asp.safe, bool)
     n_safe = max(1, int(safe.sum()))
-    inv = ctrl.invariant if getattr(ctrl, "invariant", None) is not None else ctrl.winning  # game controllers: none
+    inv = getattr(ctrl, "invariant", None)
+    game = inv is None
+    if game:
+        # a game controller keeps no invariant: the safe set's own, on the same posts and tube (its winning
+        # set was taken for it, and an empty recurrence domain read "only 0 % of the safe set's cells can
+        # stay inside it" while a safety spec on the same grid kept half of them)
+        from .synthesis import solve_safety
+
+        inv = solve_safety(ab, safe, allowed=np.asarray(loc.allowed, bool), engine="numba").winning
     tube = float(np.asarray(loc.allowed)[safe].mean()) if safe.any() else 0.0
     inv_frac = float(inv.sum()) / n_safe
     reach_frac = ctrl.domain_size / max(1, int(inv.sum()))
@@ -207,6 +215,10 @@ def diagnose_domain(loc) -> str:
                 "assumption is what makes them wide") if spread else ""
         return (f"only {inv_frac:.0%} of the safe set's cells can stay inside it: posts are {mean_w} cells wide "
                 f"per axis{comp}")
+    if game:
+        return (f"the {ctrl.kind} objective is won from {reach_frac:.0%} of the safe set's invariant "
+                f"({int(inv.sum())} cells; posts {mean_w} cells wide): the abstraction is too coarse for its "
+                "target sets, or they are far for the dynamics")
     return (f"the target is reached from {reach_frac:.0%} of the invariant ({int(inv.sum())} cells; posts "
             f"{mean_w} cells wide): the abstraction is too coarse for the target, or the target is far for the "
             "dynamics")

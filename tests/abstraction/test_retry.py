@@ -147,3 +147,19 @@ def test_what_counts_as_progress_between_retries():
     assert _progressed(prev, {"p4": (0.085, 2.8)})             # its posts got ≥ 5 % narrower
     assert not _progressed(prev, {"p4": (0.085, 2.9)})         # 3 % narrower, the same domain: stop
     assert not _progressed(prev, {"p4": (0.05, 3.0), "p2": (0.0, 2.0)})   # worse, and another one too small
+
+
+def test_diagnosis_of_an_empty_game_domain_measures_the_safe_sets_invariant():
+    """A game controller (here a recurrence) keeps no invariant: the diagnosis computes the safe set's own
+    on the same posts and tube instead of taking the (empty) winning set for it — which had said "only 0 %
+    of the safe set's cells can stay inside it" where half of them could."""
+    from dataclasses import replace
+
+    from test_lockstep import _mixed_controllers
+
+    loc = next(lc for lc in _mixed_controllers("patrol").distinct if lc.controller.kind == "recurrence")
+    empty = replace(loc, controller=replace(loc.controller, winning=np.zeros_like(loc.controller.winning)))
+    text = diagnose_domain(empty)
+    assert "can stay inside" not in text and "recurrence objective is won from 0% of the safe set's invariant" in text
+    cells = int(text.split("invariant (")[1].split(" cells")[0])
+    assert cells >= loc.controller.domain_size > 0       # the invariant holds the real winning domain
