@@ -869,11 +869,15 @@ def tune(cert: Certification, *, options: TuningOptions = TuningOptions()) -> De
     tau = float(tau)
     eps_g, om_g, eta_g = np.ones(G), np.ones(G), np.ones(G)
     binding_g = {}
+    from .spec import Safety
+
     for k, gi in enumerate(crow):
         eps_g[gi], om_g[gi], eta_g[gi] = eps_c[k], om_c[k], eta_c[k]
         if _is_finite(net.systems[rows[gi]]):
             om_g[gi] = 0.0   # the program's pinned ω: a finite input set has no input mismatch
         binding_g[gi] = binding_c[k]
+        if isinstance(net.specs.get(net.names[rows[gi]]), Safety):   # its room is the safe set's (_target_room)
+            binding_g[gi] = binding_g[gi].replace("target room", "safe-set room")
     for gi in grow:
         eta_g[gi], om_g[gi], binding_g[gi] = _growth_grid(net.systems[rows[gi]], room[gi], options)
         eps_g[gi] = eta_g[gi]          # the growth relation is the cell: ‖x − x̂‖∞ ≤ η

@@ -39,6 +39,9 @@ def test_safety_spec_tunes_a_smaller_epsilon():
     r = run(ring.reach_avoid(), options=RunOptions(), stop_after="tune").design
     assert np.all(s.epsilon + s.eta <= 0.1 * 3.0 * (1 + 1e-9))      # safety_fraction · inradius of B
     assert np.all(s.epsilon < r.epsilon)
+    # a safety spec has no target: where its room binds, the table says whose room it is
+    assert set(s.binding.values()) == {"η condition (Cor. 1) + safe-set room"}
+    assert set(r.binding.values()) == {"η condition (Cor. 1) + target room"}
 
 
 @pytest.mark.slow
