@@ -10,11 +10,11 @@ of 16 distinct 2-D subsystems, 25 of 53 s for 10³ distinct rooms.  Here it is o
 (grids, P, αε, the controller's per-cell tables) read through offsets into concatenated buffers.
 
 Each row computes exactly what the numpy path computes, in the same order (so the same successors:
-tested in ``tests/abstraction/test_refine_kernels.py`` against it):
+tested in ``tests/abstraction/test_refine.py`` against it):
 
 * the stored post ``[lo, hi]`` of (x̂, û) — gathered by the caller (:class:`RefineBatch`) from each
-  abstraction's own arrays, one ``np.take`` per subsystem, since copying every abstraction into one
-  buffer would double the run's largest arrays — and its admissibility;
+  abstraction's own arrays, one ``np.take`` per subsystem and chunk of rows, since copying every
+  abstraction into one buffer would double the run's largest arrays — and its admissibility;
 * bisimulation: the candidates are the grid points of the post inside the relation set's box around
   q' (the nearest rule's box shrunk to the nearest post point's V, exactly as there); the nearest by
   V (first in raster order on ties), the farthest related one, or the worst by the policy's score
@@ -27,8 +27,10 @@ tested in ``tests/abstraction/test_refine_kernels.py`` against it):
 
 A row whose candidate box holds more than ``window_cap`` points is flagged and left untouched: the
 caller samples its candidates with the subsystem's own random stream (the numpy path), so a
-subsystem's draws never depend on which other subsystems share the batch.  A non-finite real state
-is a relation violation (ratio +inf), not a silently "related" NaN.
+subsystem's draws never depend on which other subsystems share the batch.  (The numpy path decides
+per chunk of rows — a small box beside a large one is sampled too; here it is enumerated, which is
+never less thorough: any related successor is allowed.)  A non-finite real state is a relation
+violation (ratio +inf), not a silently "related" NaN.
 
 Kernels follow :mod:`abstraction._native`: the caller passes every buffer, nothing is allocated.
 """
@@ -291,7 +293,7 @@ def _policy_kind(pol) -> int | None:
     """The kernel's kind for a policy of :mod:`abstraction.specs`, None where only the numpy path
     applies: a game controller whose letter is the *real* state's (LTL/DBA atoms), a parity policy
     (it records the product path for its monitor), or one with more than ``_MAX_MODES`` (memory, target)
-    pairs per cell (its tables would be copied once more: see :func:`table_bytes`)."""
+    pairs per cell (its tables would be copied once more: see :data:`TABLE_BYTES_PER_STATE`)."""
     from .specs import GamePolicy, ReachAvoidPolicy
 
     if type(pol) is ReachAvoidPolicy:

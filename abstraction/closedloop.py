@@ -1051,6 +1051,7 @@ def _feedback_refine(grid: Grid, q1: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     base = np.rint((q1 - grid.first) / grid.spacing).astype(np.int64)
     cell = np.clip(base, 0, shp - 1)
     ratio = (np.abs(q1 - (grid.first + grid.spacing * cell)) / grid.eta).max(axis=1)
+    ratio = np.where(np.isnan(ratio), np.inf, ratio)    # a state that blew up is in no cell
     in_post = ok & np.all((cell >= lo) & (cell <= hi), axis=1)
     viol = (ratio > 1 + 1e-9) | ~in_post
     return grid.flat_index(cell), ratio, viol
@@ -1143,7 +1144,8 @@ def _related_successors(grid, cert, aeps, rho0, q1, lo, hi, rule, score, mem, rn
             chosen = cand[np.arange(r.size), choice]
             chosen = np.where(empty[:, None], x0[r], chosen)   # no related point: the nearest post point
             nq[r] = grid.flat_index(np.clip(chosen, 0, shape - 1))
-    return nq, rel
+    # a real state that blew up (NaN) is related to nothing: NaN > 1 is False, so it had counted as related
+    return nq, np.where(np.isnan(rel), np.inf, rel)
 
 
 # the exact network flow's operators kept across periods (_Integrator._ops); with one level's entry

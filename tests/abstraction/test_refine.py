@@ -126,3 +126,22 @@ def test_chunks_that_split_a_subsystem_change_nothing(which, monkeypatch):
     assert got.stats["refined_compiled"] > 0
     got.stats.pop("refined_compiled"), ref.stats.pop("refined_compiled")
     _same(ref, got)
+
+
+def test_the_numpy_path_counts_a_non_finite_state_as_a_violation_too():
+    """The numpy path (LTL/parity groups, sampled rows) agrees with the kernel on a NaN state: ratio +inf
+    (bisimulation and growth), so it is a relation violation rather than NaN > 1 = False."""
+    import warnings
+
+    from abstraction import Grid
+    from abstraction.closedloop import _CellNorm, _feedback_refine, _related_successors
+
+    grid = Grid.from_box(-np.ones(2), np.ones(2), np.array([0.1, 0.1]))
+    q1 = np.array([[0.05, -0.02], [np.nan, 0.3]])
+    lo, hi = np.array([[0, 0], [0, 0]]), np.array([[19, 19], [19, 19]])
+    with warnings.catch_warnings(), np.errstate(invalid="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)     # the NaN's cast to an index
+        _, rel = _related_successors(grid, _CellNorm(2), 0.15, np.array([0.15, 0.15]), q1, lo, hi,
+                                     np.zeros(2, np.int64), None, np.zeros((2, 1)), np.random.default_rng(0), 4096)
+        _, ratio, viol = _feedback_refine(grid, q1, lo, hi, np.ones(2, bool))
+    assert np.isfinite(rel[0]) and rel[1] == np.inf and ratio[1] == np.inf and viol.tolist() == [False, True]
