@@ -45,6 +45,8 @@ from .grid import Grid
 
 __all__ = ["intersample_allowed"]
 
+NUMPY_CHUNK_PAIRS = 1 << 16   # pairs per chunk of the numpy tube test (the compiled one takes chunk_pairs)
+
 
 class _EngineError(UserError, ValueError):
     """An invalid ``engine`` of :func:`intersample_allowed`."""
@@ -95,8 +97,10 @@ def intersample_allowed(system: ControlSystem, states: Grid, inputs: Grid, *, ta
     out = np.ones((S, Mi), bool)
     ulo = np.min([uterm - mg for _, uterm, _, mg in ops], axis=0)
     uhi = np.max([uterm + mg for _, uterm, _, mg in ops], axis=0)
-    step = max(1, chunk_pairs // Mi)
     kernel = _compiled_tube(region, n, ops, ulo, uhi, engine)
+    # the numpy test in chunks of NUMPY_CHUNK_PAIRS: its (pairs, n) temporaries then stay in cache (a ball
+    # in 3-D, 2.8·10⁷ pairs: 13.9–14.9 s with chunks of 2²¹ pairs, 7.6–8.8 s with 2¹⁶, the same mask)
+    step = max(1, (chunk_pairs if kernel is not None else min(chunk_pairs, NUMPY_CHUNK_PAIRS)) // Mi)
     for a in range(0, S, step):
         X = states.points(np.arange(a, min(a + step, S)))
         if kernel is not None:   # compiled: same or fewer pairs than the numpy test below (_affine_kernels)
@@ -146,7 +150,7 @@ def _nonlinear_allowed(system: ControlSystem, states: Grid, U: np.ndarray, tau: 
     wc = 0.5 * (wl + wu)
     S = states.size
     out = np.empty((S, Mi), bool)
-    step = max(1, min(chunk_pairs, 1 << 18) // Mi)          # the vector field keeps work arrays per instruction
+    step = max(1, min(chunk_pairs, 1 << 16) // Mi)          # the vector field keeps work arrays per instruction
     for a in range(0, S, step):
         X = states.points(np.arange(a, min(a + step, S)))
         k = X.shape[0]

@@ -32,6 +32,7 @@ from designer.errors import format_bytes
 
 from ._native import num_threads
 from .grid import Grid, SizeError
+from .intersample import NUMPY_CHUNK_PAIRS
 
 __all__ = ["MemoryPlan", "plan_memory", "check_budget", "current_rss", "peak_rss", "subsystem_bytes"]
 
@@ -104,7 +105,8 @@ def subsystem_bytes(system, states: Grid, inputs: Grid, *, transitions: float, c
             abstraction = max(1, chunk_pairs // max(M, 1)) * n * 8 * 3
         else:
             abstraction = min(LM, chunk_pairs) * n * 8 * _ABSTRACT_AFFINE
-        tube = min(P, chunk_pairs) * n * 8 * _TUBE_AFFINE
+        # (the numpy test works on chunks of intersample.NUMPY_CHUNK_PAIRS, the compiled one in place)
+        tube = min(P, chunk_pairs, NUMPY_CHUNK_PAIRS) * n * 8 * _TUBE_AFFINE
     elif _HAVE_NUMBA:  # the fused kernel of abstraction._codegen: blocks of 128 sources per thread, and
         # LLVM's working set when the model's kernel is compiled (a cache miss)
         abstraction = _COMPILE + 128 * M * n * 8 * 8 * (os.cpu_count() or 1)

@@ -73,3 +73,27 @@ def test_sharper_than_the_chi_tau_half_envelope():
     usable_tube = int((allowed & tube_states[:, None]).sum())
     usable_env = int(env_states.sum()) * inputs.size
     assert usable_env > 0 and usable_tube > 1.5 * usable_env
+
+
+def test_the_numpy_affine_tube_mask_does_not_depend_on_its_chunks(monkeypatch):
+    """The numpy tube test (a region without a compiled box program: here a ball) runs in chunks of
+    NUMPY_CHUNK_PAIRS pairs; every pair's verdict is its own, so chunks of 64 pairs and one chunk of
+    everything give the same mask (and both admit and refuse pairs)."""
+    import casadi as ca
+
+    from abstraction import intersample
+    from designer import Box, ControlSystem
+    from designer.spec import Ellipsoid
+
+    x, u, w = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("w")
+    s = ControlSystem("lin", x, u, w, ca.vertcat(-x[0] + 0.5 * x[1], -x[1] + u + 0.2 * w),
+                      Box([-1.0, -1.0], [1.0, 1.0]), Box([-1.0], [1.0]))
+    states = Grid.from_box(s.X.lower, s.X.upper, np.array([0.05, 0.05]))
+    inputs = Grid.spanning(s.U.lower, s.U.upper, np.array([0.25]))
+    safe = Ellipsoid.ball([0.0, 0.0], 0.9)
+    kw = dict(tau=0.2, epsilon=0.03, safe=safe, w_lower=np.array([-1.0]), w_upper=np.array([1.0]))
+    monkeypatch.setattr(intersample, "NUMPY_CHUNK_PAIRS", 64)
+    small = intersample_allowed(s, states, inputs, **kw)
+    monkeypatch.setattr(intersample, "NUMPY_CHUNK_PAIRS", 1 << 30)
+    whole = intersample_allowed(s, states, inputs, **kw)
+    assert np.array_equal(small, whole) and 0 < whole.sum() < whole.size
