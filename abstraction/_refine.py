@@ -41,6 +41,7 @@ import importlib.util
 
 import numpy as np
 
+from ._kernels import _strides
 from ._native import NativeKernel, code_key
 
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
@@ -330,8 +331,7 @@ class RefineBatch:
         self.groups = list(groups)
         G = len(self.groups)
         n = loc[self.groups[0]].grid.dim
-        self.n, self.runs, self.window_cap = n, runs, int(window_cap)
-        self.members, self.loc, self.cert, self.pol, self.aeps, self.rho0s = members, loc, cert, pol, aeps, rho0s
+        self.window_cap = int(window_cap)
         msize = np.array([members[g].size for g in self.groups], np.int64)
         self.seg = np.concatenate([[0], np.cumsum(runs * msize)]).astype(np.int64)
         R = int(self.seg[-1])
@@ -343,12 +343,10 @@ class RefineBatch:
         abs_ = [loc[g].abstraction for g in self.groups]
         shape = np.array([gr.shape for gr in grids], np.int64).reshape(G, n)
         relative = np.array([ab.relative for ab in abs_], bool).reshape(G, n)
-        sstride = np.zeros((G, n), np.int64)
+        sstride = np.zeros((G, n), np.int64)   # the slice's C strides on the absolute axes, 0 elsewhere
         for j, ab in enumerate(abs_):
-            stride = 1
-            for k in np.flatnonzero(~ab.relative)[::-1]:
-                sstride[j, k] = stride
-                stride *= shape[j, k]
+            dep = np.flatnonzero(~ab.relative)
+            sstride[j, dep] = _strides(shape[j, dep])
         f64 = lambda rows: np.array(rows, float).reshape(G, -1)  # noqa: E731
         self.P = np.ascontiguousarray(np.array([cert[g].P for g in self.groups], float).reshape(G, n, n))
         self.gf = np.ascontiguousarray(np.hstack([f64([gr.first for gr in grids]), f64([gr.spacing for gr in grids]),
@@ -424,9 +422,8 @@ class RefineBatch:
         k = rows - self.seg[j]
         return k // self.msize[j], self.mcat[self.moff[j] + k % self.msize[j]]
 
-    def set_memory(self, g: int, mem_g: np.ndarray) -> None:
-        """Group ``g``'s memory at the first sample (its policy's ``start``, rows (run, member))."""
-        j = self.groups.index(g)
+    def set_memory(self, j: int, mem_g: np.ndarray) -> None:
+        """Batch group ``j``'s memory at the first sample (its policy's ``start``, rows (run, member))."""
         self.mem[self.seg[j]:self.seg[j + 1], :mem_g.shape[1]] = mem_g
 
     def refine(self, x, QH, UI, b: int, nb: int, dead, bad_run, rule, do_inputs: bool, sampled) -> tuple[float, int]:

@@ -46,6 +46,7 @@ from designer.model import Network
 from designer.spec import BoxSet, Reach, ReachAvoid, Recurrence
 from designer.tuning import Design, require_grid_convention
 
+from ._kernels import _strides
 from ._lockstep import PartLost, run_lockstep
 from ._lockstep import shared_array as _shared
 from ._refine import RefineBatch
@@ -589,9 +590,7 @@ def _lookahead_margin(sysm, region, X, U, W_lo, W_hi, tau, steps: int = 10) -> n
         # starts' largest cost for networks of many distinct small subsystems (1.7 of 5 s, 300 rooms)
         A, B, E, c = sysm.affine_matrices
         n = sysm.n
-        aug = np.zeros((2 * n, 2 * n))
-        aug[:n, :n], aug[:n, n:] = A, np.eye(n)
-        F = _top_powers(expm(aug * (tau / steps)), n, steps)                  # (steps, n, 2n)
+        F = _flow_powers(A, tau / steps, steps)                                # (steps, n, 2n)
         b = U @ B.T + c + (W @ E.T if p else 0.0)
         Z = np.einsum("jab,kb->jka", F[:, :, :n], Y) + np.einsum("jab,kb->jka", F[:, :, n:], b)
         worst = np.minimum(margin(region, Y), margin(region, Z.reshape(-1, n)).reshape(steps, -1).min(axis=0))
@@ -710,11 +709,7 @@ class _Integrator:
         key = (K, block)
         if key not in self._cache:
             h = self.tau / K
-            n = self.ntot
-            aug = np.zeros((2 * n, 2 * n))
-            aug[:n, :n] = self.A
-            aug[:n, n:] = np.eye(n)
-            F = _top_powers(expm(aug * h), n, block)                     # (block, n, 2n): rows :n only
+            F = _flow_powers(self.A, h, block)                           # (block, n, 2n): rows :n only
             self._cache[key] = (F, expm(np.abs(self.A) * h))
             while len(self._cache) > 1 and sum(v[0].base.nbytes for v in self._cache.values()) > EXACT_CACHE_BYTES:
                 self._cache.pop(next(k for k in self._cache if k != key))
@@ -1158,6 +1153,15 @@ def exact_block(K: int, ntot: int) -> int:
     return int(min(K, 512, max(1, (1 << 24) // (4 * ntot ** 2))))
 
 
+def _flow_powers(A: np.ndarray, h: float, K: int) -> np.ndarray:
+    """``[Φ(jh)  ∫₀^{jh} e^{As} ds]`` for j = 1..K, ``(K, n, 2n)``: the flow of ẋ = Ax + b with b constant
+    (x(jh) = Φ(jh)x₀ + Ψ(jh)b), as the top rows of the powers of the augmented flow e^{[[A, I], [0, 0]]h}."""
+    n = A.shape[0]
+    aug = np.zeros((2 * n, 2 * n))
+    aug[:n, :n], aug[:n, n:] = A, np.eye(n)
+    return _top_powers(expm(aug * h), n, K)
+
+
 def _top_powers(F: np.ndarray, n: int, K: int) -> np.ndarray:
     """Rows ``:n`` of ``F^j`` for j = 1..K, ``(K, n, F.shape[0])``, by doubling into one preallocated
     array.  The whole powers were (2n)² each, held twice over by the doubling's concatenations and kept
@@ -1352,7 +1356,7 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
         gr = loc[g].grid
         shp = np.array(gr.shape, np.int64)
         c_sub[xcols[g]] = m[:, None]
-        c_stride[xcols[g]] = np.concatenate([np.cumprod(shp[::-1])[::-1][1:], [1]])[None]
+        c_stride[xcols[g]] = _strides(shp)[None]
         c_shape[xcols[g]], c_first[xcols[g]], c_spacing[xcols[g]] = shp[None], gr.first[None], gr.spacing[None]
 
     def abstract_coords(qh_):
@@ -1407,9 +1411,10 @@ def simulate(ctrls: NetworkControllers, *, runs: int = 120, seed: int = 0, subst
             batches = [RefineBatch(gs, members, runs, loc, cert, aeps, rho0s, growth, pol, offsets, window_cap)
                        for gs in by.values()]
             for bt in batches:
-                for g in bt.groups:
-                    bt.set_memory(g, mem_[g])
-        numpy_groups = [g for g in mine if not any(g in bt.groups for bt in batches)]
+                for j, g in enumerate(bt.groups):
+                    bt.set_memory(j, mem_[g])
+        batched = {g for bt in batches for g in bt.groups}
+        numpy_groups = [g for g in mine if g not in batched]
         n_sampled = [0]                                # batch rows whose candidates were sampled
         sync()                                         # every group's starts are in QH, X0 and STEPS0
         longest = int(STEPS0.max())
